@@ -1,0 +1,1 @@
+"""Gymnasium environments (installed as vidar_world.envs)."""

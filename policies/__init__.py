@@ -1,0 +1,1 @@
+"""Policies and planners (installed as vidar_world.policies)."""

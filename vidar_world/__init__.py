@@ -1,0 +1,9 @@
+"""vidar-world: ViDAR visual point-cloud forecasting as a gymnasium world model.
+
+`import vidar_world` registers the gymnasium ids `ViDAR-Imagine-v0` and
+`SynthTown-v0` (gymnasium 1.x has no plugin hook; `gym.make("vidar_world:ViDAR-Imagine-v0")`
+imports this module for you).
+"""
+__version__ = "0.1.0"
+
+from vidar_world.geometry import ForecastGrid  # noqa: E402,F401
