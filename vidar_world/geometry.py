@@ -123,3 +123,26 @@ class ForecastGrid:
         """`[..., 3]` -> bool `[...]`: inside the volume (half-open upper bound)."""
         p = np.asarray(points)
         return np.all((p >= self.lower) & (p < self.upper), axis=-1)
+
+
+# Physical bounds of one ego-motion action (per 0.5 s keyframe step), shared by
+# the world's kinematic checks, the env's [-1, 1] action mapping and the planners.
+# dx up to 10 m (20 m/s), a little reverse; dy for lane changes; dyaw for tight turns.
+EGO_MOTION_LOW = np.array([-2.0, -2.0, -0.8])
+EGO_MOTION_HIGH = np.array([10.0, 2.0, 0.8])
+
+
+def check_action(action, where: str = "action") -> np.ndarray:
+    """Validate one `(dx, dy, dyaw)` action: shape (3,), finite, within the kinematic bounds."""
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != (3,):
+        raise ValueError(f"{where}: expected shape (3,) = (dx, dy, dyaw), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{where}: contains NaN or infinite values: {a.tolist()}")
+    bad = (a < EGO_MOTION_LOW - 1e-9) | (a > EGO_MOTION_HIGH + 1e-9)
+    if bad.any():
+        names = [n for n, b in zip(("dx", "dy", "dyaw"), bad) if b]
+        raise ValueError(
+            f"{where}: {names} outside the kinematic bounds low={EGO_MOTION_LOW.tolist()} high={EGO_MOTION_HIGH.tolist()}: {a.tolist()}"
+        )
+    return a
