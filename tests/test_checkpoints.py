@@ -1,0 +1,127 @@
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from vidar_world import checkpoints as ck
+
+
+@dataclasses.dataclass
+class TinyCfg:
+    width: int = 4
+    depth: int = 2
+
+
+class Tiny(torch.nn.Module):
+    def __init__(self, cfg: TinyCfg):
+        super().__init__()
+        self.cfg = cfg
+        self.layers = torch.nn.Sequential(*[torch.nn.Linear(cfg.width, cfg.width) for _ in range(cfg.depth)])
+
+
+def _save(path, cfg=TinyCfg(), **kw):
+    torch.manual_seed(0)
+    m = Tiny(cfg)
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
+    m.layers[0].weight.sum().backward()
+    opt.step()
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: 1.0)
+    ck.save_checkpoint(path, model=m, model_config=cfg, step=7, optimizer=opt, scheduler=sched, train_config={"lr": 1e-3}, **kw)
+    return m, opt
+
+
+def test_roundtrip_weights_optimizer_rng(tmp_path):
+    p = tmp_path / "a" / "ck.pt"
+    m, opt = _save(p)
+    torch.manual_seed(123)
+    np.random.seed(5)
+    state = ck.rng_state()
+    ck.save_checkpoint(p, model=m, model_config=m.cfg, step=7, optimizer=opt)
+    expect = (torch.rand(3), np.random.rand(3))
+    c = ck.load_checkpoint(p, config_cls=TinyCfg)
+    assert c["step"] == 7 and c["model_config"] == TinyCfg()
+    m2 = Tiny(c["model_config"])
+    ck.load_state_into(m2, c["model"])
+    assert all(torch.equal(a, b) for a, b in zip(m.state_dict().values(), m2.state_dict().values()))
+    opt2 = torch.optim.AdamW(m2.parameters(), lr=1e-3)
+    opt2.load_state_dict(c["optimizer"])
+    assert torch.equal(opt2.state_dict()["state"][0]["exp_avg"], opt.state_dict()["state"][0]["exp_avg"])
+    ck.set_rng_state(c["rng"])
+    assert torch.equal(torch.rand(3), expect[0]) and np.array_equal(np.random.rand(3), expect[1])
+    del state
+
+
+def test_half_export_loads_back_as_float32(tmp_path):
+    m, _ = _save(tmp_path / "full.pt")
+    ck.save_checkpoint(tmp_path / "half.pt", model=m, model_config=m.cfg, half=True, rng=False)
+    c = ck.load_checkpoint(tmp_path / "half.pt", config_cls=TinyCfg)
+    assert c["model"]["layers.0.weight"].dtype == torch.float16
+    m2 = Tiny(c["model_config"])
+    ck.load_state_into(m2, c["model"])
+    assert m2.layers[0].weight.dtype == torch.float32
+    assert torch.allclose(m2.layers[0].weight, m.layers[0].weight, atol=1e-3)
+
+
+def test_missing_corrupt_foreign_checkpoints_give_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not found"):
+        ck.load_checkpoint(tmp_path / "nope.pt", config_cls=TinyCfg)
+    p = tmp_path / "ck.pt"
+    _save(p)
+    data = p.read_bytes()
+    bad = tmp_path / "truncated.pt"
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="corrupt"):
+        ck.load_checkpoint(bad, config_cls=TinyCfg)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(ValueError, match="corrupt"):
+        ck.load_checkpoint(garbage, config_cls=TinyCfg)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"state_dict": {}}, foreign)
+    with pytest.raises(ValueError, match="not a vidar-world checkpoint"):
+        ck.load_checkpoint(foreign, config_cls=TinyCfg)
+
+
+def test_mismatched_config_and_weights(tmp_path):
+    p = tmp_path / "ck.pt"
+    ck.save_checkpoint(p, model=Tiny(TinyCfg()), model_config={"width": 4, "depth": 2, "colour": "red"})
+    with pytest.raises(ValueError, match=r"model config does not fit.*colour"):
+        ck.load_checkpoint(p, config_cls=TinyCfg)
+    ck.save_checkpoint(p, model=Tiny(TinyCfg(width=8)), model_config=TinyCfg(width=4))
+    c = ck.load_checkpoint(p, config_cls=TinyCfg)
+    with pytest.raises(ValueError, match="shape mismatches.*layers.0.weight"):
+        ck.load_state_into(Tiny(c["model_config"]), c["model"])
+    ck.save_checkpoint(p, model=Tiny(TinyCfg(depth=3)), model_config=TinyCfg(depth=2))
+    with pytest.raises(ValueError, match="unexpected.*layers.2"):
+        ck.load_state_into(Tiny(ck.load_checkpoint(p, config_cls=TinyCfg)["model_config"]), ck.load_checkpoint(p, config_cls=TinyCfg)["model"])
+
+
+def test_weights_only_refuses_code(tmp_path):
+    class Evil:
+        def __reduce__(self):
+            return (os.system, ("echo pwned",))
+
+    p = tmp_path / "evil.pt"
+    torch.save({"format": ck.FORMAT, "payload": Evil()}, p)
+    with pytest.raises(ValueError, match="corrupt or not a vidar-world checkpoint"):
+        ck.load_checkpoint(p, config_cls=TinyCfg)
+
+
+def test_atomic_write_keeps_old_file_on_failure(tmp_path, monkeypatch):
+    p = tmp_path / "ck.pt"
+    _save(p)
+    before = p.read_bytes()
+
+    def exploding_save(obj, f):
+        f.write(b"partial bytes")
+        raise KeyboardInterrupt("killed mid-write")
+
+    monkeypatch.setattr(ck.torch, "save", exploding_save)
+    with pytest.raises(KeyboardInterrupt):
+        ck.save_checkpoint(p, model=Tiny(TinyCfg()), model_config=TinyCfg(), step=8)
+    assert p.read_bytes() == before  # the previous checkpoint survives intact
+    assert sorted(os.listdir(tmp_path)) == ["ck.pt"]  # no temp file left behind
+    monkeypatch.undo()
+    assert ck.load_checkpoint(p, config_cls=TinyCfg)["step"] == 7

@@ -1,0 +1,214 @@
+"""Checkpoints: atomic save, safe load, config validation.
+
+A checkpoint is one `torch.save` dict:
+
+    {"format": "vidar-world-checkpoint", "version": 1, "step": int,
+     "model_config": dict (ModelConfig as plain data), "train_config": dict | None,
+     "model": state_dict, "optimizer": state_dict | None, "scheduler": state_dict | None,
+     "rng": {"torch": ByteTensor, "numpy": [...], "python": (...)} | None, "extra": dict}
+
+Only plain data and tensors, so `torch.load(weights_only=True)` reads it: a
+checkpoint file cannot run code when loaded. Writes go to a temp file in the
+same folder, are fsync'ed, then `os.replace`d over the target, so a kill
+mid-write leaves the previous checkpoint intact.
+
+The shipped default (`vidar_world/assets/vidar_default.pt`) is the same
+format with only the model weights (fp16) and the config.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import random
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vidar_world.config_utils import from_dict, to_dict
+
+FORMAT = "vidar-world-checkpoint"
+VERSION = 1
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "vidar_default.pt"
+_REQUIRED = ("format", "version", "step", "model_config", "model")
+
+
+def rng_state() -> dict[str, Any]:
+    """Global RNG states (torch, numpy, python) as weights_only-loadable data."""
+    np_state = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+        "python": random.getstate(),
+    }
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Inverse of `rng_state`."""
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state((n[0], n[1].numpy().astype(np.uint32), n[2], n[3], n[4]))
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+
+
+def _plain(cfg) -> dict[str, Any] | None:
+    if cfg is None:
+        return None
+    if dataclasses.is_dataclass(cfg):
+        return to_dict(cfg)
+    if isinstance(cfg, dict):
+        return dict(cfg)
+    raise TypeError(f"config must be a dataclass or a dict, got {type(cfg).__name__}")
+
+
+def save_checkpoint(
+    path,
+    *,
+    model: torch.nn.Module | dict,
+    model_config,
+    step: int = 0,
+    optimizer: torch.optim.Optimizer | None = None,
+    scheduler=None,
+    train_config=None,
+    rng: bool = True,
+    extra: dict | None = None,
+    half: bool = False,
+) -> Path:
+    """Write a checkpoint atomically to `path` (parents created); returns the path.
+
+    `model` is a module (DDP wrappers are unwrapped) or a state dict.
+    `half=True` stores floating weights as fp16 (the shipped file; loading casts back).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if hasattr(model, "module") and isinstance(model, torch.nn.parallel.DistributedDataParallel):
+        model = model.module
+    state = model.state_dict() if isinstance(model, torch.nn.Module) else dict(model)
+    state = {k: (v.detach().cpu().half() if half and v.is_floating_point() else v.detach().cpu()) for k, v in state.items()}
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "step": int(step),
+        "model_config": _plain(model_config),
+        "train_config": _plain(train_config),
+        "model": state,
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "scheduler": scheduler.state_dict() if scheduler is not None else None,
+        "rng": rng_state() if rng else None,
+        "extra": dict(extra or {}),
+    }
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)  # atomic on POSIX: readers see the old file or the new one, never half
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _model_config_cls():
+    from vidar_world.model.config import ModelConfig
+
+    return ModelConfig
+
+
+def load_checkpoint(path, *, config_cls=None, map_location="cpu") -> dict[str, Any]:
+    """Read and validate a checkpoint. Returns the dict of the module docstring with
+    `"model_config"` rebuilt as a `config_cls` dataclass (default `ModelConfig`).
+
+    Raises `FileNotFoundError` if missing, `ValueError` if the file is corrupt, not a
+    vidar-world checkpoint, from a newer format, or its config does not fit `config_cls`.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # truncated zip, foreign pickle, code objects rejected by weights_only
+        raise ValueError(f"checkpoint {path} is corrupt or not a vidar-world checkpoint ({type(e).__name__}: {str(e)[:300]})") from e
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise ValueError(f"checkpoint {path} is not a vidar-world checkpoint (no format={FORMAT!r} marker)")
+    missing = [k for k in _REQUIRED if k not in ckpt]
+    if missing:
+        raise ValueError(f"checkpoint {path} is incomplete: missing {missing}")
+    if int(ckpt["version"]) > VERSION:
+        raise ValueError(f"checkpoint {path} has format version {ckpt['version']}; this vidar-world reads up to {VERSION}")
+    cls = config_cls or _model_config_cls()
+    try:
+        ckpt["model_config"] = from_dict(cls, ckpt["model_config"])
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"checkpoint {path}: its model config does not fit this version's {cls.__name__}: {e}") from e
+    return ckpt
+
+
+def load_state_into(model: torch.nn.Module, state: dict[str, torch.Tensor], where: str = "checkpoint") -> None:
+    """`load_state_dict(strict=True)` with an error that names the mismatched keys and shapes."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = [f"{k}: {tuple(state[k].shape)} vs model {tuple(own[k].shape)}" for k in own if k in state and own[k].shape != state[k].shape]
+    if missing or unexpected or shapes:
+        raise ValueError(
+            f"{where}: weights do not match the model built from its config: "
+            f"missing {missing[:8]}{'...' if len(missing) > 8 else ''}, unexpected {unexpected[:8]}{'...' if len(unexpected) > 8 else ''}, "
+            f"shape mismatches {shapes[:8]}"
+        )
+    model.load_state_dict(state)  # copy_ casts fp16 weights back to the model's fp32
+
+
+def load_model(path, device="cpu"):
+    """Build a `ViDAR` from a checkpoint's config and load its weights; returns it in eval mode."""
+    from vidar_world.model.vidar import ViDAR
+
+    ckpt = load_checkpoint(path)
+    model = ViDAR(ckpt["model_config"])
+    load_state_into(model, ckpt["model"], where=f"checkpoint {path}")
+    return model.to(device).eval()
+
+
+def load_pretrained(path=None, device="cpu"):
+    """The shipped default world model (`vidar_world/assets/vidar_default.pt`), no network."""
+    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no pretrained checkpoint at {path}; train one with `vidar-world train --config cpu` "
+            "and export it with `python -m vidar_world.checkpoints export RUN/last.pt DEST.pt`"
+        )
+    return load_model(path, device)
+
+
+def export_weights(src, dst, half: bool = True) -> Path:
+    """Strip a training checkpoint down to config + weights (fp16 by default) for shipping."""
+    ckpt = load_checkpoint(src)
+    return save_checkpoint(
+        dst,
+        model=ckpt["model"],
+        model_config=ckpt["model_config"],
+        step=ckpt["step"],
+        train_config=ckpt.get("train_config"),
+        rng=False,
+        extra={"exported_from": str(src), **{k: v for k, v in (ckpt.get("extra") or {}).items() if isinstance(v, (int, float, str))}},
+        half=half,
+    )
+
+
+def _main(argv: list[str]) -> int:
+    if len(argv) != 3 or argv[0] != "export":
+        print("usage: python -m vidar_world.checkpoints export SRC.pt DST.pt", file=sys.stderr)
+        return 2
+    out = export_weights(argv[1], argv[2])
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))
