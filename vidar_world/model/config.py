@@ -1,0 +1,117 @@
+"""ModelConfig: every size of the ViDAR model, plus the presets "tiny", "cpu", "gpu".
+
+Plain dataclass (no registry). `from_dict(ModelConfig, d)` / `to_dict(cfg)` from
+`vidar_world.config_utils` round-trip it; checkpoints store `to_dict(cfg)`.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from vidar_world.config_utils import from_dict
+from vidar_world.geometry import ForecastGrid
+
+
+@dataclass
+class ModelConfig:
+    # Forecast volume: BEV [H, W] = [bev_size, bev_size] over +-xy_range, Z height bins over [z_min, z_max).
+    grid: ForecastGrid = field(default_factory=lambda: ForecastGrid(bev_size=64, z_bins=16))
+    image_size: tuple = (64, 112)  # (h, w) of every camera image the model accepts
+    num_cameras: int = 6
+    embed_dim: int = 64  # C, BEV feature channels
+    # Image backbone: ResNet-style stages (channels, each stage halves the resolution after a stride-2 stem).
+    backbone_channels: tuple = (16, 32, 64)
+    # History encoder (BEVFormer-style).
+    encoder_layers: int = 3
+    pillar_points: int = 4  # heights per BEV pillar projected into the cameras
+    num_heads: int = 4  # heads of every deformable attention
+    sca_points: int = 1  # sampling points per pillar point and head in spatial cross-attention
+    tsa_points: int = 4  # sampling points per head and value map in temporal self-attention
+    ffn_ratio: int = 2
+    history_grad: bool = False  # earlier history frames encoded without grad (BEVFormer's obtain_history_bev)
+    # Latent rendering.
+    render_groups: int = 16
+    render_placement: str = "encoder"  # "encoder": after layer `render_after_layer` (official); "between": after the encoder (paper figure)
+    render_after_layer: int = 2
+    # Future decoder.
+    decoder_layers: int = 3
+    decoder_points: int = 4
+    # Loss / rays.
+    loss: str = "ray_ce"  # "ray_ce" (ViDAR) | "dvr" (4D-Occ differentiable ray casting, L1 depth)
+    rays_per_future: int = 4096  # GT points subsampled per supervised future
+    ray_step: float = 1.0  # waypoint spacing along a ray, in voxel units (1 voxel = one cell in every axis)
+    readout_min_logit: float | None = None  # read-out: rays whose max logit is below this are invalid (None: off)
+    readout_chunk: int = 4096  # rays per chunk in read_out (bounds memory at batch 64)
+
+    def __post_init__(self):
+        if isinstance(self.grid, dict):
+            self.grid = from_dict(ForecastGrid, self.grid, "ModelConfig.grid")
+        self.image_size = tuple(int(v) for v in self.image_size)
+        self.backbone_channels = tuple(int(v) for v in self.backbone_channels)
+        pos = ["num_cameras", "embed_dim", "encoder_layers", "pillar_points", "num_heads", "sca_points",
+               "tsa_points", "ffn_ratio", "render_groups", "decoder_layers", "decoder_points", "rays_per_future",
+               "readout_chunk"]
+        for name in pos:
+            if int(getattr(self, name)) <= 0:
+                raise ValueError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")
+        if len(self.image_size) != 2 or min(self.image_size) <= 0:
+            raise ValueError(f"ModelConfig.image_size must be (h, w) > 0, got {self.image_size}")
+        if not self.backbone_channels:
+            raise ValueError("ModelConfig.backbone_channels must not be empty")
+        if self.embed_dim % self.num_heads:
+            raise ValueError(f"ModelConfig.embed_dim={self.embed_dim} must be divisible by num_heads={self.num_heads}")
+        if self.embed_dim % 2:
+            raise ValueError(f"ModelConfig.embed_dim must be even (row/col positional embedding), got {self.embed_dim}")
+        if self.render_placement not in ("encoder", "between"):
+            raise ValueError(f"ModelConfig.render_placement must be 'encoder' or 'between', got {self.render_placement!r}")
+        if self.render_placement == "encoder" and not 1 <= self.render_after_layer <= self.encoder_layers:
+            raise ValueError(
+                f"ModelConfig.render_after_layer={self.render_after_layer} must be in [1, encoder_layers={self.encoder_layers}]"
+            )
+        if self.loss not in ("ray_ce", "dvr"):
+            raise ValueError(f"ModelConfig.loss must be 'ray_ce' or 'dvr', got {self.loss!r}")
+        if self.ray_step <= 0:
+            raise ValueError(f"ModelConfig.ray_step must be positive, got {self.ray_step}")
+
+
+def preset(name: str, **overrides) -> ModelConfig:
+    """Named sizes. "tiny": CI tests (a training step in a few ms); "cpu": the default,
+    trained on 2 CPU cores; "gpu": a larger model for one GPU. `overrides` replace fields."""
+    presets = {
+        "tiny": dict(
+            grid=ForecastGrid(bev_size=16, z_bins=4),
+            image_size=(32, 48),
+            embed_dim=16,
+            backbone_channels=(8, 16),
+            encoder_layers=2,
+            render_after_layer=1,
+            pillar_points=2,
+            num_heads=2,
+            tsa_points=2,
+            render_groups=4,
+            decoder_layers=1,
+            decoder_points=2,
+            rays_per_future=256,
+        ),
+        "cpu": dict(),
+        "gpu": dict(
+            grid=ForecastGrid(bev_size=128, z_bins=16),
+            image_size=(128, 224),
+            embed_dim=128,
+            backbone_channels=(32, 64, 128, 256),
+            encoder_layers=6,
+            pillar_points=8,
+            num_heads=8,
+            tsa_points=4,
+            render_after_layer=2,
+            decoder_layers=6,
+            rays_per_future=16384,
+        ),
+    }
+    if name not in presets:
+        raise ValueError(f"unknown ModelConfig preset {name!r}; known: {sorted(presets)}")
+    fields = {f.name for f in dataclasses.fields(ModelConfig)}
+    bad = sorted(set(overrides) - fields)
+    if bad:
+        raise ValueError(f"preset({name!r}): unknown ModelConfig field(s) {bad}")
+    return ModelConfig(**{**presets[name], **overrides})

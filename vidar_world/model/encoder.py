@@ -1,0 +1,147 @@
+"""BEVFormer-style History Encoder: camera features -> BEV `[B, C, H, W]` in the current LiDAR frame.
+
+Each layer (post-norm, as BEVFormer):
+  q = LN(q + TemporalSelfAttention(q, [previous BEV aligned by ego-motion, q]))
+  q = LN(q + SpatialCrossAttention(q, camera features))
+  q = LN(q + FFN(q))
+Latent Rendering runs inside the encoder after layer `render_after_layer` (official
+code) or after the last layer (`render_placement="between"`, the paper's figure).
+History frames are encoded recurrently, oldest first; each frame's BEV is the
+previous BEV of the next.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+from vidar_world.model.attention import (FFN, BEVPositionalEmbedding, DeformableAttention, bev_cell_centres,
+                                         metric_to_bev_grid, warp_reference_points)
+from vidar_world.model.config import ModelConfig
+from vidar_world.model.latent_rendering import LatentRendering
+
+
+def pillar_points(cfg: ModelConfig) -> torch.Tensor:
+    """3-D points of every BEV pillar in the LiDAR frame, `[H*W, Zp, 3]`: cell centre at
+    `pillar_points` heights spread uniformly (bin centres) over [z_min, z_max]."""
+    g = cfg.grid
+    xy = bev_cell_centres(g)
+    z = g.z_min + (torch.arange(cfg.pillar_points, dtype=torch.float32) + 0.5) * (g.z_max - g.z_min) / cfg.pillar_points
+    Q, Zp = xy.shape[0], z.shape[0]
+    return torch.cat([xy[:, None, :].expand(Q, Zp, 2), z[None, :, None].expand(Q, Zp, 1)], -1)
+
+
+def project_to_cameras(points: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
+                       lidar_to_ego: torch.Tensor, image_hw: tuple):
+    """Project LiDAR-frame points into every camera.
+
+    `points [Q, Zp, 3]`, `intrinsics [B, Ncam, 3, 3]` (pixel units, OpenCV: pixel centres at
+    integer coordinates), `cam_to_ego [B, Ncam, 4, 4]` (camera frame x right, y down, z forward),
+    `lidar_to_ego [B, 4, 4]`. Returns `grid [B, Ncam, Q, Zp, 2]` in `grid_sample` coordinates
+    (`align_corners=False`) and `visible [B, Ncam, Q, Zp]` bool (in front of the camera, inside the image).
+    """
+    h, w = image_hw
+    lidar_to_cam = torch.linalg.inv(cam_to_ego) @ lidar_to_ego[:, None]  # [B, Ncam, 4, 4]
+    P = intrinsics @ lidar_to_cam[..., :3, :]  # [B, Ncam, 3, 4]
+    ph = torch.cat([points, torch.ones_like(points[..., :1])], -1)  # [Q, Zp, 4]
+    uvz = torch.einsum("bnij,qzj->bnqzi", P, ph)
+    z = uvz[..., 2]
+    uv = uvz[..., :2] / z.clamp_min(1e-3)[..., None]
+    gx = (uv[..., 0] + 0.5) / w * 2 - 1
+    gy = (uv[..., 1] + 0.5) / h * 2 - 1
+    visible = (z > 0.1) & (gx > -1) & (gx < 1) & (gy > -1) & (gy < 1)
+    return torch.stack([gx, gy], -1), visible
+
+
+class SpatialCrossAttention(nn.Module):
+    """BEV queries sample every camera's features at their projected pillar points (+ learned
+    offsets), softmax-weighted over the pillar points; cameras are averaged over those that see
+    the pillar (BEVFormer)."""
+
+    def __init__(self, dim: int, heads: int, pillar: int, points: int):
+        super().__init__()
+        self.dim, self.heads, self.pillar, self.points = dim, heads, pillar, points
+        self.offsets = nn.Linear(dim, heads * pillar * points * 2)
+        self.weights = nn.Linear(dim, heads * pillar * points)
+        self.value = nn.Conv2d(dim, dim, 1)
+        self.out = nn.Linear(dim, dim)
+        nn.init.zeros_(self.offsets.weight)
+        nn.init.zeros_(self.offsets.bias)  # start exactly at the projected points
+        nn.init.zeros_(self.weights.weight)
+        nn.init.zeros_(self.weights.bias)
+
+    def forward(self, query: torch.Tensor, feats: torch.Tensor, grid: torch.Tensor, visible: torch.Tensor):
+        """`query [B, Q, C]`, `feats [B, Ncam, C, h, w]`, `grid [B, Ncam, Q, Zp, 2]`,
+        `visible [B, Ncam, Q, Zp]` -> `[B, Q, C]`."""
+        B, Q, C = query.shape
+        Ncam, h, w = feats.shape[1], feats.shape[-2], feats.shape[-1]
+        M, Zp, P, Dh = self.heads, self.pillar, self.points, C // self.heads
+        v = self.value(feats.flatten(0, 1)).view(B * Ncam * M, Dh, h, w)
+        scale = torch.tensor([2.0 / w, 2.0 / h], device=query.device)  # offsets in feature cells
+        off = self.offsets(query).view(B, 1, Q, M, Zp, P, 2) * scale
+        loc = grid[:, :, :, None, :, None, :] + off  # [B, Ncam, Q, M, Zp, P, 2]
+        loc = loc.permute(0, 1, 3, 2, 4, 5, 6).reshape(B * Ncam * M, Q, Zp * P, 2)
+        s = F.grid_sample(v, loc, mode="bilinear", padding_mode="zeros", align_corners=False)  # [B*Ncam*M, Dh, Q, Zp*P]
+        wgt = self.weights(query).view(B, Q, M, Zp * P).softmax(-1).view(B, 1, Q, M, Zp, P)
+        wgt = wgt * visible[:, :, :, None, :, None].to(wgt.dtype)  # points a camera cannot see count 0
+        wgt = wgt.permute(0, 1, 3, 2, 4, 5).reshape(B * Ncam * M, 1, Q, Zp * P)
+        out = (s * wgt).sum(-1).view(B, Ncam, M * Dh, Q).sum(1)  # [B, C, Q]
+        count = visible.any(-1).sum(1).clamp_min(1).to(out.dtype)  # [B, Q] cameras that see the pillar
+        return self.out(out.transpose(1, 2) / count[..., None])
+
+
+class EncoderLayer(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        C = cfg.embed_dim
+        self.tsa = DeformableAttention(C, cfg.num_heads, maps=2, points=cfg.tsa_points)
+        self.sca = SpatialCrossAttention(C, cfg.num_heads, cfg.pillar_points, cfg.sca_points)
+        self.ffn = FFN(C, cfg.ffn_ratio)
+        self.n1, self.n2, self.n3 = nn.LayerNorm(C), nn.LayerNorm(C), nn.LayerNorm(C)
+
+    def forward(self, q, pos, prev_map, prev_ref, self_ref, feats, grid, visible, S):
+        """`q, pos [B, Q, C]`; `prev_map [B, C, S, S]` (previous BEV, or q itself for the first frame)."""
+        B, Q, C = q.shape
+        qmap = q.transpose(1, 2).reshape(B, C, S, S)
+        q = self.n1(q + self.tsa(q + pos, [prev_map, qmap], [prev_ref, self_ref]))
+        q = self.n2(q + self.sca(q + pos, feats, grid, visible))
+        return self.n3(q + self.ffn(q))
+
+
+class HistoryEncoder(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        C, S = cfg.embed_dim, cfg.grid.bev_size
+        self.queries = nn.Parameter(torch.randn(S * S, C) * 0.02)
+        self.pos = BEVPositionalEmbedding(S, C)
+        self.layers = nn.ModuleList(EncoderLayer(cfg) for _ in range(cfg.encoder_layers))
+        self.render = LatentRendering(C, cfg.render_groups, S)
+        # "between": the encoder output of each frame (also the next frame's previous BEV) is not
+        # rendered; ViDAR.encode renders only the last frame's output, as the paper draws it.
+        self.render_after = cfg.render_after_layer if cfg.render_placement == "encoder" else None
+        self.register_buffer("centres", bev_cell_centres(cfg.grid), persistent=False)
+        self.register_buffer("pillars", pillar_points(cfg), persistent=False)
+
+    def forward(self, feats: torch.Tensor, intrinsics, cam_to_ego, lidar_to_ego, image_hw, prev_bev=None,
+                action=None) -> torch.Tensor:
+        """One frame. `feats [B, Ncam, C, h, w]`; `prev_bev [B, C, S, S]` of the previous frame and
+        `action [B, 3]` the ego-motion from it to this frame (both None for the first frame).
+        Returns the BEV `[B, C, S, S]`."""
+        B = feats.shape[0]
+        S, C = self.cfg.grid.bev_size, self.cfg.embed_dim
+        q = self.queries[None].expand(B, -1, -1)
+        pos = self.pos()[None]
+        self_ref = metric_to_bev_grid(self.centres, self.cfg.grid)[None].expand(B, -1, -1)
+        if prev_bev is None:
+            prev_ref = self_ref
+        else:
+            prev_ref = warp_reference_points(self.centres, action, lidar_to_ego, self.cfg.grid)
+        grid, visible = project_to_cameras(self.pillars, intrinsics, cam_to_ego, lidar_to_ego, image_hw)
+        for i, layer in enumerate(self.layers):
+            # Without a previous frame BEVFormer attends to the queries themselves.
+            prev_map = prev_bev if prev_bev is not None else q.transpose(1, 2).reshape(B, C, S, S)
+            q = layer(q, pos, prev_map, prev_ref, self_ref, feats, grid, visible, S)
+            if i + 1 == self.render_after:
+                q = self.render(q.transpose(1, 2).reshape(B, C, S, S)).flatten(2).transpose(1, 2)
+        return q.transpose(1, 2).reshape(B, C, S, S)

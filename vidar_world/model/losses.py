@@ -1,0 +1,89 @@
+"""Losses on the logits volume `[B, Z, H, W]`: ray-wise cross-entropy (ViDAR) and the
+differentiable ray-casting L1 depth loss (4D-Occ, the paper's ablation).
+
+Both cast, for every ground-truth point g, the ray from the sensor (origin) through g,
+with waypoints x_j at 1-voxel steps through the whole volume (beyond the hit too; see
+`vidar_world.raycast`). Rays whose GT point lies outside the volume are dropped.
+"""
+from __future__ import annotations
+
+import torch
+
+from vidar_world.geometry import ForecastGrid
+from vidar_world.raycast import ray_waypoints, trilinear
+
+
+def sample_gt_rays(points: torch.Tensor, valid: torch.Tensor, grid: ForecastGrid, num: int,
+                   generator: torch.Generator | None = None):
+    """Subsample up to `num` usable GT points per batch element.
+
+    `points [B, N, 3]` (own LiDAR frame), `valid [B, N]` -> `(rays [B, R, 3], mask [B, R])`,
+    R = min(num, max usable count). Usable: valid, inside the volume, not at the sensor.
+    The draw uses `generator` (torch's default generator when None).
+    """
+    B = points.shape[0]
+    lo = torch.tensor(grid.lower, dtype=points.dtype)
+    hi = torch.tensor(grid.upper, dtype=points.dtype)
+    usable = valid & ((points >= lo) & (points < hi)).all(-1) & (points.norm(dim=-1) > 1e-3)
+    picks = []
+    for b in range(B):
+        idx = torch.nonzero(usable[b], as_tuple=False)[:, 0]
+        perm = torch.randperm(idx.numel(), generator=generator)[:num]
+        picks.append(idx[perm])
+    R = max([p.numel() for p in picks] + [1])
+    rays = torch.zeros(B, R, 3, dtype=points.dtype)
+    mask = torch.zeros(B, R, dtype=torch.bool)
+    for b, p in enumerate(picks):
+        rays[b, : p.numel()] = points[b, p]
+        mask[b, : p.numel()] = True
+    return rays, mask
+
+
+def _ray_reads(logits: torch.Tensor, rays: torch.Tensor, grid: ForecastGrid, step: float):
+    B, R = rays.shape[:2]
+    wp, depth, inside = ray_waypoints(rays, grid, step)  # [B, R, M, 3], [B, R, M], [B, R, M]
+    M = wp.shape[2]
+    lw = trilinear(logits, wp.reshape(B, R * M, 3), grid).view(B, R, M)
+    return lw, depth, inside
+
+
+def ray_ce_loss(logits: torch.Tensor, rays: torch.Tensor, mask: torch.Tensor, grid: ForecastGrid,
+                step: float = 1.0) -> torch.Tensor:
+    """ViDAR ray-wise cross-entropy (paper Eq. loss), mean over the rays with `mask`.
+
+    For ray i with GT point g and waypoints x_j:
+    `-log( exp(P(g)) / (sum_j exp(P(x_j)) + exp(P(g))) )`, P = trilinear read of `logits [B, Z, H, W]`;
+    waypoints outside the volume count as -inf. `rays [B, R, 3]`, `mask [B, R]` -> scalar.
+    """
+    safe = torch.where(mask[..., None], rays, torch.ones_like(rays))  # padded rays: any valid direction
+    lw, _, inside = _ray_reads(logits, safe, grid, step)
+    lg = trilinear(logits, safe, grid)  # [B, R]
+    lw = lw.masked_fill(~inside, float("-inf"))
+    lse = torch.logsumexp(torch.cat([lg[..., None], lw], -1), -1)
+    per_ray = lse - lg
+    m = mask.to(per_ray.dtype)
+    return (per_ray * m).sum() / m.sum().clamp_min(1.0)
+
+
+def dvr_expected_depth(logits_w: torch.Tensor, depth: torch.Tensor, inside: torch.Tensor,
+                       step: float = 1.0) -> torch.Tensor:
+    """Differentiable ray casting (4D-Occ): sigma = relu(logit) at each waypoint,
+    alpha_j = 1 - exp(-sigma_j * step) (step in voxel units), weights
+    w_j = alpha_j * prod_{k<j} (1 - alpha_k), expected depth sum_j w_j lambda_j
+    (paper Eq. distance expectation; no remainder term). `[..., M]` -> `[...]`."""
+    sigma = torch.relu(logits_w) * inside
+    tau = sigma * step
+    excl = torch.cumsum(tau, -1) - tau  # optical depth strictly before j
+    w = torch.exp(-excl) * (1 - torch.exp(-tau))
+    return (w * depth).sum(-1)
+
+
+def dvr_loss(logits: torch.Tensor, rays: torch.Tensor, mask: torch.Tensor, grid: ForecastGrid,
+             step: float = 1.0) -> torch.Tensor:
+    """L1 between the DVR expected depth and the GT depth |g|, mean over masked rays."""
+    safe = torch.where(mask[..., None], rays, torch.ones_like(rays))
+    lw, depth, inside = _ray_reads(logits, safe, grid, step)
+    pred = dvr_expected_depth(lw, depth, inside, step)
+    err = (pred - safe.norm(dim=-1)).abs()
+    m = mask.to(err.dtype)
+    return (err * m).sum() / m.sum().clamp_min(1.0)

@@ -1,0 +1,184 @@
+"""ViDAR: History Encoder (+ Latent Rendering) -> Future Decoder -> occupancy head -> ray read-out.
+
+    model = ViDAR(preset("cpu"))
+    state = model.encode(images, intrinsics, cam_to_ego, lidar_to_ego, history_actions)
+    state = model.step(state, action)              # one 0.5 s step, [B, 3] (dx, dy, dyaw)
+    logits = model.occupancy(state)                # [B, Z, H, W]
+    points, depth, valid = model.read_out(logits, directions)
+    loss, stats = model.loss(batch)                # training
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from vidar_world import raycast
+from vidar_world.model.backbone import Backbone
+from vidar_world.model.config import ModelConfig
+from vidar_world.model.decoder import FutureDecoder
+from vidar_world.model.encoder import HistoryEncoder
+from vidar_world.model.head import OccupancyHead
+from vidar_world.model.losses import dvr_loss, ray_ce_loss, sample_gt_rays
+
+
+@dataclass
+class BEVState:
+    """The world model's state: the BEV features of the current frame, in its LiDAR coordinates.
+
+    bev: `[B, C, H, W]` float32; lidar_to_ego: `[B, 4, 4]` (needed to warp by the next action).
+    """
+
+    bev: torch.Tensor
+    lidar_to_ego: torch.Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.bev.shape[0])
+
+    def repeat_interleave(self, k: int) -> "BEVState":
+        """Each element k times in a row: `[B, ...]` -> `[B*k, ...]` (branching K futures per state)."""
+        return BEVState(self.bev.repeat_interleave(k, 0), self.lidar_to_ego.repeat_interleave(k, 0))
+
+    def index_select(self, idx) -> "BEVState":
+        idx = torch.as_tensor(idx, dtype=torch.long, device=self.bev.device)
+        return BEVState(self.bev.index_select(0, idx), self.lidar_to_ego.index_select(0, idx))
+
+    @staticmethod
+    def cat(states: list) -> "BEVState":
+        if not states:
+            raise ValueError("BEVState.cat: empty list")
+        return BEVState(torch.cat([s.bev for s in states], 0), torch.cat([s.lidar_to_ego for s in states], 0))
+
+    def detach(self) -> "BEVState":
+        return BEVState(self.bev.detach(), self.lidar_to_ego.detach())
+
+    def to(self, device) -> "BEVState":
+        return BEVState(self.bev.to(device), self.lidar_to_ego.to(device))
+
+
+def _check_finite(name: str, t: torch.Tensor):
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name}: contains NaN or infinite values")
+
+
+class ViDAR(nn.Module):
+    def __init__(self, cfg: ModelConfig | None = None):
+        super().__init__()
+        cfg = cfg or ModelConfig()
+        self.config = cfg
+        self.backbone = Backbone(cfg.backbone_channels, cfg.embed_dim)
+        self.encoder = HistoryEncoder(cfg)
+        self.decoder = FutureDecoder(cfg)
+        self.head = OccupancyHead(cfg.embed_dim, cfg.grid.z_bins)
+
+    # ---------------------------------------------------------------- inputs
+    def _check_history(self, images, intrinsics, cam_to_ego, lidar_to_ego, history_actions):
+        cfg = self.config
+        if images.dim() != 6 or images.shape[3] != 3:
+            raise ValueError(f"encode: images must be [B, H, {cfg.num_cameras}, 3, h, w], got {tuple(images.shape)}")
+        B, H, Ncam = images.shape[:3]
+        if Ncam != cfg.num_cameras:
+            raise ValueError(f"encode: expected {cfg.num_cameras} cameras, images have {Ncam} (shape {tuple(images.shape)})")
+        if tuple(images.shape[-2:]) != cfg.image_size:
+            raise ValueError(f"encode: images are {tuple(images.shape[-2:])}, the model expects image_size {cfg.image_size}")
+        if tuple(intrinsics.shape) != (B, Ncam, 3, 3):
+            raise ValueError(f"encode: intrinsics must be [B={B}, {Ncam}, 3, 3], got {tuple(intrinsics.shape)}")
+        if tuple(cam_to_ego.shape) != (B, Ncam, 4, 4):
+            raise ValueError(f"encode: cam_to_ego must be [B={B}, {Ncam}, 4, 4], got {tuple(cam_to_ego.shape)}")
+        if tuple(lidar_to_ego.shape) != (B, 4, 4):
+            raise ValueError(f"encode: lidar_to_ego must be [B={B}, 4, 4], got {tuple(lidar_to_ego.shape)}")
+        if tuple(history_actions.shape) != (B, H - 1, 3):
+            raise ValueError(f"encode: history_actions must be [B={B}, H-1={H - 1}, 3], got {tuple(history_actions.shape)}")
+        for name, t in (("images", images), ("intrinsics", intrinsics), ("cam_to_ego", cam_to_ego),
+                        ("lidar_to_ego", lidar_to_ego), ("history_actions", history_actions)):
+            _check_finite(f"encode: {name}", t)
+
+    # ---------------------------------------------------------------- API
+    def encode(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
+               lidar_to_ego: torch.Tensor, history_actions: torch.Tensor) -> BEVState:
+        """History -> state of the current (last history) frame.
+
+        `images [B, H, 6, 3, h, w]` float in [0, 1], `intrinsics [B, 6, 3, 3]`, `cam_to_ego [B, 6, 4, 4]`,
+        `lidar_to_ego [B, 4, 4]`, `history_actions [B, H-1, 3]` (action k: ego-motion frame k -> k+1).
+        Frames are encoded oldest first, each attending to the previous frame's BEV aligned by the
+        action between them. Earlier frames run without grad unless `config.history_grad`
+        (BEVFormer's recipe: the gradient reaches the backbone through the current frame).
+        """
+        self._check_history(images, intrinsics, cam_to_ego, lidar_to_ego, history_actions)
+        B, H = images.shape[:2]
+        hw = tuple(images.shape[-2:])
+        prev = None
+        for h in range(H):
+            last = h == H - 1
+            with torch.set_grad_enabled(torch.is_grad_enabled() and (last or self.config.history_grad)):
+                feats = self.backbone(images[:, h].flatten(0, 1))
+                feats = feats.view(B, self.config.num_cameras, *feats.shape[1:])
+                action = history_actions[:, h - 1] if h > 0 else None
+                prev = self.encoder(feats, intrinsics, cam_to_ego, lidar_to_ego, hw, prev, action)
+        if self.config.render_placement == "between":
+            prev = self.encoder.render(prev)
+        return BEVState(prev, lidar_to_ego)
+
+    def encode_batch(self, batch) -> BEVState:
+        """`encode` on a `vidar_world.clip.Batch`."""
+        return self.encode(batch.images, batch.intrinsics, batch.cam_to_ego, batch.lidar_to_ego, batch.history_actions)
+
+    def step(self, state: BEVState, action: torch.Tensor) -> BEVState:
+        """One 0.5 s decoder step. `action [B, 3]` = ego-motion (dx, dy, dyaw) from the state's frame
+        to the next, in the state's ego frame. Returns the next frame's state."""
+        action = torch.as_tensor(action, dtype=state.bev.dtype, device=state.bev.device)
+        if tuple(action.shape) != (state.batch_size, 3):
+            raise ValueError(f"step: action must be [B={state.batch_size}, 3], got {tuple(action.shape)}")
+        _check_finite("step: action", action)
+        bev = self.decoder(state.bev, action, state.lidar_to_ego)
+        return BEVState(bev, state.lidar_to_ego)
+
+    def occupancy(self, state: BEVState) -> torch.Tensor:
+        """State -> occupancy logits `[B, Z, H, W]` over the forecast volume."""
+        return self.head(state.bev)
+
+    def read_out(self, logits: torch.Tensor, directions: torch.Tensor):
+        """Argmax along rays from the LiDAR at the origin -> `(points [B, N, 3], depth [B, N], valid [B, N])`.
+        `directions [B, N, 3]` or `[N, 3]`. Validity rule: see `vidar_world.raycast.read_out`."""
+        cfg = self.config
+        return raycast.read_out(logits, torch.as_tensor(directions, device=logits.device), cfg.grid, cfg.ray_step,
+                                cfg.readout_min_logit, cfg.readout_chunk)
+
+    # ---------------------------------------------------------------- training
+    def loss(self, batch, num_train_futures: int = 3, generator: torch.Generator | None = None):
+        """Training loss on a `Batch` -> `(loss scalar, stats dict of floats)`.
+
+        Rolls out `num_train_futures` decoder steps with the logged future actions. One future s
+        (uniform, from `generator`) is supervised. Where no_grad goes: steps 1..s must keep their
+        graph (F_s depends on the encoder through F_1..F_{s-1}, so the gradient of the supervised
+        future reaches the decoder at every step, the encoder and the image backbone); the head
+        and loss of the other futures before s run under no_grad on detached states (logged
+        only), and every step after s runs entirely under no_grad. That is the paper's memory trick
+        without cutting the autoregressive chain.
+        """
+        cfg = self.config
+        F_avail = batch.future_actions.shape[1]
+        T = min(int(num_train_futures), F_avail)
+        if T < 1:
+            raise ValueError(f"loss: need >= 1 future, batch has {F_avail}, num_train_futures={num_train_futures}")
+        _check_finite("loss: future_actions", batch.future_actions)
+        s = int(torch.randint(T, (1,), generator=generator).item())
+        state = self.encode_batch(batch)
+        loss_fn = ray_ce_loss if cfg.loss == "ray_ce" else dvr_loss
+        stats, loss = {"supervised_future": float(s + 1)}, None
+        for t in range(T):
+            with torch.set_grad_enabled(torch.is_grad_enabled() and t <= s):
+                state = self.step(state, batch.future_actions[:, t])
+            rays, mask = sample_gt_rays(batch.future_points[:, t], batch.future_valid[:, t], cfg.grid,
+                                        cfg.rays_per_future, generator)
+            if t == s:
+                loss = loss_fn(self.occupancy(state), rays, mask, cfg.grid, cfg.ray_step)
+                stats[f"loss_t{t + 1}"] = float(loss.detach())
+                stats["rays"] = float(mask.sum())
+            else:
+                with torch.no_grad():
+                    stats[f"loss_t{t + 1}"] = float(loss_fn(self.occupancy(state.detach()), rays, mask, cfg.grid, cfg.ray_step))
+        stats["loss"] = float(loss.detach())
+        return loss, stats

@@ -1,0 +1,116 @@
+"""Rays through the forecast volume: waypoints, trilinear reads of `[B, Z, H, W]`, argmax read-out.
+
+Rays start at the LiDAR (the origin of the current frame's LiDAR coordinates, where the
+volume lives). Waypoints are spaced 1 voxel apart *in voxel units* (`step` voxels): the
+ray is stepped in coordinates scaled by the voxel size (cell_xy, cell_xy, cell_z), so a
+flat ray advances ~one BEV cell per waypoint and a steep one ~one height bin. With the
+default grid (1.6 m x 1.6 m x 0.5 m voxels, 64 x 64 x 16) every ray has M = 47 waypoints,
+`lambda_j = (j + 1) * step / |d / voxel|` metres, j = 0..M-1; waypoints outside the volume
+are flagged (`inside = False`).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from vidar_world.geometry import ForecastGrid
+
+
+def _voxel(grid: ForecastGrid, like: torch.Tensor) -> torch.Tensor:
+    return torch.tensor([grid.cell_xy, grid.cell_xy, grid.cell_z], dtype=like.dtype, device=like.device)
+
+
+def num_waypoints(grid: ForecastGrid, step: float = 1.0) -> int:
+    """Waypoints per ray: enough to reach the farthest corner of the volume from the origin."""
+    ext = []
+    for lo, hi, v in ((-grid.xy_range, grid.xy_range, grid.cell_xy),) * 2 + ((grid.z_min, grid.z_max, grid.cell_z),):
+        ext.append(max(abs(lo), abs(hi)) / v)
+    return int(math.ceil(math.sqrt(sum(e * e for e in ext)) / step))
+
+
+def unit_directions(directions: torch.Tensor) -> torch.Tensor:
+    n = directions.norm(dim=-1, keepdim=True)
+    if not torch.isfinite(directions).all() or (n <= 1e-9).any():
+        raise ValueError("ray directions must be finite and non-zero")
+    return directions / n
+
+
+def ray_waypoints(directions: torch.Tensor, grid: ForecastGrid, step: float = 1.0):
+    """Waypoints of rays from the origin.
+
+    `directions [..., 3]` (normalised here) -> `points [..., M, 3]`, `depth [..., M]` (metres from
+    the origin), `inside [..., M]` bool (in the volume, half-open upper bound like `ForecastGrid.contains`).
+    """
+    d = unit_directions(directions)
+    M = num_waypoints(grid, step)
+    per_voxel = (d / _voxel(grid, d)).norm(dim=-1, keepdim=True)  # voxels per metre along the ray
+    j = torch.arange(1, M + 1, dtype=d.dtype, device=d.device)
+    depth = j * step / per_voxel  # [..., M]
+    points = depth[..., None] * d[..., None, :]
+    lo = torch.tensor(grid.lower, dtype=d.dtype, device=d.device)
+    hi = torch.tensor(grid.upper, dtype=d.dtype, device=d.device)
+    inside = ((points >= lo) & (points < hi)).all(-1)
+    return points, depth, inside
+
+
+def volume_grid_coords(points: torch.Tensor, grid: ForecastGrid) -> torch.Tensor:
+    """Metric `[..., 3]` -> `grid_sample` coords `[..., 3]` (gx, gy, gz) of a `[B, 1, Z, H, W]`
+    volume: gx <-> W <-> y, gy <-> H <-> x, gz <-> Z <-> z, `align_corners=False` (cell centres)."""
+    gz = (points[..., 2] - grid.z_min) / (grid.z_max - grid.z_min) * 2 - 1
+    return torch.stack([points[..., 1] / grid.xy_range, points[..., 0] / grid.xy_range, gz], -1)
+
+
+def trilinear(volume: torch.Tensor, points: torch.Tensor, grid: ForecastGrid) -> torch.Tensor:
+    """Trilinear reads of `volume [B, Z, H, W]` at metric `points [B, P, 3]` -> `[B, P]`.
+
+    Values live at voxel centres; between the outermost centres and the volume faces the
+    border value is used (`padding_mode="border"`); callers mask points outside the volume."""
+    B, P = points.shape[:2]
+    g = volume_grid_coords(points, grid).to(volume.dtype).view(B, 1, 1, P, 3)
+    out = F.grid_sample(volume[:, None], g, mode="bilinear", padding_mode="border", align_corners=False)
+    return out.view(B, P)
+
+
+def read_out(logits: torch.Tensor, directions: torch.Tensor, grid: ForecastGrid, step: float = 1.0,
+             min_logit: float | None = None, chunk: int = 4096):
+    """Argmax read-out of a logits volume along rays from the LiDAR at the origin.
+
+    `logits [B, Z, H, W]`, `directions [B, N, 3]` or `[N, 3]` (shared by the batch).
+    Returns `points [B, N, 3]`, `depth [B, N]` (metres), `valid [B, N]` bool.
+
+    The depth is that of the in-volume waypoint with the largest logit. Validity rule: a
+    ray is invalid when (a) its argmax is its last in-volume waypoint (the ray leaves the
+    volume without a peak before the border: no surface inside) or (b) `min_logit` is
+    given and the peak logit is below it. Invalid rays keep their point (for plotting)
+    but should be ignored. Rays are processed `chunk` at a time, so memory stays at
+    `B * chunk * M` floats (M waypoints, 47 for the default grid).
+    """
+    if logits.dim() != 4 or logits.shape[1] != grid.z_bins or logits.shape[2] != grid.bev_size or logits.shape[3] != grid.bev_size:
+        raise ValueError(f"read_out: logits must be [B, {grid.z_bins}, {grid.bev_size}, {grid.bev_size}], got {tuple(logits.shape)}")
+    B = logits.shape[0]
+    if directions.dim() == 2:
+        directions = directions[None].expand(B, -1, -1)
+    if directions.dim() != 3 or directions.shape[0] != B or directions.shape[-1] != 3:
+        raise ValueError(f"read_out: directions must be [N, 3] or [B={B}, N, 3], got {tuple(directions.shape)}")
+    directions = directions.to(logits.dtype)
+    pts, dep, val = [], [], []
+    with torch.no_grad():
+        for s in range(0, directions.shape[1], chunk):
+            d = unit_directions(directions[:, s:s + chunk])
+            n = d.shape[1]
+            wp, depth, inside = ray_waypoints(d, grid, step)  # [B, n, M, 3], [B, n, M], [B, n, M]
+            M = wp.shape[2]
+            lw = trilinear(logits, wp.reshape(B, n * M, 3), grid).view(B, n, M)
+            lw = lw.masked_fill(~inside, float("-inf"))
+            best, idx = lw.max(-1)
+            last = (inside.long().cumsum(-1).argmax(-1))  # index of the last in-volume waypoint
+            ok = (idx != last) & torch.isfinite(best)
+            if min_logit is not None:
+                ok &= best >= min_logit
+            dd = depth.gather(-1, idx[..., None])[..., 0]
+            pts.append(dd[..., None] * d)
+            dep.append(dd)
+            val.append(ok)
+    return torch.cat(pts, 1), torch.cat(dep, 1), torch.cat(val, 1)
