@@ -1,0 +1,113 @@
+"""CEM and MPPI: determinism, bounds, one batched rollout per iteration, and a planted obstacle."""
+import numpy as np
+import pytest
+import torch
+
+from vidar_world.geometry import EGO_MOTION_HIGH, ForecastGrid, apply_action
+from vidar_world.policies import (CEMPlanner, CostConfig, MPPIPlanner, OccupancyCost, PlannerConfig, RecedingHorizon,
+                                  make_objective, straight)
+from vidar_world.policies.mppi import mppi_weights
+from vidar_world.policies.rollouts import Box, BoxWorld, straight_ahead_scene
+
+SMALL = dict(num_samples=32, horizon=4, iterations=2, num_elites=6)
+
+
+def quadratic(target):
+    target = torch.as_tensor(target, dtype=torch.float32)
+
+    def objective(actions):
+        c = ((actions - target) ** 2).sum(dim=(1, 2))
+        return c, {"sq": c}
+
+    return objective
+
+
+@pytest.mark.parametrize("cls", [CEMPlanner, MPPIPlanner])
+def test_deterministic_and_seeded(cls):
+    obj = quadratic([[3.0, 0.5, 0.1]] * 4)
+    a = cls(PlannerConfig(seed=3, **SMALL)).plan(obj).actions
+    b = cls(PlannerConfig(seed=3, **SMALL)).plan(obj).actions
+    c = cls(PlannerConfig(seed=4, **SMALL)).plan(obj).actions
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    p = cls(PlannerConfig(seed=3, **SMALL))
+    p.plan(obj)
+    p.reset()  # reseeds and forgets the warm start
+    assert np.array_equal(p.plan(obj).actions, a)
+
+
+@pytest.mark.parametrize("cls", [CEMPlanner, MPPIPlanner])
+def test_bounds_and_one_call_per_iteration(cls):
+    cfg = PlannerConfig(low=(0.0, -0.5, -0.2), high=(6.0, 0.5, 0.2), init_std=(20.0, 5.0, 5.0), **SMALL)
+    seen = []
+
+    def obj(actions):
+        seen.append(actions.clone())
+        return quadratic([[100.0, 9.0, -9.0]] * 4)(actions)
+
+    res = cls(cfg).plan(obj)
+    assert len(seen) == cfg.iterations and all(s.shape == (32, 4, 3) for s in seen)
+    allx = torch.cat(seen)
+    assert (allx >= torch.tensor(cfg.low) - 1e-6).all() and (allx <= torch.tensor(cfg.high) + 1e-6).all()
+    assert (res.actions >= np.array(cfg.low) - 1e-6).all() and (res.actions <= np.array(cfg.high) + 1e-6).all()
+    assert res.evaluations == 64 and res.seconds > 0
+
+
+def test_cem_improves_on_quadratic():
+    target = torch.tensor([[5.0, 0.3, 0.1], [5.0, -0.3, 0.0], [6.0, 0.0, -0.1], [4.0, 0.0, 0.0]])
+    obj = quadratic(target)
+    start = float(obj(torch.tensor([[[4.0, 0.0, 0.0]] * 4]))[0])
+    res = CEMPlanner(PlannerConfig(num_samples=64, horizon=4, iterations=5, num_elites=8)).plan(obj)
+    assert res.cost < 0.25 * start
+
+
+def test_mppi_weights_by_hand():
+    w = mppi_weights(torch.tensor([1.0, 2.0, float("inf")]), temperature=1.0)
+    e = np.exp(-1.0)
+    assert np.allclose(w.numpy(), [1 / (1 + e), e / (1 + e), 0.0], atol=1e-6)
+
+
+def test_config_bad_input():
+    with pytest.raises(ValueError, match="bounds"):
+        PlannerConfig(high=(EGO_MOTION_HIGH[0] + 1, 0.0, 0.0))
+    with pytest.raises(ValueError, match="num_elites"):
+        PlannerConfig(num_samples=4, num_elites=8)
+    with pytest.raises(ValueError, match="init"):
+        CEMPlanner(PlannerConfig(**SMALL)).plan(quadratic([[0.0, 0, 0]] * 4), init=np.zeros((3, 3)))
+
+
+def _drive(world, pose, policy, steps):
+    """Execute `policy` in the analytic world; returns (collided, final pose)."""
+    t = 0.0
+    for _ in range(steps):
+        a = policy.act({}, None) if not isinstance(policy, RecedingHorizon) else policy.act({"pose": pose, "time": t})
+        if world.collides_on_step(pose, a, t):  # anywhere along the step, not only at keyframes
+            return True, apply_action(pose, a)
+        pose = apply_action(pose, a)
+        t += 0.5
+    return False, pose
+
+
+@pytest.mark.parametrize("cls", [CEMPlanner, MPPIPlanner])
+def test_planner_avoids_planted_obstacle_that_constant_policy_hits(cls):
+    # a 4 m wide box 16 m ahead in the ego's lane; 0.8 m cells
+    world, pose = straight_ahead_scene(distance=16.0)
+    hit, _ = _drive(world, pose, straight(4.0), steps=6)
+    assert hit  # the constant policy drives into it within 3 s
+    cost = OccupancyCost(world.grid, world.lidar_to_ego, CostConfig(), world.footprint)
+    mpc = RecedingHorizon(cls(PlannerConfig(num_samples=32, horizon=4, iterations=2, num_elites=6, seed=0)),
+                          lambda obs, env: make_objective(world.rollout(obs["pose"], obs["time"]), cost))
+    hit, end = _drive(world, pose, mpc, steps=6)
+    assert not hit
+    assert end[0, 3] > 20.0  # it went past the box, it did not just stop in front of it
+    assert mpc.last is not None and len(mpc.plan_seconds) == 6
+
+
+def test_planner_stops_when_the_road_is_walled_off():
+    # a wall across the whole view 14 m ahead: the stop anchor keeps it safe
+    grid = ForecastGrid(bev_size=64, z_bins=4, xy_range=25.6)
+    world = BoxWorld([Box(x=14.0, y=0.0, length=2.0, width=400.0)], grid)
+    cost = OccupancyCost(grid, world.lidar_to_ego, CostConfig(), world.footprint)
+    mpc = RecedingHorizon(CEMPlanner(PlannerConfig(**SMALL)),
+                          lambda obs, env: make_objective(world.rollout(obs["pose"], obs["time"]), cost))
+    hit, end = _drive(world, np.eye(4), mpc, steps=6)
+    assert not hit and end[0, 3] < 14.0 - 1.0 - world.footprint.center_x - world.footprint.length / 2 + 1e-6
