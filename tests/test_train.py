@@ -1,0 +1,86 @@
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from vidar_world import train as T
+
+
+def tiny(**kw):
+    return dataclasses.replace(T.get_preset("tiny"), **kw)
+
+
+def test_loss_decreases_on_a_fixed_batch(tmp_path):
+    # One supervised future (no random choice between futures), so the losses are comparable step to step.
+    cfg = tiny(steps=20, num_train_futures=1, lr=5e-3, warmup_steps=0, min_lr_ratio=1.0, ckpt_every=100)
+    res = T.train(cfg, tmp_path, fixed_batch=True, progress=False)
+    losses = [l for _, l in res.losses]
+    assert len(losses) == 20 and all(np.isfinite(losses))
+    assert np.mean(losses[-3:]) < 0.9 * np.mean(losses[:3]), losses
+
+
+def test_resume_reproduces_the_uninterrupted_run(tmp_path):
+    cfg = tiny(steps=6, ckpt_every=100)
+    full = T.train(cfg, tmp_path / "full", progress=False)
+    part = T.train(cfg, tmp_path / "part", max_steps=3, progress=False)
+    assert part.step == 3 and not part.finished
+    rest = T.train(cfg, tmp_path / "part", resume=True, progress=False)
+    assert rest.finished and [s for s, _ in rest.losses] == [4, 5, 6]
+    assert [l for _, l in rest.losses] == pytest.approx([l for _, l in full.losses[3:]], rel=1e-6, abs=1e-7)
+    a = torch.load(tmp_path / "full" / "last.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "part" / "last.pt", weights_only=True)["model"]
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    # the log has each step once, no duplicates from the killed part
+    steps = [json.loads(l)["step"] for l in (tmp_path / "part" / "log.jsonl").read_text().splitlines()]
+    assert steps == sorted(set(steps)) and steps[-1] == 6
+
+
+def test_time_budget_checkpoints_and_stops(tmp_path):
+    res = T.train(tiny(steps=50, ckpt_every=100), tmp_path, max_minutes=1e-6, progress=False)
+    assert res.step == 1 and not res.finished
+    ck = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert ck["step"] == 1 and ck["optimizer"] is not None and ck["scheduler"]["last_epoch"] == 1
+
+
+def test_resume_with_a_different_config_is_refused(tmp_path):
+    T.train(tiny(steps=2), tmp_path, progress=False)
+    with pytest.raises(ValueError, match=r"different config in \['lr'\]"):
+        T.train(tiny(steps=2, lr=1e-3), tmp_path, resume=True, progress=False)
+
+
+def test_configs_and_overrides():
+    for name in T.PRESETS:
+        T.get_preset(name)
+    with pytest.raises(ValueError, match="unknown train config"):
+        T.get_preset("huge")
+    cfg = T.apply_overrides(T.get_preset("cpu"), ["steps=1234", 'model_overrides={"loss": "dvr"}'])
+    assert cfg.steps == 1234 and T.model_config(cfg).loss == "dvr"
+    with pytest.raises(ValueError, match="stepz"):
+        T.apply_overrides(T.get_preset("cpu"), ["stepz=3"])
+    with pytest.raises(ValueError, match="batch_size"):
+        tiny(batch_size=0)
+    # the world renders cameras at the model's input size
+    w = T.world_config(T.get_preset("tiny"))
+    assert (w.camera.height, w.camera.width) == T.model_config(T.get_preset("tiny")).image_size
+
+
+def test_lr_schedule_warmup_then_cosine():
+    cfg = tiny(steps=100, warmup_steps=10, warmup_ratio=0.25, min_lr_ratio=0.01)
+    f = [T.lr_factor(s, cfg) for s in range(101)]
+    assert f[0] == pytest.approx(0.25) and f[10] == pytest.approx(1.0) and f[100] == pytest.approx(0.01)
+    assert all(a <= b for a, b in zip(f[:10], f[1:11])) and all(a >= b for a, b in zip(f[10:], f[11:]))
+
+
+def test_batch_sampler_shards_are_disjoint_and_deterministic():
+    ranks = [T.StepBatchSampler(20, 2, 30, seed=3, rank=r, world=2) for r in range(2)]
+    for step in (0, 4, 5, 17):  # within an epoch (5 steps of 2 per rank) ranks never share a clip
+        a, b = ranks[0].batch(step), ranks[1].batch(step)
+        assert len(a) == len(b) == 2 and not set(a) & set(b)
+    epoch0 = sum((ranks[r].batch(s) for r in range(2) for s in range(5)), [])
+    assert sorted(epoch0) == list(range(20))
+    resumed = T.StepBatchSampler(20, 2, 30, start=7, seed=3, rank=1, world=2)
+    assert list(resumed)[0] == ranks[1].batch(7)
+    with pytest.raises(ValueError, match="fewer than one batch"):
+        T.StepBatchSampler(3, 2, 10, world=2)

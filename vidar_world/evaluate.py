@@ -1,0 +1,314 @@
+"""`vidar-world evaluate`: the paper's Table 1 on held-out SynthTown test towns.
+
+    vidar-world evaluate                                  # the shipped checkpoint
+    vidar-world evaluate --checkpoint runs/cpu/last.pt --dvr-checkpoint runs/cpu-dvr/last.pt \\
+        --num-clips 32 --out out/eval
+
+Rows: the model, LiDAR copy, ground-plane prior, the DVR ablation (if given),
+zero error (the limit); columns: squared Chamfer distance (m^2, both clouds
+cropped to the forecast volume) at 0.5 ... 3.0 s, for 1 s and 3 s of history
+(2 and 6 frames), plus ray depth L1 (m) and AbsRel averaged over the horizons.
+Counterfactual rows: the model's forecast under left- and right-turn action
+sequences, scored against what SynthTown ray-casts for those actions
+(`SynthTown.true_future`), next to its CD under the logged actions on the same clips.
+
+Every method forecasts along the ground-truth rays (the model reads out its
+occupancy along them, as in the paper), so CD compares like with like.
+Writes `table.md`, `results.json` and `cd_vs_horizon.png` into `--out`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vidar_world import baselines
+from vidar_world.clip import Batch, collate
+from vidar_world.metrics import chamfer_distance, depth_errors, ray_depths_from_points
+
+
+def _directions(points: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """GT points `[..., N, 3]` -> unit ray directions; invalid rays get a harmless (1, 0, 0)."""
+    norm = points.norm(dim=-1, keepdim=True)
+    ok = valid[..., None] & (norm > 1e-6)
+    fallback = torch.zeros_like(points)
+    fallback[..., 0] = 1.0
+    return torch.where(ok, points / norm.clamp_min(1e-6), fallback)
+
+
+@torch.no_grad()
+def forecast_batch(model, batch: Batch, actions: torch.Tensor, gt_points: torch.Tensor, gt_valid: torch.Tensor) -> dict:
+    """Encode the history, roll the decoder under `actions [B, F, 3]`, read out along the GT rays.
+
+    `gt_points [B, F, N, 3]`, `gt_valid [B, F, N]` give the rays (and nothing else).
+    Returns `points`: list over B of list over F of `[M, 3]` numpy clouds (rays with a
+    valid GT and a valid prediction), `depth [B, F, N]`, `valid [B, F, N]` (prediction hit).
+    """
+    state = model.encode_batch(batch)
+    B, F = actions.shape[:2]
+    depths, valids, clouds = [], [], [[None] * F for _ in range(B)]
+    for t in range(F):
+        state = model.step(state, actions[:, t])
+        logits = model.occupancy(state)
+        pts, depth, valid = model.read_out(logits, _directions(gt_points[:, t], gt_valid[:, t]))
+        keep = valid & gt_valid[:, t]
+        for i in range(B):
+            clouds[i][t] = pts[i][keep[i]].float().cpu().numpy()
+        depths.append(depth.float().cpu())
+        valids.append(keep.cpu())
+    return {"points": clouds, "depth": torch.stack(depths, 1), "valid": torch.stack(valids, 1)}
+
+
+class _Scores:
+    """Accumulates per-horizon CD and ray errors for one table row."""
+
+    def __init__(self, F: int):
+        self.cd = [[] for _ in range(F)]
+        self.l1 = [[] for _ in range(F)]
+        self.absrel = [[] for _ in range(F)]
+        self.empty = 0
+
+    def add(self, t: int, pred: np.ndarray, gt: np.ndarray, grid, pred_depth=None, gt_depth=None, hit=None):
+        cd = chamfer_distance(pred, gt, grid)
+        if np.isnan(cd):
+            self.empty += 1
+        self.cd[t].append(cd)
+        if pred_depth is not None:
+            # Rays the method leaves empty count at depth 0 (error = the full GT depth), so no method
+            # gains by abstaining; this matches how 4D-Occ scores every GT ray.
+            d = np.where(hit, pred_depth, 0.0)
+            e = depth_errors(d, gt_depth)
+            self.l1[t].append(e["l1"])
+            self.absrel[t].append(e["absrel"])
+
+    def summary(self) -> dict:
+        mean = lambda v: float(np.nanmean(v)) if len(v) and not np.all(np.isnan(v)) else float("nan")
+        out = {"cd": [mean(v) for v in self.cd], "frames": len(self.cd[0]), "empty_frames": self.empty}
+        if any(self.l1):
+            out["l1"] = [mean(v) for v in self.l1]
+            out["absrel"] = [mean(v) for v in self.absrel]
+            out["l1_mean"], out["absrel_mean"] = mean(out["l1"]), mean(out["absrel"])
+        out["cd_mean"] = mean(out["cd"])
+        return out
+
+
+def _gt_depth(points: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    return np.where(valid, np.linalg.norm(points, axis=-1), 0.0)
+
+
+def counterfactual_actions(clip, turn: str, yaw_rate: float = 0.12) -> np.ndarray:
+    """Left/right-turn future actions `[F, 3]` at the clip's current speed (at least 2 m per step)."""
+    from vidar_world.geometry import EGO_MOTION_HIGH
+
+    dx = float(np.clip(clip.history_actions[-1][0] if clip.num_history > 1 else clip.future_actions[0][0], 2.0, EGO_MOTION_HIGH[0]))
+    sign = {"left": 1.0, "right": -1.0}[turn]
+    return np.tile([dx, 0.0, sign * yaw_rate], (clip.num_future, 1)).astype(np.float32)
+
+
+def evaluate_models(models: dict, clips: list, grid, batch_size: int = 4, progress=None) -> dict:
+    """Score `models` (name -> ViDAR or None) and the baselines on `clips` with logged actions."""
+    F = clips[0].num_future
+    rows = {name: _Scores(F) for name in [*models, "LiDAR copy", "Ground-plane prior", "Zero error"]}
+    for s in range(0, len(clips), batch_size):
+        chunk = clips[s : s + batch_size]
+        batch = collate(chunk)
+        for name, model in models.items():
+            if model is None:
+                continue
+            pred = forecast_batch(model, batch, batch.future_actions, batch.future_points, batch.future_valid)
+            for i, c in enumerate(chunk):
+                for t in range(F):
+                    gv = c.future_valid[t]
+                    rows[name].add(t, pred["points"][i][t], c.future_points[t][gv], grid, pred["depth"][i, t].numpy()[gv],
+                                   _gt_depth(c.future_points[t], gv)[gv], pred["valid"][i, t].numpy()[gv])
+        for c in chunk:
+            copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], c.future_actions, c.lidar_to_ego)
+            for t in range(F):
+                gv = c.future_valid[t]
+                gt = c.future_points[t][gv]
+                dirs = gt / np.maximum(np.linalg.norm(gt, axis=1, keepdims=True), 1e-9)
+                gd = np.linalg.norm(gt, axis=1)
+                d, hit = ray_depths_from_points(copies[t], dirs)
+                rows["LiDAR copy"].add(t, copies[t], gt, grid, d, gd, hit)
+                d, hit = baselines.ground_plane_depth(dirs, float(c.lidar_to_ego[2, 3]))
+                rows["Ground-plane prior"].add(t, dirs[hit] * d[hit, None], gt, grid, d, gd, hit)
+                rows["Zero error"].add(t, gt, gt, grid, gd, gd, np.ones(len(gd), bool))
+        if progress:
+            progress.update(len(chunk))
+    return {name: (r.summary() if (name not in models or models[name] is not None) else None) for name, r in rows.items()}
+
+
+def evaluate_counterfactual(model, clips: list, world_cfg, grid, progress=None) -> dict:
+    """CD of the model (and LiDAR copy) under left/right turns against SynthTown.true_future."""
+    from vidar_world.world.synthtown import SynthTown
+
+    F = clips[0].num_future
+    rows = {f"{who}, {turn} turn": _Scores(F) for turn in ("left", "right") for who in ("ViDAR", "LiDAR copy")}
+    towns = {}
+    for c in clips:
+        seed = int(c.meta["town_seed"])
+        if seed not in towns:
+            towns = {seed: SynthTown(seed, world_cfg)}  # one town alive at a time bounds memory
+        town = towns[seed]
+        for turn in ("left", "right"):
+            acts = counterfactual_actions(c, turn)
+            pts, val = town.true_future(c, acts)
+            batch = collate([dataclasses.replace(c, future_points=np.asarray(pts, np.float32), future_valid=np.asarray(val, bool),
+                                                 actions=np.concatenate([c.history_actions, acts]).astype(np.float32))])
+            pred = forecast_batch(model, batch, batch.future_actions, batch.future_points, batch.future_valid)
+            copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], acts, c.lidar_to_ego)
+            for t in range(F):
+                gv = np.asarray(val[t], bool)
+                gt = np.asarray(pts[t], np.float64)[gv]
+                gd = np.linalg.norm(gt, axis=1)
+                rows[f"ViDAR, {turn} turn"].add(t, pred["points"][0][t], gt, grid, pred["depth"][0, t].numpy()[gv], gd,
+                                                pred["valid"][0, t].numpy()[gv])
+                dirs = gt / np.maximum(gd[:, None], 1e-9)
+                d, hit = ray_depths_from_points(copies[t], dirs)
+                rows[f"LiDAR copy, {turn} turn"].add(t, copies[t], gt, grid, d, gd, hit)
+        if progress:
+            progress.update(1)
+    return {name: r.summary() for name, r in rows.items()}
+
+
+# ---------------------------------------------------------------------------- report
+
+
+def _fmt(v, nd=2):
+    return "n/a" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.{nd}f}"
+
+
+def markdown_table(results: dict) -> str:
+    F = results["num_future"]
+    hz = [f"{0.5 * (t + 1):.1f}s" for t in range(F)]
+    lines = [
+        f"Chamfer distance (m^2, squared, lower is better) per future horizon; ray depth L1 (m) and AbsRel "
+        f"averaged over the horizons. {results['num_clips']} test clips per history, SynthTown test towns.",
+        "",
+        "| History | Method | " + " | ".join(hz) + " | L1 (m) | AbsRel |",
+        "|---|---|" + "---|" * F + "---|---|",
+    ]
+    for hist, rows in results["tables"].items():
+        for name, r in rows.items():
+            if r is None:
+                lines.append(f"| {hist} | {name} | " + " | ".join(["not trained"] + [""] * (F - 1)) + " | | |")
+                continue
+            lines.append(f"| {hist} | {name} | " + " | ".join(_fmt(v) for v in r["cd"]) + f" | {_fmt(r.get('l1_mean'))} | {_fmt(r.get('absrel_mean'), 3)} |")
+    if results.get("counterfactual"):
+        cf = results["counterfactual"]
+        lines += ["", f"Counterfactual ({cf['history']} history, {cf['num_clips']} clips): forecasts under actions "
+                  "that were never driven, scored against SynthTown's ray-cast truth for those actions.", "",
+                  "| Method | Actions | " + " | ".join(hz) + " | L1 (m) | AbsRel |", "|---|---|" + "---|" * F + "---|---|"]
+        for name, r in cf["rows"].items():
+            who, acts = name.split(", ") if ", " in name else (name, "")
+            lines.append(f"| {who} | {acts} | " + " | ".join(_fmt(v) for v in r["cd"]) + f" | {_fmt(r.get('l1_mean'))} | {_fmt(r.get('absrel_mean'), 3)} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_results(results: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tables = results["tables"]
+    fig, axes = plt.subplots(1, len(tables) + (1 if results.get("counterfactual") else 0), figsize=(5.2 * (len(tables) + 1), 4), squeeze=False)
+    F = results["num_future"]
+    x = 0.5 * np.arange(1, F + 1)
+    for ax, (hist, rows) in zip(axes[0], tables.items()):
+        for name, r in rows.items():
+            if r is not None and name != "Zero error":
+                ax.plot(x, r["cd"], marker="o", label=name)
+        ax.set(title=f"{hist} history", xlabel="horizon (s)", ylabel="Chamfer distance (m$^2$)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    if results.get("counterfactual"):
+        ax = axes[0][-1]
+        for name, r in results["counterfactual"]["rows"].items():
+            ax.plot(x, r["cd"], marker="o", label=name)
+        ax.set(title="counterfactual vs SynthTown truth", xlabel="horizon (s)", ylabel="Chamfer distance (m$^2$)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _json_safe(x):
+    """NaN -> null, so results.json is strict JSON."""
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+# ---------------------------------------------------------------------------- CLI
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--checkpoint", default=None, help="model checkpoint (default: the shipped vidar_world/assets/vidar_default.pt)")
+    parser.add_argument("--dvr-checkpoint", default=None, help="DVR-ablation checkpoint (row marked 'not trained' without it)")
+    parser.add_argument("--data", default="synthtown", help="synthtown (default) or nuscenes:/path (no counterfactual rows)")
+    parser.add_argument("--num-clips", type=int, default=32, help="test clips per history length")
+    parser.add_argument("--histories", type=int, nargs="+", default=[2, 6], help="history frames (2 = 1 s, 6 = 3 s)")
+    parser.add_argument("--counterfactual-clips", type=int, default=None, help="clips for the counterfactual rows (default: --num-clips; 0: skip)")
+    parser.add_argument("--cache-dir", default=None, help="clip cache for the test split (default: render on the fly)")
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--out", default="out/eval")
+
+
+def run(args) -> int:
+    from tqdm import tqdm
+
+    from vidar_world.checkpoints import DEFAULT_CHECKPOINT, load_model
+    from vidar_world.train import make_dataset
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    t0 = time.time()
+    ckpt = Path(args.checkpoint) if args.checkpoint else DEFAULT_CHECKPOINT
+    model = load_model(ckpt)
+    dvr = load_model(args.dvr_checkpoint) if args.dvr_checkpoint else None
+    grid = model.config.grid
+    from vidar_world.config_utils import from_dict
+    from vidar_world.world.config import WorldConfig
+
+    results = {"checkpoint": str(ckpt), "dvr_checkpoint": args.dvr_checkpoint, "num_clips": args.num_clips, "data": args.data, "tables": {}}
+    n_cf = args.num_clips if args.counterfactual_clips is None else args.counterfactual_clips
+    total = args.num_clips * len(args.histories) + (n_cf if args.data == "synthtown" else 0)
+    bar = tqdm(total=total, desc="evaluate", unit="clip", file=sys.stderr, dynamic_ncols=True)
+    for H in args.histories:
+        h, w = model.config.image_size
+        wcfg = from_dict(WorldConfig, {"camera": {"height": h, "width": w}, "num_history": H})
+        ds = make_dataset(args.data, "test", args.num_clips, wcfg, args.cache_dir)
+        clips = [ds[i] for i in range(len(ds))]
+        rows = evaluate_models({"ViDAR (ours)": model, "DVR ablation": dvr}, clips, grid, args.batch_size, bar)
+        results["num_future"] = clips[0].num_future
+        # H frames at 2 Hz: the paper (after 4D-Occ) names 2 frames "1 s" and 6 frames "3 s".
+        label = f"{0.5 * H:g} s"
+        results["tables"][label] = rows
+        if H == args.histories[0] and args.data == "synthtown" and n_cf > 0:
+            cf_clips = clips[:n_cf]
+            logged = rows["ViDAR (ours)"] if n_cf == len(clips) else evaluate_models({"ViDAR (ours)": model}, cf_clips, grid, args.batch_size)["ViDAR (ours)"]
+            cf = evaluate_counterfactual(model, cf_clips, wcfg, grid, bar)
+            results["counterfactual"] = {"history": label, "num_clips": len(cf_clips), "rows": {"ViDAR, logged actions": logged, **cf}}
+    bar.close()
+    results["wall_s"] = time.time() - t0
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    md = markdown_table(results)
+    (out / "table.md").write_text(md)
+    (out / "results.json").write_text(json.dumps(_json_safe(results), indent=2))
+    plot_results(results, out / "cd_vs_horizon.png")
+    print(md)
+    print(f"wrote {out / 'table.md'}, {out / 'results.json'}, {out / 'cd_vs_horizon.png'} in {results['wall_s'] / 60:.1f} min")
+    return 0
