@@ -38,7 +38,8 @@ class PlannerConfig:
     momentum: float = 0.1  # CEM: share of the old mean/std kept per iteration
     nominal: tuple[float, float, float] = (4.0, 0.0, 0.0)  # initial mean action (4 m per 0.5 s = 8 m/s)
     low: tuple[float, float, float] = (0.0, float(EGO_MOTION_LOW[1]), float(EGO_MOTION_LOW[2]))
-    high: tuple[float, float, float] = tuple(float(v) for v in EGO_MOTION_HIGH)
+    # dx up to 7 m per step = 14 m/s, SynthTown's ego top speed: faster motion is outside what the model saw
+    high: tuple[float, float, float] = (7.0, float(EGO_MOTION_HIGH[1]), float(EGO_MOTION_HIGH[2]))
     include_mean: bool = True  # sample 0 is the current mean (never worse than the warm start)
     include_stop: bool = True  # sample 1 is standing still (a safe fallback when everything ahead is blocked)
     seed: int = 0

@@ -48,9 +48,9 @@ class Footprint:
     SynthTown's kinematic model).
     """
 
-    length: float = 4.6
-    width: float = 2.0
-    center_x: float = 1.4
+    length: float = 4.5  # SynthTown's ego box (world/ego.py FOOTPRINT_HALF, FOOTPRINT_CENTER_X)
+    width: float = 1.9
+    center_x: float = 1.3
 
     def __post_init__(self):
         if self.length <= 0 or self.width <= 0:

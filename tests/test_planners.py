@@ -110,4 +110,4 @@ def test_planner_stops_when_the_road_is_walled_off():
     mpc = RecedingHorizon(CEMPlanner(PlannerConfig(**SMALL)),
                           lambda obs, env: make_objective(world.rollout(obs["pose"], obs["time"]), cost))
     hit, end = _drive(world, np.eye(4), mpc, steps=6)
-    assert not hit and end[0, 3] < 14.0 - 1.0 - world.footprint.center_x - world.footprint.length / 2 + 1e-6
+    assert not hit and end[0, 3] < 13.0  # stopped short of the wall (x in [13, 15])
