@@ -1,0 +1,335 @@
+"""nuScenes layout: writer -> files -> reader round trips, bad input, resizing, the data-source switch."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from vidar_world import geometry as g
+from vidar_world.clip import CAMERA_NAMES, Clip, collate
+from vidar_world.data import nuscenes as nu
+from vidar_world.data.nuscenes_writer import NuScenesWriter, SceneFrames, scene_from_clip
+from vidar_world.data.resize import resize_clip, scale_intrinsics
+from vidar_world.data.sources import dataset_from_spec, parse_spec
+
+VERSION = "v1.0-synthtown-mini"
+YAWS = (0.0, 55.0, -55.0, 180.0, 110.0, -110.0)  # nuScenes-like ring, degrees
+
+
+def rig(h=24, w=40, fov=70.0):
+    """Intrinsics [6, 3, 3] (pixel centres at j + 0.5) and cam_to_ego [6, 4, 4] of a 6-camera ring."""
+    f = 0.5 * w / np.tan(np.deg2rad(fov) / 2)
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
+    Ts = []
+    for yaw in np.deg2rad(YAWS):
+        fwd, right = np.array([np.cos(yaw), np.sin(yaw), 0]), np.array([np.sin(yaw), -np.cos(yaw), 0])
+        T = np.eye(4)
+        T[:3, :3] = np.stack([right, [0, 0, -1], fwd], axis=1)  # OpenCV axes (x right, y down, z fwd) in ego
+        T[:3, 3] = [1.0 * np.cos(yaw) + 0.5, 0.4 * np.sin(yaw), 1.6]
+        Ts.append(T)
+    return np.repeat(K[None], 6, 0).astype(np.float32), np.stack(Ts).astype(np.float32)
+
+
+def smooth_images(rng, n, h, w):
+    """`[n, h, w, 3]` uint8: gradients and a few boxes (JPEG-friendly, like rendered frames)."""
+    yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
+    out = np.empty((n, h, w, 3), np.uint8)
+    for i in range(n):
+        a = rng.uniform(0, 1, (3, 3))
+        img = 40 + 160 * (a[:, 0] * xx[..., None] + a[:, 1] * yy[..., None] + 0.3 * a[:, 2])
+        for _ in range(3):
+            y0, x0 = rng.integers(0, h - 4), rng.integers(0, w - 4)
+            img[y0 : y0 + rng.integers(3, h // 2), x0 : x0 + rng.integers(3, w // 2)] = rng.uniform(0, 255, 3)
+        out[i] = np.clip(img, 0, 255)
+    return out
+
+
+def synthetic_clip(seed=0, H=2, F=3, N=300, h=24, w=40):
+    """A plausible clip plus images for its future frames: (clip, future_images [F, 6, h, w, 3])."""
+    rng = np.random.default_rng(seed)
+    K, C = rig(h, w)
+    poses = [g.se2_matrix(*rng.uniform([-50, -50, -np.pi], [50, 50, np.pi]))]
+    acts = rng.uniform([0.0, -0.5, -0.3], [6.0, 0.5, 0.3], (H + F - 1, 3))
+    for a in acts:
+        poses.append(g.apply_action(poses[-1], a))
+    pts = rng.normal(0, 15, (H + F, N, 3)).astype(np.float32)
+    valid = rng.random((H + F, N)) < 0.7
+    pts[~valid] = 0
+    L = np.eye(4, dtype=np.float32)
+    L[:3, 3] = [0.9, 0.0, 1.8]
+    imgs = smooth_images(rng, (H + F) * 6, h, w).reshape(H + F, 6, h, w, 3)
+    clip = Clip(
+        images=imgs[:H], intrinsics=K, cam_to_ego=C, lidar_to_ego=L, ego_poses=np.stack(poses),
+        history_points=pts[:H], history_valid=valid[:H], future_points=pts[H:], future_valid=valid[H:],
+        actions=acts.astype(np.float32), meta={"start_time": 3.0 + seed},
+    ).validate()
+    return clip, imgs[H:]
+
+
+def psnr(a, b):
+    mse = np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)
+    return 10 * np.log10(255.0**2 / max(mse, 1e-12))
+
+
+def write_synthetic(root, clips, split="train"):
+    with NuScenesWriter(str(root), VERSION) as wr:
+        for i, (clip, fut) in enumerate(clips):
+            wr.add_scene(scene_from_clip(clip, f"synth-{split}-{i:03d}", fut), split)
+    return str(root)
+
+
+def assert_same_clip(got: Clip, want: Clip, min_psnr: float):
+    assert got.images.shape == want.images.shape
+    for k in range(want.num_history):
+        for c in range(6):
+            assert psnr(got.images[k, c], want.images[k, c]) > min_psnr, (k, c)
+    np.testing.assert_allclose(got.intrinsics, want.intrinsics, rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(got.cam_to_ego, want.cam_to_ego, atol=1e-6)
+    np.testing.assert_allclose(got.lidar_to_ego, want.lidar_to_ego, atol=1e-6)
+    np.testing.assert_allclose(got.ego_poses, want.ego_poses, atol=1e-9)
+    np.testing.assert_allclose(got.actions, want.actions, atol=1e-5)
+    for name in ("history", "future"):
+        gp, gv = getattr(got, f"{name}_points"), getattr(got, f"{name}_valid")
+        wp, wv = getattr(want, f"{name}_points"), getattr(want, f"{name}_valid")
+        assert len(gp) == len(wp)
+        for k in range(len(wp)):
+            a, b = gp[k][gv[k]], wp[k][wv[k]]
+            assert a.shape == b.shape, (name, k)
+            # float32 precision: the reader rotates by a float64 quaternion matrix (entries ~1e-16 off 0 / 1).
+            np.testing.assert_allclose(a, b, rtol=2e-7, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- geometry helpers
+
+
+def test_quaternion_roundtrip_and_nuscenes_lidar_axes():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        R = nu.quaternion_to_matrix(q)
+        assert np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.isclose(np.linalg.det(R), 1)
+        q2 = nu.matrix_to_quaternion(R)
+        assert np.allclose(q2, q if q[0] >= 0 else -q, atol=1e-12)
+    # A real nuScenes LIDAR_TOP calibration (w, x, y, z): a -90 deg yaw. Its x axis (right) points to ego -y,
+    # its y axis (forward) to ego +x, so it is our NUSCENES_LIDAR_AXES up to the mount tilt.
+    R = nu.quaternion_to_matrix([0.7077955119163518, -0.006492242056004365, 0.010646214713995808, -0.7063073142877817])
+    assert np.allclose(R, nu.NUSCENES_LIDAR_AXES, atol=0.03)
+    with pytest.raises(ValueError, match="unit quaternion"):
+        nu.quaternion_to_matrix([1, 1, 0, 0])
+
+
+# ----------------------------------------------------------------------------- round trips
+
+
+def test_roundtrip_synthetic_clips(tmp_path):
+    clips = [synthetic_clip(s) for s in range(2)]
+    root = write_synthetic(tmp_path, clips)
+    ds = nu.NuScenesDataset(root, VERSION, "train", num_history=2, num_future=3)
+    assert len(ds) == 2 and ds.scene_names == ["synth-train-000", "synth-train-001"]
+    for i, (want, _) in enumerate(clips):
+        got = ds[i]
+        assert_same_clip(got, want, min_psnr=30.0)
+        assert got.meta["scene_name"] == f"synth-train-{i:03d}" and len(got.meta["sample_tokens"]) == 5
+        assert np.all(np.diff(got.meta["timestamps_us"]) == 500_000)
+    batch = collate([ds[0], ds[1]])
+    assert batch.images.shape == (2, 2, 6, 3, 24, 40)
+    # The files are what nuScenes ships: LIDAR_TOP axes x right / y forward, 5 float32 per point.
+    sd = json.load(open(os.path.join(root, VERSION, "sample_data.json")))
+    lidar = next(r for r in sd if "LIDAR_TOP" in r["filename"])
+    raw = np.fromfile(os.path.join(root, lidar["filename"]), "<f4").reshape(-1, 5)
+    want = clips[0][0].history_points[0][clips[0][0].history_valid[0]]
+    np.testing.assert_array_equal(raw[:, 0], -want[:, 1])
+    np.testing.assert_array_equal(raw[:, 1], want[:, 0])
+    cs = {r["token"]: r for r in json.load(open(os.path.join(root, VERSION, "calibrated_sensor.json")))}
+    q = cs[lidar["calibrated_sensor_token"]]["rotation"]
+    assert np.allclose(q, [np.sqrt(0.5), 0, 0, -np.sqrt(0.5)])  # -90 deg yaw, as the real car
+    for t in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log", "map", "sample_annotation"):
+        assert os.path.isfile(os.path.join(root, VERSION, f"{t}.json"))
+
+
+def test_sliding_windows_and_stride(tmp_path):
+    # One 7-keyframe scene read as (H=2, F=3) windows: starts 0, 1, 2 (stride 1) or 0, 2 (stride 2).
+    clip, fut = synthetic_clip(5, H=2, F=5)
+    root = write_synthetic(tmp_path, [(clip, fut)])
+    ds = nu.NuScenesDataset(root, None, "all", num_history=2, num_future=3)
+    assert len(ds) == 3
+    for s in range(3):
+        c = ds[s]
+        np.testing.assert_allclose(c.ego_poses, clip.ego_poses[s : s + 5], atol=1e-9)
+        np.testing.assert_allclose(c.actions, clip.actions[s : s + 4], atol=1e-5)
+        allimg = np.concatenate([clip.images, fut])
+        assert psnr(c.images[1, 3], allimg[s + 1, 3]) > 30
+    assert [w[1] for w in nu.NuScenesDataset(root, None, "all", 2, 3, stride=2).windows] == [0, 2]
+    # F = 0 (history only) works too.
+    assert nu.NuScenesDataset(root, None, "all", 3, 0)[0].num_future == 0
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture()
+def written(tmp_path):
+    return write_synthetic(tmp_path, [synthetic_clip(7)])
+
+
+def test_missing_table_names_the_file(written):
+    os.remove(os.path.join(written, VERSION, "ego_pose.json"))
+    with pytest.raises(FileNotFoundError, match=r"ego_pose.*ego_pose\.json"):
+        nu.NuScenesDataset(written, VERSION)
+
+
+def test_missing_version_and_split(written):
+    with pytest.raises(FileNotFoundError, match="v1.0-trainval.*found"):
+        nu.NuScenesDataset(written, "v1.0-trainval")
+    with pytest.raises(ValueError, match="unknown split 'mini_val'"):
+        nu.NuScenesDataset(written, VERSION, "mini_val")
+    with pytest.raises(FileNotFoundError, match="not a directory"):
+        nu.NuScenesDataset(os.path.join(written, "nope"))
+
+
+def test_sample_pointing_at_missing_file_names_file_and_token(written):
+    sd = json.load(open(os.path.join(written, VERSION, "sample_data.json")))
+    rec = next(r for r in sd if "CAM_BACK_LEFT" in r["filename"])
+    os.remove(os.path.join(written, rec["filename"]))
+    ds = nu.NuScenesDataset(written, VERSION, num_history=2, num_future=3)
+    with pytest.raises(FileNotFoundError) as e:
+        ds[0]
+    assert rec["filename"] in str(e.value) and rec["token"] in str(e.value) and "CAM_BACK_LEFT" in str(e.value)
+
+
+def test_truncated_pcd_names_the_file(written):
+    sd = json.load(open(os.path.join(written, VERSION, "sample_data.json")))
+    rec = [r for r in sd if r["filename"].endswith(".pcd.bin")][3]  # a future frame
+    path = os.path.join(written, rec["filename"])
+    with open(path, "r+b") as f:
+        f.truncate(os.path.getsize(path) - 7)
+    ds = nu.NuScenesDataset(written, VERSION, num_history=2, num_future=3)
+    with pytest.raises(ValueError, match="truncated") as e:
+        ds[0]
+    assert rec["filename"] in str(e.value) and rec["token"] in str(e.value)
+    open(path, "wb").close()  # empty file
+    with pytest.raises(ValueError, match="truncated"):
+        ds[0]
+
+
+def test_scene_with_too_few_frames_names_the_scene(written):
+    scene = json.load(open(os.path.join(written, VERSION, "scene.json")))[0]
+    with pytest.raises(ValueError) as e:
+        nu.NuScenesDataset(written, VERSION, num_history=2, num_future=6)
+    assert scene["name"] in str(e.value) and scene["token"] in str(e.value) and "5 keyframes" in str(e.value)
+    ds = nu.NuScenesDataset(written, VERSION, num_history=2, num_future=6, skip_short=True)
+    assert len(ds) == 0 and ds.skipped == [scene["name"]]
+
+
+def test_broken_links_and_records(written):
+    vdir = os.path.join(written, VERSION)
+    samples = json.load(open(os.path.join(vdir, "sample.json")))
+    samples[1]["next"] = "deadbeef" * 4
+    json.dump(samples, open(os.path.join(vdir, "sample.json"), "w"))
+    with pytest.raises(ValueError, match="missing sample deadbeef"):
+        nu.NuScenesDataset(written, VERSION)
+    open(os.path.join(vdir, "sample.json"), "w").write("[{")
+    with pytest.raises(ValueError, match=r"sample\.json is not valid JSON"):
+        nu.NuScenesDataset(written, VERSION)
+
+
+def test_corrupt_jpeg_names_the_file(written):
+    sd = json.load(open(os.path.join(written, VERSION, "sample_data.json")))
+    rec = next(r for r in sd if "CAM_FRONT" in r["filename"])
+    open(os.path.join(written, rec["filename"]), "wb").write(b"not a jpeg")
+    with pytest.raises(ValueError, match="cannot be decoded") as e:
+        nu.NuScenesDataset(written, VERSION, num_history=2, num_future=3)[0]
+    assert rec["token"] in str(e.value)
+
+
+def test_writer_refuses_existing_version(written):
+    with pytest.raises(FileExistsError, match="overwrite"):
+        NuScenesWriter(written, VERSION)
+    clip, fut = synthetic_clip(0)
+    with pytest.raises(ValueError, match="future_images"):
+        scene_from_clip(clip, "x")
+
+
+# ----------------------------------------------------------------------------- resizing
+
+
+def blob_image(h, w, u, v, sigma):
+    """A white Gaussian blob centred at image coordinates (u, v) (pixel j covers [j, j+1))."""
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    img = 255 * np.exp(-((jj - u) ** 2 + (ii - v) ** 2) / (2 * sigma**2))
+    return np.repeat(img[..., None], 3, -1).round().astype(np.uint8)
+
+
+def centroid(img):
+    m = img[..., 0].astype(np.float64)
+    m = np.where(m > 0.1 * m.max(), m, 0)  # drop JPEG ringing far from the blob
+    jj, ii = np.meshgrid(np.arange(img.shape[1]) + 0.5, np.arange(img.shape[0]) + 0.5)
+    return np.array([(m * jj).sum(), (m * ii).sum()]) / m.sum()
+
+
+def project(K, T_cam_to_ego, p_ego):
+    p = np.linalg.inv(T_cam_to_ego.astype(np.float64)) @ np.append(p_ego, 1.0)
+    uvw = K.astype(np.float64) @ p[:3]
+    return uvw[:2] / uvw[2]
+
+
+@pytest.mark.parametrize("size", [(24, 40), (30, 52), (200, 320)])
+def test_resize_clip_scales_intrinsics_on_pixels(size):
+    h, w = 96, 160
+    K, C = rig(h, w)
+    clip, _ = synthetic_clip(2, h=h, w=w)
+    p_ego = np.array([12.0, 1.7, 0.9])  # in front of CAM_FRONT, off-centre
+    u, v = project(K[0], C[0], p_ego)
+    clip.images[0, 0] = blob_image(h, w, u, v, sigma=6.0)
+    assert np.allclose(centroid(clip.images[0, 0]), [u, v], atol=0.05)
+    small = resize_clip(clip, size)
+    assert small.images.shape == (2, 6) + size + (3,)
+    got = centroid(small.images[0, 0])
+    want = project(small.intrinsics[0], small.cam_to_ego[0], p_ego)
+    # A half-pixel convention error would be 0.375 px at 4x; stay well below it.
+    assert np.allclose(got, want, atol=0.06), (got, want)
+    assert small.ego_poses is clip.ego_poses and small.meta["original_image_size"] == [h, w]
+    assert resize_clip(small, size) is small
+    with pytest.raises(ValueError, match="positive"):
+        resize_clip(clip, (0, 10))
+
+
+def test_reader_resizes_jpeg_with_draft_and_keeps_projection(tmp_path):
+    # Large stored images read at a small size take the JPEG draft path (DCT scaling) plus a resize.
+    h, w = 360, 640
+    clip, fut = synthetic_clip(3, h=h, w=w, N=50)
+    p_ego = np.array([15.0, -2.0, 1.2])
+    u, v = project(clip.intrinsics[0], clip.cam_to_ego[0], p_ego)
+    clip.images[1, 0] = blob_image(h, w, u, v, sigma=20.0)
+    root = write_synthetic(tmp_path, [(clip, fut)])
+    full = nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3)[0]
+    small = nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3, image_size=(36, 56))[0]
+    np.testing.assert_allclose(small.intrinsics, scale_intrinsics(full.intrinsics, (h, w), (36, 56)), rtol=1e-6)
+    got = centroid(small.images[1, 0])
+    want = project(small.intrinsics[0], small.cam_to_ego[0], p_ego)
+    assert np.allclose(got, want, atol=0.1), (got, want)
+
+
+# ----------------------------------------------------------------------------- data-source switch
+
+
+def test_parse_spec():
+    assert parse_spec("synthtown") == ("synthtown", {})
+    assert parse_spec("nuscenes:/data/sets/nuscenes") == ("nuscenes", {"root": "/data/sets/nuscenes", "version": None})
+    assert parse_spec("nuscenes:/data/x:v1.0-mini") == ("nuscenes", {"root": "/data/x", "version": "v1.0-mini"})
+    assert parse_spec("nuscenes:/data/a:b") == ("nuscenes", {"root": "/data/a:b", "version": None})
+    for bad in ("", "nuscenes", "nuscenes:", "kitti:/x", "SynthTown"):
+        with pytest.raises(ValueError, match="spec"):
+            parse_spec(bad)
+
+
+def test_dataset_from_spec_nuscenes(tmp_path):
+    clip, fut = synthetic_clip(4, H=2, F=6)
+    root = write_synthetic(tmp_path, [(clip, fut)])
+    ds = dataset_from_spec(f"nuscenes:{root}:{VERSION}", "train", None)
+    assert len(ds) == 1 and ds[0].num_future == 6
+    with pytest.raises(ValueError, match="unknown split 'val'"):
+        dataset_from_spec(f"nuscenes:{root}", "val", None)
+    with pytest.raises(ValueError, match="num_clips"):
+        dataset_from_spec("synthtown", "train", None)
