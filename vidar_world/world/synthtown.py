@@ -1,0 +1,222 @@
+"""SynthTown: the ground-truth world of one town seed.
+
+    town = SynthTown(seed=3)
+    clip = town.clip(0)                        # Clip: 2 history frames (6 cams + LiDAR), 6 future LiDAR frames
+    pts, valid = town.true_future(clip, acts)  # the true future LiDAR had the ego driven `acts [F, 3]`
+
+Building a town (mesh, embree scene, moving-car scripts) costs a fraction of a
+second; draw many clips from one `SynthTown`. Everything is a function of
+`(seed, config)` and the clip index: the same inputs give the same bytes.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from vidar_world.clip import Clip
+from vidar_world.geometry import KEYFRAME_DT, actions_from_poses, apply_action, check_action
+from vidar_world.world.actors import MovingCars
+from vidar_world.world.config import WorldConfig
+from vidar_world.world.ego import EgoDriver, boxes_overlap, footprint
+from vidar_world.world.sensors import CameraRig, LidarRig, RayScene, cast_nearest, lidar_scan
+from vidar_world.world.shading import shade
+from vidar_world.world.town import CAR, build_town
+
+CAMERA_FAR = 2000.0  # metres; beyond this a camera ray shows sky
+DYNAMIC_RADIUS = 150.0  # only moving cars this close to the ego are put into the per-time scene
+
+
+def _check_pose(ego_pose, where: str) -> np.ndarray:
+    p = np.asarray(ego_pose, dtype=np.float64)
+    if p.shape != (4, 4):
+        raise ValueError(f"{where}: ego_pose must be a [4, 4] world-from-ego matrix, got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{where}: ego_pose contains NaN or infinite values")
+    return p
+
+
+def _check_time(time, where: str) -> float:
+    t = float(time)
+    if not np.isfinite(t):
+        raise ValueError(f"{where}: time must be finite, got {time!r}")
+    return t
+
+
+class SynthTown:
+    def __init__(self, seed: int, config: WorldConfig | None = None):
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"SynthTown: seed must be a non-negative integer, got {seed!r}")
+        self.seed = int(seed)
+        self.config = config if config is not None else WorldConfig()
+        if not isinstance(self.config, WorldConfig):
+            raise ValueError(f"SynthTown: config must be a WorldConfig, got {type(self.config).__name__}")
+        cfg = self.config
+        self.town = build_town(self.seed, cfg.town)
+        # cars must stay on their routes for any clip start time plus a long counterfactual rollout
+        self.cars = MovingCars(self.town, self.seed, horizon=cfg.town.time_span + 60.0)
+        self.static_scene = RayScene(self.town.vertices, self.town.faces)
+        self.camera_rig = CameraRig(cfg.camera)
+        self.lidar_rig = LidarRig(cfg.lidar)
+        self.intrinsics = self.camera_rig.intrinsics  # [6, 3, 3] float64
+        self.cam_to_ego = self.camera_rig.cam_to_ego  # [6, 4, 4] float64
+        self.lidar_to_ego = self.lidar_rig.lidar_to_ego  # [4, 4] float64
+
+    # ------------------------------------------------------------------ scenes and sensors
+
+    def _scenes(self, time: float, near: np.ndarray):
+        v, f, c = self.cars.mesh(time, near=near, radius=DYNAMIC_RADIUS)
+        return [self.static_scene, RayScene(v, f)], c
+
+    def render_lidar(self, ego_pose: np.ndarray, time: float) -> tuple[np.ndarray, np.ndarray]:
+        """LiDAR scan at `ego_pose [4, 4]`, `time` s -> (points [N, 3] float32 in the LiDAR frame, valid [N] bool).
+
+        Rays without a return within `max_range` have `valid = False` and zero points.
+        """
+        pose = _check_pose(ego_pose, "SynthTown.render_lidar")
+        t = _check_time(time, "SynthTown.render_lidar")
+        scenes, _ = self._scenes(t, pose[:2, 3])
+        return lidar_scan(scenes, self.lidar_rig, pose)
+
+    def render_cameras(self, ego_pose: np.ndarray, time: float) -> np.ndarray:
+        """Six camera images at `ego_pose [4, 4]`, `time` s -> `[6, h, w, 3]` uint8 (order `clip.CAMERA_NAMES`)."""
+        pose = _check_pose(ego_pose, "SynthTown.render_cameras")
+        t = _check_time(time, "SynthTown.render_cameras")
+        rig = self.camera_rig
+        h, w = rig.cfg.height, rig.cfg.width
+        R = pose[:3, :3]
+        d = (rig.rays_ego @ R.T).reshape(-1, 3)  # [6*h*w, 3]
+        o = np.repeat(rig.origins_ego @ R.T + pose[:3, 3], h * w, axis=0)
+        scenes, car_colors = self._scenes(t, pose[:2, 3])
+        dist, which, prim, normal = cast_nearest(scenes, o, d, CAMERA_FAR)
+        n = len(d)
+        material = np.zeros(n, np.int64)
+        base = np.zeros((n, 3), np.float32)
+        st, dy = which == 0, which == 1
+        material[st], base[st] = self.town.face_material[prim[st]], self.town.face_color[prim[st]]
+        material[dy], base[dy] = CAR, car_colors[prim[dy]]
+        hit_pos = o + np.where(np.isfinite(dist), dist, 0.0)[:, None] * d
+        rgb = shade(self.town, d, dist, hit_pos, normal, material, base)
+        return (rgb * 255.0 + 0.5).astype(np.uint8).reshape(6, h, w, 3)
+
+    def collides(self, ego_pose: np.ndarray, time: float) -> bool:
+        """Does the ego box (4.5 x 1.9 m) at `ego_pose` overlap a building, pole, tree, parked or moving car at `time`?
+
+        Curbs and sidewalks do not count (the ego may drive over them).
+        """
+        pose = _check_pose(ego_pose, "SynthTown.collides")
+        t = _check_time(time, "SynthTown.collides")
+        c0, h0, yaw0 = footprint(pose)
+        ob = self.town.obstacles
+        reach = np.linalg.norm(ob.half, axis=1) + 3.0
+        near = np.linalg.norm(ob.center - c0, axis=1) < reach
+        if boxes_overlap(c0, h0, yaw0, ob.center[near], ob.half[near], ob.yaw[near]).any():
+            return True
+        cc, ch, cy = self.cars.footprints(t)
+        return bool(boxes_overlap(c0, h0, yaw0, cc, ch, cy).any())
+
+    # ------------------------------------------------------------------ ego trajectories and clips
+
+    def _driver(self, index: int) -> EgoDriver:
+        rng = np.random.default_rng([self.seed, 7003, int(index)])
+        t0 = float(rng.uniform(0.0, self.config.town.time_span))
+        # re-draw the spawn until the ego starts clear of every obstacle and moving car (2 m margin)
+        for _ in range(30):
+            drv = EgoDriver(self.town, self.cars, rng, t0)
+            pose = drv.start_pose()
+            c0, h0, yaw0 = footprint(pose)
+            cc, ch, cy = self.cars.footprints(t0)
+            if not self.collides(pose, t0) and not boxes_overlap(c0, h0 + 2.0, yaw0, cc, ch, cy).any():
+                return drv
+        return drv
+
+    def ego_start(self, index: int) -> tuple[np.ndarray, float]:
+        """(world-from-ego pose [4, 4], time s) of the first frame of clip `index`."""
+        index = self._check_index(index)
+        drv = self._driver(index)
+        return drv.start_pose(), drv.t0
+
+    def ego_trajectory(self, index: int, num_frames: int) -> tuple[np.ndarray, np.ndarray, float]:
+        """Logged keyframes of clip `index` -> (poses [T, 4, 4] float64, actions [T-1, 3] float32, start time).
+
+        The poses are re-composed from the float32 actions with `geometry.apply_action`, so actions
+        recomputed from consecutive poses equal the logged ones and `true_future` with the logged actions
+        reproduces the logged future bit for bit.
+        """
+        drv = self._driver(index)
+        raw = drv.run(num_frames)
+        acts = actions_from_poses(raw) if num_frames > 1 else np.zeros((0, 3))
+        acts32 = acts.astype(np.float32)
+        for k, a in enumerate(acts32):
+            check_action(a, f"SynthTown(seed={self.seed}).clip({index}) logged action {k}")
+        poses = [raw[0]]
+        for a in acts32:
+            poses.append(apply_action(poses[-1], a))
+        return np.stack(poses), acts32.reshape(-1, 3), drv.t0
+
+    @staticmethod
+    def frame_time(start_time: float, k: int) -> float:
+        """Time of frame `k` of a clip that starts at `start_time` (one formula everywhere: exact replays)."""
+        return float(start_time) + k * KEYFRAME_DT
+
+    def _check_index(self, index) -> int:
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or index < 0:
+            raise ValueError(f"SynthTown.clip: index must be a non-negative integer, got {index!r}")
+        return int(index)
+
+    def clip(self, index: int, num_history: int | None = None, num_future: int | None = None) -> Clip:
+        """Clip `index` of this town: `num_history` frames with cameras + LiDAR, `num_future` LiDAR frames."""
+        index = self._check_index(index)
+        H = self.config.num_history if num_history is None else num_history
+        F = self.config.num_future if num_future is None else num_future
+        if isinstance(H, bool) or not isinstance(H, (int, np.integer)) or H < 1:
+            raise ValueError(f"SynthTown.clip: num_history must be an integer >= 1, got {H!r}")
+        if isinstance(F, bool) or not isinstance(F, (int, np.integer)) or F < 0:
+            raise ValueError(f"SynthTown.clip: num_future must be an integer >= 0, got {F!r}")
+        H, F = int(H), int(F)
+        poses, actions, t0 = self.ego_trajectory(index, H + F)
+        times = [self.frame_time(t0, k) for k in range(H + F)]
+        images = np.stack([self.render_cameras(poses[k], times[k]) for k in range(H)])
+        scans = [self.render_lidar(poses[k], times[k]) for k in range(H + F)]
+        N = self.lidar_rig.num_rays
+        pts = np.stack([s[0] for s in scans]) if scans else np.zeros((0, N, 3), np.float32)
+        val = np.stack([s[1] for s in scans]) if scans else np.zeros((0, N), bool)
+        clip = Clip(
+            images=images,
+            intrinsics=self.intrinsics.astype(np.float32),
+            cam_to_ego=self.cam_to_ego.astype(np.float32),
+            lidar_to_ego=self.lidar_to_ego.astype(np.float32),
+            ego_poses=poses,
+            history_points=pts[:H],
+            history_valid=val[:H],
+            future_points=pts[H:].reshape(F, N, 3),
+            future_valid=val[H:].reshape(F, N),
+            actions=actions,
+            meta={"source": "synthtown", "town_seed": self.seed, "index": index, "start_time": t0,
+                  "num_history": H, "num_future": F, "lidar_shape": list(self.lidar_rig.shape)},
+        )
+        return clip.validate()
+
+    def true_future(self, clip: Clip, actions) -> tuple[np.ndarray, np.ndarray]:
+        """Counterfactual truth: the LiDAR the ego would have seen driving `actions [F', 3]` from the clip's now.
+
+        Same town, same moving cars at the same times; the ego starts at frame H-1's pose and applies
+        one action per 0.5 s keyframe. Returns (points [F', N, 3] float32, own LiDAR frames; valid [F', N]).
+        With `actions = clip.future_actions` this equals `(clip.future_points, clip.future_valid)` exactly.
+        """
+        seed = clip.meta.get("town_seed") if isinstance(clip.meta, dict) else None
+        if seed != self.seed or "start_time" not in clip.meta:
+            raise ValueError(f"SynthTown(seed={self.seed}).true_future: clip comes from town_seed={seed!r}, not this town")
+        a = np.asarray(actions, dtype=np.float64)
+        if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] < 1:
+            raise ValueError(f"true_future: actions must have shape [F, 3] with F >= 1, got {a.shape}")
+        for k in range(len(a)):
+            check_action(a[k], f"true_future: actions[{k}]")
+        H = clip.num_history
+        pose = np.asarray(clip.ego_poses[H - 1], np.float64)
+        t0 = float(clip.meta["start_time"])
+        pts, val = [], []
+        for k in range(len(a)):
+            pose = apply_action(pose, a[k])
+            p, v = self.render_lidar(pose, self.frame_time(t0, H + k))
+            pts.append(p)
+            val.append(v)
+        return np.stack(pts), np.stack(val)
