@@ -7,3 +7,8 @@ imports this module for you).
 __version__ = "0.1.0"
 
 from vidar_world.geometry import ForecastGrid  # noqa: E402,F401
+
+# gymnasium ids ViDAR-Imagine-v0 and SynthTown-v0 (entry_point + vector_entry_point), see envs/__init__.py
+from vidar_world.envs import register_envs as _register_envs  # noqa: E402
+
+_register_envs()

@@ -1,0 +1,303 @@
+"""ViDAR-Imagine-v0: the ViDAR world model behind a gymnasium env, and the planners' branching call.
+
+    env = gym.make("ViDAR-Imagine-v0")               # shipped checkpoint, SynthTown history clips
+    obs, info = env.reset(seed=0)                     # or options={"history": clip}
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+
+`reset` encodes the history clip (6 cameras x H frames) into the model's BEV
+state and returns the clip's current LiDAR sweep (frame H-1) resampled onto the
+env's rig: that frame is observed, not imagined (the model's occupancy head is
+trained on futures only). Every `step(action)` runs one decoder step (0.5 s),
+the occupancy head and the argmax ray read-out along the rig's rays, and
+returns the imagined cloud in the new frame's LiDAR coordinates.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from vidar_world.clip import Clip, collate
+from vidar_world.geometry import EGO_MOTION_HIGH, ForecastGrid, apply_action
+
+from .core import (DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingEnv, Frame, as_world_config,
+                   default_world_config)
+from .rewards import EgoFootprint, StepContext, footprint_indices, footprint_occupancy
+
+_PRETRAINED = None
+
+
+def resolve_model(model):
+    """`None` -> `vidar_world.load_pretrained()` (cached per process); a path -> `checkpoints.load_model`;
+    a `ViDAR` -> itself. Always returned in eval mode."""
+    global _PRETRAINED
+    if model is None:
+        if _PRETRAINED is None:
+            import vidar_world
+
+            loader = getattr(vidar_world, "load_pretrained", None)
+            if loader is None:
+                raise FileNotFoundError(
+                    "ViDAR-Imagine-v0 with no model= needs the shipped checkpoint through vidar_world.load_pretrained(), "
+                    "which this install does not provide yet; pass model=ViDAR(...) or model='path/to/checkpoint.pt'")
+            try:
+                _PRETRAINED = loader()
+            except FileNotFoundError as e:
+                raise FileNotFoundError(f"ViDAR-Imagine-v0: the shipped checkpoint is not there yet ({e}); "
+                                        "pass model=ViDAR(...) or model='path/to/checkpoint.pt'") from None
+        model = _PRETRAINED
+    elif isinstance(model, (str, bytes)) or hasattr(model, "__fspath__"):
+        from vidar_world.checkpoints import load_model
+
+        model = load_model(model)
+    if not isinstance(model, torch.nn.Module) or not hasattr(model, "encode_batch"):
+        raise ValueError(f"model must be a vidar_world.model.ViDAR, a checkpoint path or None, got {type(model).__name__}")
+    return model.eval()
+
+
+def model_config(model):
+    return getattr(model, "config", None) or getattr(model, "cfg")
+
+
+def resample_to_rig(points: np.ndarray, valid: np.ndarray, rig) -> tuple[np.ndarray, np.ndarray]:
+    """A cloud `[M, 3]` (LiDAR frame) -> the rig's rays `[N, 3]`, `[N]` bool.
+
+    Each return goes to the ray of the nearest elevation and azimuth; a ray keeps
+    its nearest return. A cloud cast by this rig maps onto itself exactly, a
+    foreign one (another sensor, a nuScenes sweep) is resampled.
+    """
+    p = np.asarray(points, dtype=np.float64)[np.asarray(valid, bool)]
+    N = rig.num_rays
+    out_p, out_v = np.zeros((N, 3), np.float32), np.zeros(N, bool)
+    if len(p) == 0:
+        return out_p, out_v
+    r = np.linalg.norm(p, axis=1)
+    keep = r > 1e-6
+    p, r = p[keep], r[keep]
+    el = np.arcsin(np.clip(p[:, 2] / r, -1, 1))
+    az = np.mod(np.arctan2(p[:, 1], p[:, 0]), 2 * np.pi)
+    elevs = np.asarray(rig.elevations)
+    beams, azs = rig.shape
+    b = np.abs(el[:, None] - elevs[None]).argmin(1)
+    half = 0.5 * (elevs[1] - elevs[0]) if beams > 1 else np.inf
+    inside = np.abs(el - elevs[b]) <= half + 1e-6  # beyond the rig's field of view: dropped
+    a = np.round(az / (2 * np.pi / azs)).astype(np.int64) % azs
+    ray = (b * azs + a)[inside]
+    p, r = p[inside], r[inside]
+    order = np.lexsort((r, ray))  # by ray, nearest first
+    ray, p = ray[order], p[order]
+    first = np.ones(len(ray), bool)
+    first[1:] = ray[1:] != ray[:-1]
+    out_p[ray[first]] = p[first].astype(np.float32)
+    out_v[ray[first]] = True
+    return out_p, out_v
+
+
+class ImagineSimulator:
+    """B rows of imagined LiDAR: one batched model call per reset / step."""
+
+    imagined = True
+
+    def __init__(self, model, rig, num_envs: int, lidar_to_ego: np.ndarray, collision_threshold: float = 0.5,
+                 footprint: EgoFootprint = EgoFootprint()):
+        self.model = model
+        self.cfg = model_config(model)
+        self.grid: ForecastGrid = self.cfg.grid
+        self.rig = rig
+        self.num_envs = int(num_envs)
+        if self.num_envs < 1:
+            raise ValueError(f"num_envs must be positive, got {num_envs}")
+        self.num_rays = rig.num_rays
+        self.rig_shape = tuple(rig.shape)
+        self.lidar_to_ego = np.asarray(lidar_to_ego, dtype=np.float64)
+        self.device = next(model.parameters()).device
+        self.directions = torch.as_tensor(rig.directions(), dtype=torch.float32, device=self.device)
+        self.footprint = torch.as_tensor(footprint_indices(self.grid, self.lidar_to_ego, footprint), device=self.device)
+        if not 0.0 < collision_threshold < 1.0:
+            raise ValueError(f"collision_threshold must lie in (0, 1), got {collision_threshold}")
+        self.collision_threshold = float(collision_threshold)
+        self.state = None  # BEVState [B, ...]
+
+    def prepare_history(self, clip: Clip) -> Clip:
+        """Make a caller's clip fit the model: images resized to `image_size` when they differ."""
+        size = tuple(self.cfg.image_size)
+        if tuple(clip.images.shape[2:4]) != size:
+            try:
+                from vidar_world.data.resize import resize_clip
+            except ImportError:
+                raise ValueError(f"options['history']: images are {tuple(clip.images.shape[2:4])}, the model expects "
+                                 f"{size}, and vidar_world.data.resize is not available to resize them") from None
+            clip = resize_clip(clip, size)
+        if clip.num_history < 1:
+            raise ValueError("options['history']: the clip has no history frame")
+        return clip
+
+    def _splice(self, rows: np.ndarray, new) -> None:
+        B = self.num_envs
+        if self.state is None or (len(rows) == B and np.array_equal(rows, np.arange(B))):
+            if len(rows) != B:  # first start must cover every row (reset of all envs)
+                raise RuntimeError("the first reset must start every row")
+            self.state = new
+            return
+        idx = np.arange(B)
+        idx[rows] = B + np.arange(len(rows))
+        self.state = type(new).cat([self.state, new]).index_select(torch.as_tensor(idx, device=self.device))
+
+    @torch.no_grad()
+    def start(self, rows, clips, worlds) -> Frame:
+        rows = np.asarray(rows, dtype=np.int64)
+        batch = collate(clips).to(self.device)
+        self._splice(rows, self.model.encode_batch(batch))
+        pts, val = zip(*[resample_to_rig(c.history_points[-1], c.history_valid[-1], self.rig) for c in clips])
+        b = len(rows)
+        return Frame(np.stack(pts), np.stack(val), np.zeros(b, bool), np.zeros(b), None)
+
+    @torch.no_grad()
+    def advance(self, rows, motions, poses=None, times=None) -> Frame:
+        rows = np.asarray(rows, dtype=np.int64)
+        b = len(rows)
+        if b == 0:
+            n = self.num_rays
+            return Frame(np.zeros((0, n, 3), np.float32), np.zeros((0, n), bool), np.zeros(0, bool), np.zeros(0), None)
+        full = b == self.num_envs and np.array_equal(rows, np.arange(b))
+        state = self.state if full else self.state.index_select(torch.as_tensor(rows, device=self.device))
+        action = torch.as_tensor(np.asarray(motions, dtype=np.float32), device=self.device)
+        state = self.model.step(state, action)
+        if full:
+            self.state = state
+        else:
+            idx = np.arange(self.num_envs)
+            idx[rows] = self.num_envs + np.arange(b)
+            self.state = type(state).cat([self.state, state]).index_select(torch.as_tensor(idx, device=self.device))
+        logits = self.model.occupancy(state)
+        points, _, valid = self.model.read_out(logits, self.directions)
+        prob = footprint_occupancy(logits, self.footprint)
+        return Frame(points.cpu().numpy().astype(np.float32), valid.cpu().numpy().astype(bool),
+                     (prob > self.collision_threshold).cpu().numpy(), prob.cpu().numpy().astype(np.float64), logits)
+
+
+def build_imagine(model, world_config, num_envs: int, collision_threshold: float):
+    """-> (ImagineSimulator, world config). The world config's cameras follow the model's image size
+    when no config is given; its LiDAR rig is the env's rig."""
+    from vidar_world.world.sensors import LidarRig
+
+    model = resolve_model(model)
+    cfg = model_config(model)
+    world_config = as_world_config(world_config)
+    if world_config is None:
+        world_config = default_world_config(cfg.image_size)
+    elif (world_config.camera.height, world_config.camera.width) != tuple(cfg.image_size):
+        # the town does not depend on the image size: render SynthTown clips at the model's size
+        world_config = dataclasses.replace(world_config, camera=dataclasses.replace(
+            world_config.camera, height=int(cfg.image_size[0]), width=int(cfg.image_size[1])))
+    rig = LidarRig(world_config.lidar)
+    sim = ImagineSimulator(model, rig, num_envs, rig.lidar_to_ego, collision_threshold)
+    return sim, world_config
+
+
+class ImagineEnv(DrivingEnv, gym.Env):
+    """``ViDAR-Imagine-v0``. Keywords (all optional, all valid in `gym.make`):
+
+    model: a `ViDAR`, a checkpoint path, or None for `vidar_world.load_pretrained()`.
+    world_config: `WorldConfig` or dict: the SynthTown towns and the LiDAR rig (its `lidar`
+        section fixes N = beams x azimuths); cameras are set to the model's image size.
+    town_seeds, num_scenes: a seed draws town = town_seeds[i] and clip index j < num_scenes.
+    horizon: steps per episode (truncation), default 6 = 3 s; any positive number.
+    action_mode: "normalized" (Box(-1, 1)) or "ego_motion" (physical), see `envs.spaces`.
+    reward_fn, termination_fn: see `envs.rewards` (default progress - collision penalty).
+    bev: add the "bev" uint8 occupancy image to the observation.
+    flat: 1-D "points" [N*3] and "range_image" [beams*azimuths] (for stable-baselines3).
+    collision_threshold: predicted collision when max sigmoid(logit) in the footprint exceeds it.
+    render_mode: "rgb_array" | "rerun" | None; rerun: `RerunLogger.open` keywords.
+    """
+
+    def __init__(self, model=None, world_config=None, *, town_seeds=DEFAULT_TOWN_SEEDS,
+                 num_scenes: int = DEFAULT_NUM_SCENES, horizon: int = DEFAULT_HORIZON, action_mode: str = "normalized",
+                 reward_fn=None, termination_fn=None, bev: bool = False, flat: bool = False, collision_threshold: float = 0.5,
+                 render_mode: str | None = None, rerun: dict | None = None):
+        sim, world_config = build_imagine(model, world_config, 1, collision_threshold)
+        self.model = sim.model
+        self._setup(sim, world_config=world_config, town_seeds=town_seeds, num_scenes=num_scenes,
+                    action_mode=action_mode, horizon=horizon, reward_fn=reward_fn, termination_fn=termination_fn,
+                    bev=bev, flat=flat, render_mode=render_mode, rerun=rerun)
+
+    @property
+    def state(self):
+        """The model's current `BEVState` (batch 1): hand it to `branch_rollout` to plan from here."""
+        return self.core.sim.state
+
+
+def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, lidar_to_ego=None,
+                   collision_threshold: float = 0.5, return_logits: bool = True) -> dict:
+    """Roll out K action sequences of length T from one encoded state, in one batch.
+
+    model: a `ViDAR`; state: `BEVState` of batch 1 (repeated K times) or K;
+    actions: `[K, T, 3]` physical ego-motions `(dx, dy, dyaw)` (tensor or array);
+    directions: `[N, 3]` rig rays (default: the default `WorldConfig` rig).
+    Returns a dict of tensors on the model's device:
+      points `[K, T, N, 3]`, valid `[K, T, N]` bool, logits `[K, T, Z, H, W]` (if return_logits),
+      rewards `[K, T]`, collision `[K, T]` bool, collision_prob `[K, T]`.
+    Rewards: `reward_fn(StepContext)` per (k, t) if given (ego_pose relative to "now"),
+    else the default `ProgressReward` computed in batch. Runs under the caller's grad mode.
+    """
+    from .rewards import ProgressReward
+
+    cfg = model_config(model)
+    device = next(model.parameters()).device
+    a = torch.as_tensor(actions, dtype=torch.float32, device=device)
+    if a.dim() != 3 or a.shape[-1] != 3:
+        raise ValueError(f"branch_rollout: actions must be [K, T, 3], got {tuple(a.shape)}")
+    if not torch.isfinite(a).all():
+        raise ValueError("branch_rollout: actions contain NaN or infinite values")
+    K, T = a.shape[:2]
+    if state.batch_size == 1 and K != 1:
+        state = state.repeat_interleave(K)
+    elif state.batch_size != K:
+        raise ValueError(f"branch_rollout: state has batch {state.batch_size}, expected 1 or K={K}")
+    if lidar_to_ego is None:
+        lidar_to_ego = state.lidar_to_ego[0].detach().cpu().numpy()
+    if directions is None:
+        from vidar_world.world.config import WorldConfig
+        from vidar_world.world.sensors import LidarRig
+
+        directions = LidarRig(WorldConfig().lidar).directions()
+    d = torch.as_tensor(np.asarray(directions), dtype=torch.float32, device=device)
+    fp = torch.as_tensor(footprint_indices(cfg.grid, lidar_to_ego), device=device)
+    pts, val, logs, probs = [], [], [], []
+    for t in range(T):
+        state = model.step(state, a[:, t])
+        logits = model.occupancy(state)
+        p, _, v = model.read_out(logits, d)
+        pts.append(p)
+        val.append(v)
+        probs.append(footprint_occupancy(logits, fp))
+        if return_logits:
+            logs.append(logits)
+    out = {"points": torch.stack(pts, 1), "valid": torch.stack(val, 1), "collision_prob": torch.stack(probs, 1)}
+    out["collision"] = out["collision_prob"] > collision_threshold
+    if return_logits:
+        out["logits"] = torch.stack(logs, 1)
+    if reward_fn is None:
+        r = ProgressReward()
+        out["rewards"] = a[..., 0] * r.progress_scale - r.collision_penalty * out["collision"].float()
+    else:
+        rewards = torch.zeros(K, T)
+        an = a.detach().cpu().numpy().astype(np.float64)
+        for k in range(K):
+            pose = np.eye(4)
+            for t in range(T):
+                pose = apply_action(pose, an[k, t])
+                ctx = StepContext(
+                    step=t + 1, horizon=T, ego_motion=an[k, t], ego_pose=pose.copy(),
+                    points=out["points"][k, t].detach().cpu().numpy(), valid=out["valid"][k, t].cpu().numpy(),
+                    collision=bool(out["collision"][k, t]), collision_prob=float(out["collision_prob"][k, t]),
+                    occupancy=out["logits"][k, t] if return_logits else None, grid=cfg.grid,
+                    lidar_to_ego=np.asarray(lidar_to_ego), imagined=True)
+                rewards[k, t] = float(reward_fn(ctx)[0])
+        out["rewards"] = rewards.to(device)
+    return out
+
+
+__all__ = ["ImagineEnv", "ImagineSimulator", "branch_rollout", "resolve_model", "resample_to_rig", "EGO_MOTION_HIGH"]
