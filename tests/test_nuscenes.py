@@ -1,4 +1,5 @@
 """nuScenes layout: writer -> files -> reader round trips, bad input, resizing, the data-source switch."""
+import dataclasses
 import json
 import os
 
@@ -333,3 +334,67 @@ def test_dataset_from_spec_nuscenes(tmp_path):
         dataset_from_spec(f"nuscenes:{root}", "val", None)
     with pytest.raises(ValueError, match="num_clips"):
         dataset_from_spec("synthtown", "train", None)
+
+
+# ----------------------------------------------------------------------------- real SynthTown clips
+
+TINY_WORLD = {
+    "camera": {"height": 32, "width": 56},
+    "lidar": {"beams": 8, "azimuths": 64},
+    "town": {"grid": 2, "moving_cars": 4},
+    "num_history": 2,
+    "num_future": 3,
+    "clips_per_town": 2,
+}
+
+
+@pytest.fixture(scope="module")
+def synthtown_export(tmp_path_factory):
+    """`vidar-world export-nuscenes` of 3 train + 1 val tiny SynthTown scenes -> (root, WorldConfig)."""
+    from vidar_world.cli import main
+    from vidar_world.config_utils import from_dict
+    from vidar_world.world.config import WorldConfig
+
+    d = tmp_path_factory.mktemp("synthtown")
+    cfg_path = d / "world.json"
+    cfg_path.write_text(json.dumps(TINY_WORLD))
+    root = d / "nuscenes"
+    assert main(["export-nuscenes", "--out", str(root), "--train", "3", "--val", "1", "--config", str(cfg_path), "--no-progress"]) == 0
+    return str(root), from_dict(WorldConfig, TINY_WORLD)
+
+
+def test_roundtrip_synthtown(synthtown_export):
+    from vidar_world.data.dataset import SynthTownDataset
+
+    root, cfg = synthtown_export
+    for split, n in (("train", 3), ("val", 1)):
+        ds = nu.NuScenesDataset(root, VERSION, split, cfg.num_history, cfg.num_future)
+        truth = SynthTownDataset(split, n, cfg)
+        assert len(ds) == n and ds.scene_names == [f"synthtown-{split}-{i:04d}" for i in range(n)]
+        for i in range(n):
+            got, want = ds[i], truth[i]
+            assert want.future_valid.any() and (~want.future_valid).any()  # padding really is dropped and restored
+            assert_same_clip(got, want, min_psnr=32.0)
+            # The logged actions come back exactly enough for true_future to replay them within the kinematic checks.
+            for a in got.actions:
+                g.check_action(a)
+    # LiDAR rings are the beam index of each return.
+    sd = json.load(open(os.path.join(root, VERSION, "sample_data.json")))
+    rec = next(r for r in sd if r["filename"].endswith(".pcd.bin"))
+    raw = nu.read_pcd_bin(os.path.join(root, rec["filename"]))
+    assert set(np.unique(raw[:, 4])) <= set(range(8)) and len(np.unique(raw[:, 4])) > 1
+
+
+def test_dataset_from_spec_both_sources(synthtown_export):
+    from vidar_world.data.dataset import SynthTownDataset
+
+    root, cfg = synthtown_export
+    st = dataset_from_spec("synthtown", "val", 2, cfg)
+    assert isinstance(st, SynthTownDataset) and len(st) == 2
+    ns = dataset_from_spec(f"nuscenes:{root}", "train", 2, cfg)
+    assert len(ns) == 2 and [ns.dataset.windows[i] for i in ns.indices] == [("synthtown-train-0000", 0), ("synthtown-train-0002", 0)]
+    # image size follows the world config, so both sources feed the model alike
+    big = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, height=48, width=84))
+    c = dataset_from_spec(f"nuscenes:{root}:{VERSION}", "val", None, big)[0]
+    assert c.images.shape[2:4] == (48, 84)
+    np.testing.assert_allclose(c.intrinsics, scale_intrinsics(st[0].intrinsics, (32, 56), (48, 84)), rtol=1e-5)

@@ -248,7 +248,39 @@ def export_synthtown(root: str, splits: dict[str, int], version: str = DEFAULT_V
     (default `num_history + num_future`); frames past the history get their
     cameras rendered by the same town. Returns the version folder.
     """
-    raise NotImplementedError  # filled in below once SynthTown is available
+    from tqdm import tqdm
+
+    from vidar_world.data.dataset import SynthTownDataset
+    from vidar_world.world.config import WorldConfig
+
+    config = WorldConfig() if config is None else config
+    H = config.num_history
+    T = H + config.num_future if frames is None else int(frames)
+    if T < H:
+        raise ValueError(f"export_synthtown: frames={T} is fewer than num_history={H}")
+    bad = {k: v for k, v in splits.items() if not isinstance(v, int) or v < 0}
+    if bad:
+        raise ValueError(f"export_synthtown: scene counts must be integers >= 0, got {bad}")
+    bar = tqdm(total=sum(splits.values()), desc=f"export-nuscenes {version}", unit="scene", disable=not progress)
+    with NuScenesWriter(root, version, jpeg_quality, overwrite) as writer:
+        for split, n in splits.items():
+            ds = SynthTownDataset(split, n, config)
+            for i in range(n):
+                seed, index = ds.locate(i)
+                world = ds.town(seed)
+                clip = world.clip(index, H, T - H)
+                t0 = clip.meta["start_time"]
+                future = None
+                if T > H:
+                    future = np.stack([world.render_cameras(clip.ego_poses[k], world.frame_time(t0, k)) for k in range(H, T)])
+                beam = np.arange(world.lidar_rig.num_rays) // world.lidar_rig.shape[1]  # rays are beam-major
+                valid = np.concatenate([clip.history_valid, clip.future_valid])
+                scene = scene_from_clip(clip, f"synthtown-{split}-{i:04d}", future, rings=[beam[v] for v in valid])
+                scene.location = f"synthtown-town-{seed}"
+                writer.add_scene(scene, split)
+                bar.update()
+    bar.close()
+    return writer.vdir
 
 
 # ----------------------------------------------------------------------------- CLI

@@ -1,0 +1,125 @@
+"""Clips/s read from a nuScenes-layout folder (JPEG decode + .pcd.bin + tables), as a table.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_nuscenes.py [--clips 8] [--synthtown 2]
+
+Cases:
+- nuScenes-sized: a synthetic scene with 1600x900 JPEGs (smooth images with
+  sensor noise, about nuScenes' file sizes) and 34,720-point sweeps (nuScenes'
+  mean), read at full size, at 64x112 through the JPEG draft path
+  (`image_size=`), and at full size followed by `resize_clip` (what you would
+  do without the draft path).
+- synthtown-mini: `vidar-world export-nuscenes` output at the world's default
+  64x112 (skipped with `--synthtown 0`).
+
+One process, single-threaded, no DataLoader workers: multiply by workers for a
+loader's throughput when the disk keeps up.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from vidar_world import geometry as g
+from vidar_world.clip import Clip
+from vidar_world.data.nuscenes import NuScenesDataset
+from vidar_world.data.nuscenes_writer import NuScenesWriter, scene_from_clip
+from vidar_world.data.resize import resize_clip
+
+NU_H, NU_W, NU_POINTS = 900, 1600, 34720
+
+
+def ring_rig(h: int, w: int, fov: float = 70.0):
+    """Intrinsics [6, 3, 3] and cam_to_ego [6, 4, 4] of a nuScenes-like 6-camera ring."""
+    f = 0.5 * w / np.tan(np.deg2rad(fov) / 2)
+    K = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
+    Ts = []
+    for yaw in np.deg2rad([0.0, 55.0, -55.0, 180.0, 110.0, -110.0]):
+        T = np.eye(4)
+        T[:3, :3] = np.stack([[np.sin(yaw), -np.cos(yaw), 0], [0, 0, -1], [np.cos(yaw), np.sin(yaw), 0]], axis=1)
+        T[:3, 3] = [1.0 * np.cos(yaw) + 0.5, 0.4 * np.sin(yaw), 1.6]
+        Ts.append(T)
+    return np.repeat(K[None], 6, 0).astype(np.float32), np.stack(Ts).astype(np.float32)
+
+
+def nuscenes_sized_scene(frames: int, seed: int = 0) -> tuple[Clip, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    K, C = ring_rig(NU_H, NU_W)
+    small = rng.uniform(30, 220, (frames * 6, 9, 16, 3))
+    yy, xx = np.linspace(0, 8, NU_H), np.linspace(0, 15, NU_W)
+    imgs = np.empty((frames * 6, NU_H, NU_W, 3), np.uint8)
+    for i, s in enumerate(small):  # bilinear upsampling of a coarse colour field + per-pixel noise
+        y0, x0 = np.floor(yy).astype(int).clip(0, 7), np.floor(xx).astype(int).clip(0, 14)
+        fy, fx = (yy - y0)[:, None, None], (xx - x0)[None, :, None]
+        img = (s[y0][:, x0] * (1 - fy) * (1 - fx) + s[y0 + 1][:, x0] * fy * (1 - fx)
+               + s[y0][:, x0 + 1] * (1 - fy) * fx + s[y0 + 1][:, x0 + 1] * fy * fx)
+        imgs[i] = np.clip(img + rng.normal(0, 3, img.shape), 0, 255)
+    imgs = imgs.reshape(frames, 6, NU_H, NU_W, 3)
+    poses = [np.eye(4)]
+    for _ in range(frames - 1):
+        poses.append(g.apply_action(poses[-1], [4.0, 0.0, 0.02]))
+    pts = rng.normal(0, 15, (frames, NU_POINTS, 3)).astype(np.float32)
+    L = np.eye(4, dtype=np.float32)
+    L[:3, 3] = [0.94, 0.0, 1.84]
+    H = 2
+    clip = Clip(images=imgs[:H], intrinsics=K, cam_to_ego=C, lidar_to_ego=L, ego_poses=np.stack(poses),
+                history_points=pts[:H], history_valid=np.ones(pts[:H].shape[:2], bool), future_points=pts[H:],
+                future_valid=np.ones(pts[H:].shape[:2], bool), actions=g.actions_from_poses(np.stack(poses)).astype(np.float32))
+    return clip, imgs[H:]
+
+
+def time_reads(ds, n: int, post=None) -> float:
+    ds[0]  # warm the page cache and the import paths
+    t = time.perf_counter()
+    for i in range(n):
+        c = ds[i % len(ds)]
+        if post is not None:
+            post(c)
+    return n / (time.perf_counter() - t)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--clips", type=int, default=8, help="clips read per case")
+    ap.add_argument("--synthtown", type=int, default=2, help="SynthTown scenes to export (0 = skip that case)")
+    args = ap.parse_args(argv)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        H, F = 2, 6
+        root = os.path.join(tmp, "nusized")
+        clip, fut = nuscenes_sized_scene(H + F + 2)
+        with NuScenesWriter(root, "v1.0-bench", jpeg_quality=90) as wr:
+            wr.add_scene(scene_from_clip(clip, "bench-0000", fut), "all")
+        jpg = os.path.join(root, "samples", "CAM_FRONT")
+        kb = np.mean([os.path.getsize(os.path.join(jpg, f)) for f in os.listdir(jpg)]) / 1024
+        t = time.perf_counter()
+        full = NuScenesDataset(root, "v1.0-bench", "all", H, F)
+        t_index = time.perf_counter() - t
+        small = NuScenesDataset(root, "v1.0-bench", "all", H, F, image_size=(64, 112))
+        desc = f"1600x900 JPEG ({kb:.0f} KB), {NU_POINTS} pts"
+        rows.append(("nuScenes-sized", desc, "1600x900", time_reads(full, args.clips)))
+        rows.append(("nuScenes-sized", desc, "64x112 (draft)", time_reads(small, args.clips)))
+        rows.append(("nuScenes-sized", desc, "64x112 (full + resize_clip)", time_reads(full, args.clips, lambda c: resize_clip(c, (64, 112)))))
+        if args.synthtown:
+            from vidar_world.data.nuscenes_writer import export_synthtown
+
+            sroot = os.path.join(tmp, "synthtown")
+            export_synthtown(sroot, {"train": args.synthtown}, progress=False)
+            ds = NuScenesDataset(sroot, None, "train", H, F)
+            n_pts = int(ds[0].future_valid.sum(1).mean())
+            rows.append(("synthtown-mini", f"64x112 JPEG, ~{n_pts} pts", "64x112", time_reads(ds, args.clips)))
+    print(f"\nnuScenes-layout read speed: H={H} history frames x 6 cameras + {H + F} LiDAR sweeps per clip, "
+          f"one process, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')} (table index of one scene: {t_index * 1e3:.1f} ms)\n")
+    print("| folder | stored | read as | clips/s | ms/clip |")
+    print("|---|---|---|---:|---:|")
+    for name, desc, size, cps in rows:
+        print(f"| {name} | {desc} | {size} | {cps:.1f} | {1e3 / cps:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
