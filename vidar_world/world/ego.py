@@ -30,12 +30,20 @@ class EgoDriver:
 
     def __init__(self, town: Town, cars: MovingCars, rng: np.random.Generator, t0: float):
         self.town, self.cars, self.rng, self.t0 = town, cars, rng, float(t0)
-        self.route: Route = random_route(town, rng, length=450.0, turn_probs=(0.42, 0.16, 0.42), lane_change_prob=0.4)
+        # Clip starts are biased so that clips often contain a turn (60 %: start 0-12 m before an
+        # intersection) or a lane change (half of the rest): a model that never sees them cannot imagine them.
+        mode = rng.random()
+        gap = float(rng.uniform(0.0, 12.0)) if mode < 0.6 else None
+        lane_change = float(rng.uniform(0.0, 8.0)) if mode >= 0.8 else None
+        # Left turns get more weight: their wider arcs turn less per clip than the tight right turns.
+        self.route: Route = random_route(town, rng, length=450.0, turn_probs=(0.55, 0.1, 0.35), lane_change_prob=0.4,
+                                         start_frac=float(rng.uniform(0.0, 0.4)) if lane_change is not None else None,
+                                         start_gap=gap, first_lane_change=lane_change)
         xy, yaw = self.route.at(0.0)
         # pre-drawn speed schedule (times, targets): independent of the clip length
         n = 16
         self.speed_times = np.cumsum(rng.exponential(3.0, n))
-        targets = rng.uniform(3.0, 13.0, n + 1)
+        targets = rng.uniform(4.0, 13.0, n + 1)
         targets[rng.random(n + 1) < 0.08] = 0.0  # occasional stops
         self.speed_targets = targets
         self.state = np.array([xy[0] + rng.normal(0, 0.15), xy[1] + rng.normal(0, 0.15), yaw + rng.normal(0, 0.03)])

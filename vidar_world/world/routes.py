@@ -68,11 +68,15 @@ def random_route(
     turn_probs=(0.4, 0.2, 0.4),
     lane_change_prob: float = 0.0,
     start_frac: float | None = None,
+    start_gap: float | None = None,
+    first_lane_change: float | None = None,
 ) -> Route:
     """A random route of at least `length` metres, starting on a random lane of a random segment.
 
     `turn_probs` = (left, straight, right) weights at each intersection, renormalised over the exits
-    that exist (no U-turns). `start_frac` in [0, 1) places the start along the first straight part.
+    that exist (no U-turns). `start_frac` in [0, 1) places the start along the first straight part;
+    `start_gap` instead starts that many metres before the first intersection's turn entry.
+    `first_lane_change`: begin a lane change this many metres after the start (first segment only).
     """
     G, lanes = town.grid, town.cfg.lanes
     e = town.half_width + 1.0  # turns start a metre before the crossing road's curb line
@@ -90,16 +94,19 @@ def random_route(
         seg = np.linalg.norm(pb - pa)
         d = (pb - pa) / seg
         r = _right(d)
-        straight0 = e + (frac * (seg - 2 * e) if first else 0.0)
         straight1 = seg - e
+        straight0 = e
+        if first:
+            straight0 = e + frac * (seg - 2 * e) if start_gap is None else max(e, straight1 - float(start_gap))
         lane_out = lane
-        if lanes > 1 and rng.random() < lane_change_prob and straight1 - straight0 > 30:
+        forced = first and first_lane_change is not None and straight1 - straight0 > first_lane_change + 22
+        if lanes > 1 and (forced or (rng.random() < lane_change_prob and straight1 - straight0 > 30)):
             lane_out = lane + (1 if lane == 0 else -1 if lane == lanes - 1 else int(rng.choice([-1, 1])))
         ss = np.arange(straight0, straight1, 0.5)
         o_in, o_out = town.lane_offset(lane), town.lane_offset(lane_out)
         if lane_out != lane:
-            span = rng.uniform(20.0, 30.0)
-            t0 = rng.uniform(straight0, max(straight0, straight1 - span - 2.0))
+            span = rng.uniform(20.0, 30.0) if not forced else min(rng.uniform(12.0, 20.0), straight1 - straight0 - first_lane_change - 2)
+            t0 = straight0 + first_lane_change if forced else rng.uniform(straight0, max(straight0, straight1 - span - 2.0))
             off = o_in + (o_out - o_in) * _smoothstep((ss - t0) / span)
         else:
             off = np.full(len(ss), o_in)
