@@ -398,3 +398,31 @@ def test_dataset_from_spec_both_sources(synthtown_export):
     c = dataset_from_spec(f"nuscenes:{root}:{VERSION}", "val", None, big)[0]
     assert c.images.shape[2:4] == (48, 84)
     np.testing.assert_allclose(c.intrinsics, scale_intrinsics(st[0].intrinsics, (32, 56), (48, 84)), rtol=1e-5)
+
+
+def test_imagine_env_from_nuscenes_history(synthtown_export):
+    """`ViDAR-Imagine-v0` started from a clip read out of a nuScenes folder (resized to the model's size)."""
+    import gymnasium as gym
+    import torch
+
+    import vidar_world  # noqa: F401  (registers the ids)
+    from vidar_world.model import ViDAR, preset
+
+    root, cfg = synthtown_export
+    clip = nu.NuScenesDataset(root, VERSION, "val", num_history=2, num_future=0)[0]
+    torch.manual_seed(0)
+    model = ViDAR(preset("tiny"))
+    size = tuple(preset("tiny").image_size)
+    assert size != clip.images.shape[2:4]  # the env must resize
+    env = gym.make("ViDAR-Imagine-v0", model=model, world_config=TINY_WORLD)
+    obs, info = env.reset(seed=0, options={"history": clip})
+    assert obs["valid"].any() and np.all(np.isfinite(obs["points"]))
+    with torch.no_grad():
+        batch = collate([resize_clip(clip, size)])
+        batch.images = batch.images.contiguous()  # as the env does: the encoder views need contiguous images
+        want = model.occupancy(model.encode_batch(batch))
+        got = model.occupancy(env.unwrapped.state)
+    torch.testing.assert_close(got, want)
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    assert np.isfinite(reward) and obs["points"].shape == (8 * 64, 3)
+    env.close()
