@@ -153,6 +153,9 @@ class Policy:
     def reset(self, seed: int | None = None) -> None:
         pass
 
+    def start_episode(self, env, info: dict) -> None:
+        """Called after `env.reset` with its info (planners seed their history here)."""
+
     def act(self, obs: dict, env=None) -> np.ndarray:
         raise NotImplementedError
 
@@ -174,6 +177,10 @@ class RecedingHorizon(Policy):
     def reset(self, seed: int | None = None) -> None:
         self.planner.reset(seed)
         self.last = None
+
+    def start_episode(self, env, info: dict) -> None:
+        if hasattr(self.make_objective, "start_episode"):
+            self.make_objective.start_episode(env, info)
 
     def act(self, obs: dict, env=None) -> np.ndarray:
         t0 = time.perf_counter()

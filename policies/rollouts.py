@@ -73,18 +73,22 @@ def chain_poses(pose: np.ndarray, actions: np.ndarray) -> np.ndarray:
     return out
 
 
-def imagination_rollout(model, state, with_points: bool = False) -> RolloutFn:
+def imagination_rollout(model, state, with_points: bool = False, directions=None) -> RolloutFn:
     """Plan inside the ViDAR model: one batched `branch_rollout` per call.
 
     `state` is the encoded BEVState of the current history (batch 1). Returns
     the logits (cheap; the cost reads them) and, with `with_points`, the
-    read-out clouds too.
+    read-out clouds too (along `directions [N, 3]`, default the default rig).
     """
     from vidar_world.envs.imagine import branch_rollout
 
+    # the cost reads the logits only: without points, read out a single ray (the argmax
+    # read-out of the full rig at K x T would cost more than the decoder)
+    directions = directions if with_points else np.array([[1.0, 0.0, 0.0]])
+
     def rollout(actions: torch.Tensor) -> dict:
         with torch.no_grad():
-            out = branch_rollout(model, state, torch.as_tensor(actions, dtype=torch.float32))
+            out = branch_rollout(model, state, torch.as_tensor(actions, dtype=torch.float32), directions=directions)
         res = {"logits": out["logits"]}
         if with_points:
             res["points"], res["valid"] = out["points"], out["valid"]
