@@ -149,6 +149,7 @@ class ImagineSimulator:
     def start(self, rows, clips, worlds) -> Frame:
         rows = np.asarray(rows, dtype=np.int64)
         batch = collate(clips).to(self.device)
+        batch.images = batch.images.contiguous()  # collate permutes to [B, H, 6, 3, h, w]; keep the encoder's views valid
         self._splice(rows, self.model.encode_batch(batch))
         pts, val = zip(*[resample_to_rig(c.history_points[-1], c.history_valid[-1], self.rig) for c in clips])
         b = len(rows)

@@ -86,7 +86,8 @@ class RerunHook:
         core = env.core
         obs, info = core.last_obs[row], core.last_info[row]
         step = self._offset + int(core.t[row])
-        key = "pred" if core.sim.imagined else "true"
+        # imagined steps are "pred"; the observed sweep of a reset and SynthTown's ray casts are "true"
+        key = "pred" if core.sim.imagined and core.t[row] > 0 else "true"
         scalars = {k: v for k, v in info.items() if k in ("progress", "collision_penalty", "collision_prob")}
         occ = core.last_occupancy[row]
         self.logger.log_step(

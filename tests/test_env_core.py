@@ -1,0 +1,382 @@
+"""ViDAR-Imagine-v0 and SynthTown-v0 as single envs: checkers, determinism, actions, bad input, rewards, render.
+
+A tiny randomly initialised model and a small rig (8 x 32 rays) keep this fast;
+the shipped checkpoint is exercised in test_env_pretrained.py.
+"""
+import dataclasses
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+import vidar_world  # noqa: F401  (registers the ids)
+from vidar_world.envs import rewards as R
+from vidar_world.envs import spaces as S
+from vidar_world.envs.imagine import branch_rollout, resample_to_rig
+from vidar_world.envs.wrappers import DiscreteAction, KinematicAction, arc_motion
+from vidar_world.geometry import EGO_MOTION_HIGH, EGO_MOTION_LOW, ForecastGrid
+from vidar_world.model import ViDAR, preset
+
+TOWN = (1_000_000,)
+WC = {"camera": {"height": 32, "width": 48}, "lidar": {"beams": 8, "azimuths": 32}}
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return ViDAR(preset("tiny")).eval()
+
+
+def make_imagine(model, **kw):
+    kw = {"world_config": WC, "town_seeds": TOWN, "horizon": 2, **kw}
+    return gym.make("ViDAR-Imagine-v0", model=model, **kw)
+
+
+def make_truth(**kw):
+    kw = {"world_config": WC, "town_seeds": TOWN, "horizon": 2, **kw}
+    return gym.make("SynthTown-v0", **kw)
+
+
+def no_warnings():
+    ctx = warnings.catch_warnings()
+    ctx.__enter__()
+    warnings.simplefilter("error")
+    return ctx
+
+
+# ------------------------------------------------------------------ registration and checkers
+def test_registered_ids_and_module_form(model):
+    assert "ViDAR-Imagine-v0" in gym.registry and "SynthTown-v0" in gym.registry
+    spec = gym.spec("ViDAR-Imagine-v0")
+    assert spec.vector_entry_point.endswith("imagine_vector_entry_point")
+    env = gym.make("vidar_world:SynthTown-v0", world_config=WC, town_seeds=TOWN)
+    assert env.unwrapped.spec.id == "SynthTown-v0"
+
+
+def test_default_model_is_the_shipped_checkpoint_or_a_clear_error():
+    from vidar_world.checkpoints import DEFAULT_CHECKPOINT
+
+    if DEFAULT_CHECKPOINT.is_file():
+        pytest.skip("the shipped checkpoint exists (covered by test_env_pretrained.py)")
+    with pytest.raises(FileNotFoundError, match="checkpoint"):
+        gym.make("ViDAR-Imagine-v0")
+
+
+@pytest.mark.parametrize("render_mode", [None, "rgb_array", "rerun"])
+def test_gymnasium_check_env_imagine(model, tmp_path, render_mode):
+    env = make_imagine(model, bev=True, render_mode=render_mode, rerun={"path": str(tmp_path / "c.rrd")})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped)  # also re-makes the env in every declared render mode
+        env.reset(seed=3)  # the passive checker of gym.make's wrappers must stay silent too
+        env.step(env.action_space.sample())
+    env.close()
+
+
+@pytest.mark.parametrize("render_mode", [None, "rgb_array", "rerun"])
+def test_gymnasium_check_env_synthtown(tmp_path, render_mode):
+    env = make_truth(bev=True, render_mode=render_mode, rerun={"path": str(tmp_path / "t.rrd")})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped)
+        env.reset(seed=3)
+        env.step(env.action_space.sample())
+    env.close()
+
+
+def test_sb3_check_env_both(model):
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    for env in (make_imagine(model, flat=True), make_truth(flat=True)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            sb3_check(env.unwrapped)
+
+
+# ------------------------------------------------------------------ spaces, determinism, same scene
+def test_observation_layout(model):
+    env = make_imagine(model, bev=True)
+    obs, info = env.reset(seed=0)
+    assert set(obs) == {"points", "valid", "range_image", "bev"}
+    assert obs["points"].shape == (256, 3) and obs["range_image"].shape == (8, 32) and obs["bev"].shape == (16, 16, 1)
+    assert env.observation_space.contains(obs)
+    # range image = norm of the points, ray b * azimuths + a at [b, a]; invalid rays are zero
+    np.testing.assert_allclose(obs["range_image"].ravel(), np.linalg.norm(obs["points"], axis=1), rtol=1e-6)
+    assert np.all(obs["points"][obs["valid"] == 0] == 0)
+    world = vidar_world.envs.core.get_world(TOWN[0], env.unwrapped.core.world_config)
+    np.testing.assert_allclose(env.unwrapped.lidar_to_ego, world.lidar_to_ego)
+    obs, *_ = env.step(np.zeros(3, np.float32))
+    assert env.observation_space.contains(obs)
+
+
+def test_same_seed_same_obs_and_rewards(model):
+    env = make_imagine(model, horizon=3)
+    runs = []
+    for _ in range(2):
+        obs, _ = env.reset(seed=7)
+        out = [obs]
+        for a in ([0.2, 0.0, 0.1], [0.5, -0.2, -0.3]):
+            o, r, *_ = env.step(np.array(a, np.float32))
+            out += [o, r]
+        runs.append(out)
+    for x, y in zip(*runs):
+        if isinstance(x, dict):
+            for k in x:
+                np.testing.assert_array_equal(x[k], y[k])
+        else:
+            assert x == y
+    other, info = env.reset(seed=8)
+    assert not np.array_equal(other["points"], runs[0][0]["points"])
+
+
+def test_same_seed_same_scene_in_both_envs(model):
+    im, tr = make_imagine(model), make_truth()
+    for seed in (0, 5):
+        o1, i1 = im.reset(seed=seed)
+        o2, i2 = tr.reset(seed=seed)
+        assert (i1["town_seed"], i1["scene_index"]) == (i2["town_seed"], i2["scene_index"])
+        np.testing.assert_array_equal(o1["points"], o2["points"])  # reset: the observed current sweep
+        a = np.array([0.1, 0.05, -0.2], np.float32)
+        _, _, _, _, j1 = im.step(a)
+        _, _, _, _, j2 = tr.step(a)
+        np.testing.assert_allclose(j1["ego_pose"], j2["ego_pose"])
+        assert j1["time"] == j2["time"]
+
+
+def test_synthtown_step_is_the_true_future(model):
+    """Logged actions in physical units replay SynthTown's logged future exactly."""
+    env = make_truth(action_mode="ego_motion", horizon=3)
+    obs, info = env.reset(seed=2)
+    world = env.unwrapped.world
+    clip = world.clip(info["scene_index"], num_history=2, num_future=3)
+    for k in range(3):
+        obs, *_ = env.step(clip.future_actions[k])
+        np.testing.assert_array_equal(obs["points"], np.where(clip.future_valid[k][:, None], clip.future_points[k], 0))
+        np.testing.assert_array_equal(obs["valid"].astype(bool), clip.future_valid[k])
+
+
+# ------------------------------------------------------------------ actions
+def test_action_mapping_is_linear_and_invertible():
+    np.testing.assert_allclose(S.normalized_to_ego_motion([-1, -1, -1]), EGO_MOTION_LOW)
+    np.testing.assert_allclose(S.normalized_to_ego_motion([1, 1, 1]), EGO_MOTION_HIGH)
+    np.testing.assert_allclose(S.normalized_to_ego_motion([0, 0, 0]), (EGO_MOTION_LOW + EGO_MOTION_HIGH) / 2)
+    m = np.array([[3.0, -0.5, 0.2], [0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(S.normalized_to_ego_motion(S.ego_motion_to_normalized(m)), m, atol=1e-12)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros(2), "shape"), (np.zeros((1, 3)), "shape"), (np.array([np.nan, 0, 0]), "NaN"),
+    (np.array([0, np.inf, 0]), "NaN or infinite"), ("left", "float"),
+])
+def test_bad_actions_raise(model, bad, match):
+    for env in (make_imagine(model), make_truth()):
+        env.reset(seed=0)
+        with pytest.raises(ValueError, match=match):
+            env.unwrapped.step(bad)
+
+
+def test_out_of_bounds_actions_are_clipped_and_reported(model):
+    env = make_imagine(model)
+    env.reset(seed=0)
+    _, _, _, _, info = env.unwrapped.step(np.array([2.0, -3.0, 0.5]))
+    assert info["action_clipped"] is True
+    np.testing.assert_allclose(info["action_requested"], [2.0, -3.0, 0.5])
+    np.testing.assert_allclose(info["ego_motion"], S.normalized_to_ego_motion([1.0, -1.0, 0.5]))
+    _, _, _, _, info = env.unwrapped.step(np.array([0.5, 0.0, 0.0]))
+    assert info["action_clipped"] is False
+    phys = make_truth(action_mode="ego_motion")
+    phys.reset(seed=0)
+    _, _, _, _, info = phys.unwrapped.step(np.array([25.0, 0.0, -2.0]))
+    assert info["action_clipped"] and np.allclose(info["ego_motion"], [EGO_MOTION_HIGH[0], 0, EGO_MOTION_LOW[2]])
+    with pytest.raises(ValueError, match="action_mode"):
+        make_truth(action_mode="speed")
+
+
+def test_step_before_reset_raises(model):
+    with pytest.raises(RuntimeError, match="reset"):
+        make_imagine(model).unwrapped.step(np.zeros(3))
+
+
+def test_wrappers_kinematic_and_discrete():
+    np.testing.assert_allclose(arc_motion(8.0, 0.0), [4.0, 0.0, 0.0])
+    m = arc_motion(8.0, 0.3)
+    assert m[2] == pytest.approx(0.3) and m[1] > 0 and np.hypot(m[0], m[1]) < 4.0  # chord shorter than the arc
+    env = KinematicAction(make_truth(action_mode="ego_motion"))
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([0.0, 0.0]))  # 10 m/s, no steering
+    np.testing.assert_allclose(info["ego_motion"], [5.0, 0.0, 0.0], atol=1e-6)
+    env = DiscreteAction(make_truth())  # normalised base env: the wrapper converts
+    env.reset(seed=0)
+    dyaw = [env.step(a)[4]["ego_motion"][2] for a in (0, 1, 2)]
+    assert dyaw[0] == pytest.approx(0.25, abs=1e-6) and dyaw[1] == pytest.approx(0, abs=1e-6) and dyaw[2] == pytest.approx(-0.25, abs=1e-6)
+    with pytest.raises(ValueError, match="left"):
+        env.step(3)
+
+
+# ------------------------------------------------------------------ history clips in options
+def test_history_option_matches_the_seeded_draw(model):
+    env = make_imagine(model)
+    obs, info = env.reset(seed=4)
+    a = np.array([0.3, 0.0, 0.1], np.float32)
+    o1, r1, *_ = env.step(a)
+    world = vidar_world.envs.core.get_world(info["town_seed"], env.unwrapped.core.world_config)
+    clip = world.clip(info["scene_index"], num_history=2, num_future=0)
+    obs2, _ = env.reset(options={"history": clip})
+    np.testing.assert_array_equal(obs["points"], obs2["points"])
+    o2, r2, *_ = env.step(a)
+    np.testing.assert_array_equal(o1["points"], o2["points"])
+    assert r1 == r2
+
+
+def test_malformed_history_raises(model):
+    env = make_imagine(model)
+    env.reset(seed=0)
+    world = vidar_world.envs.core.get_world(TOWN[0], env.unwrapped.core.world_config)
+    clip = world.clip(1, num_history=2, num_future=0)
+    with pytest.raises(ValueError, match="expected a vidar_world.clip.Clip"):
+        env.reset(options={"history": {"images": clip.images}})
+    with pytest.raises(ValueError, match="Clip.images"):
+        env.reset(options={"history": dataclasses.replace(clip, images=clip.images[:, :5])})
+    bad = dataclasses.replace(clip, intrinsics=clip.intrinsics.copy())
+    bad.intrinsics[0, 0, 0] = np.nan
+    with pytest.raises(ValueError, match="intrinsics.*NaN"):
+        env.reset(options={"history": bad})
+    with pytest.raises(ValueError, match="unknown key"):
+        env.reset(options={"histroy": clip})
+    # another image size is resized to the model's (vidar_world.data.resize)
+    big = dataclasses.replace(clip, images=np.repeat(np.repeat(clip.images, 2, axis=2), 2, axis=3))
+    big.intrinsics = clip.intrinsics * np.array([2, 2, 1], np.float32)[:, None]
+    obs, _ = env.reset(options={"history": big})
+    assert env.observation_space.contains(obs)
+    # SynthTown-v0 can only continue a SynthTown clip
+    tr = make_truth()
+    with pytest.raises(ValueError, match="SynthTown clip"):
+        tr.reset(options={"history": dataclasses.replace(clip, meta={})})
+
+
+# ------------------------------------------------------------------ rewards and termination
+def test_default_reward_terms_and_predicted_collision(model):
+    env = make_imagine(model, action_mode="ego_motion", horizon=3)
+    env.reset(seed=0)
+    _, r, term, trunc, info = env.step(np.array([6.0, 0.0, 0.0]))
+    assert info["progress"] == pytest.approx(0.6)
+    assert r == pytest.approx(info["progress"] + info["collision_penalty"])
+    assert info["predicted_collision"] == (info["collision_prob"] > 0.5) and term == info["predicted_collision"]
+    # a threshold the tiny model always exceeds: every step is a predicted collision
+    env = make_imagine(model, action_mode="ego_motion", collision_threshold=1e-6)
+    env.reset(seed=0)
+    _, r, term, trunc, info = env.step(np.array([6.0, 0.0, 0.0]))
+    assert info["predicted_collision"] and term and not trunc
+    assert r == pytest.approx(0.6 - 1.0) and info["collision_penalty"] == -1.0
+
+
+def test_custom_reward_and_termination(model):
+    seen = []
+
+    def reward_fn(ctx: R.StepContext):
+        seen.append(ctx)
+        return -float(abs(ctx.ego_motion[2])), {"steer_cost": -float(abs(ctx.ego_motion[2]))}
+
+    env = make_imagine(model, action_mode="ego_motion", reward_fn=reward_fn, termination_fn=lambda ctx: ctx.step >= 1)
+    env.reset(seed=0)
+    _, r, term, trunc, info = env.step(np.array([4.0, 0.0, 0.3]))
+    assert r == pytest.approx(-0.3) and info["steer_cost"] == pytest.approx(-0.3) and term and not trunc
+    ctx = seen[0]
+    assert ctx.imagined and ctx.occupancy.shape == (4, 16, 16) and ctx.points.shape == (256, 3)
+    tr = make_truth(reward_fn=reward_fn)
+    tr.reset(seed=0)
+    tr.step(np.zeros(3))
+    assert not seen[-1].imagined and seen[-1].occupancy is None
+    with pytest.raises(ValueError, match="callable"):
+        make_truth(reward_fn=3)
+
+
+def test_horizon_truncates(model):
+    env = make_imagine(model, horizon=3, termination_fn=R.never_terminate)
+    env.reset(seed=0)
+    flags = [env.step(np.zeros(3, np.float32))[3] for _ in range(3)]
+    assert flags == [False, False, True]
+    with pytest.raises(ValueError, match="horizon"):
+        make_truth(horizon=0)
+
+
+def test_footprint_indices_against_a_slow_reference():
+    grid = ForecastGrid(bev_size=16, z_bins=4)
+    L = np.eye(4)
+    L[:3, 3] = (0.9, 0.0, 1.8)
+    fp = R.EgoFootprint()
+    got = set(R.footprint_indices(grid, L, fp).tolist())
+    want = set()
+    for k in range(grid.z_bins):
+        zc = grid.z_min + (k + 0.5) * grid.cell_z + 1.8
+        for i in range(grid.bev_size):
+            for j in range(grid.bev_size):
+                x0, y0 = -grid.xy_range + i * grid.cell_xy + 0.9, -grid.xy_range + j * grid.cell_xy
+                overlap = x0 < fp.x_max and x0 + grid.cell_xy > fp.x_min and y0 < fp.half_width and y0 + grid.cell_xy > -fp.half_width
+                if overlap and fp.z_low <= zc <= fp.z_high + 1e-9:
+                    want.add((k * 16 + i) * 16 + j)
+    assert got == want and len(got) > 0
+    logits = torch.full((2, 4, 16, 16), -5.0)
+    logits[1].view(-1)[sorted(got)[0]] = 5.0
+    p = R.footprint_occupancy(logits, torch.as_tensor(sorted(got)))
+    assert p[0] < 0.01 and p[1] > 0.99
+
+
+def test_resample_to_rig_identity_and_foreign_cloud():
+    from vidar_world.world.config import LidarConfig
+    from vidar_world.world.sensors import LidarRig
+
+    rig = LidarRig(LidarConfig(beams=8, azimuths=32))
+    d = rig.directions()
+    rng = np.random.default_rng(0)
+    r = rng.uniform(2, 40, len(d))
+    v = rng.random(len(d)) > 0.2
+    pts = (d * r[:, None]).astype(np.float32)
+    p2, v2 = resample_to_rig(pts, v, rig)
+    np.testing.assert_array_equal(v2, v)
+    np.testing.assert_array_equal(p2[v], pts[v])
+    # two returns near one ray: the nearer one is kept
+    q = np.stack([d[5] * 10.0, d[5] * 3.0]).astype(np.float32)
+    p3, v3 = resample_to_rig(q, np.ones(2, bool), rig)
+    assert v3.sum() == 1 and v3[5] and np.allclose(p3[5], d[5] * 3.0, atol=1e-5)
+
+
+# ------------------------------------------------------------------ render and branching
+def test_render_rgb_and_rerun(model, tmp_path):
+    env = make_imagine(model, render_mode="rgb_array")
+    env.reset(seed=0)
+    img = env.render()
+    assert img.shape == (256, 256, 3) and img.dtype == np.uint8 and (img[..., 0] > 200).any()  # the red ego box
+    path = tmp_path / "env.rrd"
+    env = make_imagine(model, render_mode="rerun", rerun={"path": str(path)})
+    env.reset(seed=0)
+    assert env.render() is None
+    env.step(np.zeros(3, np.float32))
+    env.render()
+    env.close()
+    from vidar_world.viz.rerun_log import read_rrd_summary
+
+    summary = read_rrd_summary(path)
+    assert any("lidar/pred" in k for k in summary) and any("lidar/true" in k for k in summary)
+
+
+def test_branch_rollout_matches_stepping_the_env(model):
+    env = make_imagine(model, action_mode="ego_motion", horizon=4, termination_fn=R.never_terminate)
+    env.reset(seed=1)
+    state = env.unwrapped.state
+    acts = torch.tensor([[[4.0, 0.0, 0.0], [4.0, 0.0, 0.1]], [[2.0, 0.5, -0.2], [1.0, 0.0, 0.0]], [[8.0, 0, 0], [8.0, 0, 0]]])
+    rig_dirs = env.unwrapped.core.sim.directions
+    out = branch_rollout(model, state, acts, directions=rig_dirs)
+    assert out["points"].shape == (3, 2, 256, 3) and out["valid"].shape == (3, 2, 256)
+    assert out["logits"].shape == (3, 2, 4, 16, 16) and out["rewards"].shape == (3, 2)
+    for t in range(2):
+        obs, r, _, _, info = env.step(acts[1, t].numpy())
+        v = out["valid"][1, t].numpy()
+        np.testing.assert_array_equal(obs["valid"].astype(bool), v)
+        np.testing.assert_allclose(obs["points"][v], out["points"][1, t].numpy()[v], atol=1e-4)
+        assert float(out["rewards"][1, t]) == pytest.approx(r, abs=1e-5)
+    with pytest.raises(ValueError, match=r"\[K, T, 3\]"):
+        branch_rollout(model, state, torch.zeros(3, 3))
