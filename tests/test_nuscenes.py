@@ -350,7 +350,7 @@ TINY_WORLD = {
 
 @pytest.fixture(scope="module")
 def synthtown_export(tmp_path_factory):
-    """`vidar-world export-nuscenes` of 3 train + 1 val tiny SynthTown scenes -> (root, WorldConfig)."""
+    """`vidar-world export-nuscenes` of 3 train + 1 val tiny SynthTown scenes (16 keyframes) -> (root, WorldConfig)."""
     from vidar_world.cli import main
     from vidar_world.config_utils import from_dict
     from vidar_world.world.config import WorldConfig
@@ -359,7 +359,7 @@ def synthtown_export(tmp_path_factory):
     cfg_path = d / "world.json"
     cfg_path.write_text(json.dumps(TINY_WORLD))
     root = d / "nuscenes"
-    assert main(["export-nuscenes", "--out", str(root), "--train", "3", "--val", "1", "--config", str(cfg_path), "--no-progress"]) == 0
+    assert main(["export-nuscenes", "--out", str(root), "--train", "3", "--val", "1", "--test", "0", "--config", str(cfg_path), "--no-progress"]) == 0
     return str(root), from_dict(WorldConfig, TINY_WORLD)
 
 
@@ -370,9 +370,10 @@ def test_roundtrip_synthtown(synthtown_export):
     for split, n in (("train", 3), ("val", 1)):
         ds = nu.NuScenesDataset(root, VERSION, split, cfg.num_history, cfg.num_future)
         truth = SynthTownDataset(split, n, cfg)
-        assert len(ds) == n and ds.scene_names == [f"synthtown-{split}-{i:04d}" for i in range(n)]
+        per_scene = 16 - (cfg.num_history + cfg.num_future) + 1
+        assert len(ds) == n * per_scene and ds.scene_names == [f"synthtown-{split}-{i:04d}" for i in range(n)]
         for i in range(n):
-            got, want = ds[i], truth[i]
+            got, want = ds[i * per_scene], truth[i]  # a scene's first window is the dataset's clip
             assert want.future_valid.any() and (~want.future_valid).any()  # padding really is dropped and restored
             assert_same_clip(got, want, min_psnr=32.0)
             # The logged actions come back exactly enough for true_future to replay them within the kinematic checks.
@@ -392,7 +393,7 @@ def test_dataset_from_spec_both_sources(synthtown_export):
     st = dataset_from_spec("synthtown", "val", 2, cfg)
     assert isinstance(st, SynthTownDataset) and len(st) == 2
     ns = dataset_from_spec(f"nuscenes:{root}", "train", 2, cfg)
-    assert len(ns) == 2 and [ns.dataset.windows[i] for i in ns.indices] == [("synthtown-train-0000", 0), ("synthtown-train-0002", 0)]
+    assert len(ns) == 2 and [ns.dataset.windows[i] for i in ns.indices] == [("synthtown-train-0000", 0), ("synthtown-train-0002", 11)]
     # image size follows the world config, so both sources feed the model alike
     big = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, height=48, width=84))
     c = dataset_from_spec(f"nuscenes:{root}:{VERSION}", "val", None, big)[0]

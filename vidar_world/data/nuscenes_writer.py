@@ -33,6 +33,7 @@ from vidar_world.geometry import KEYFRAME_DT
 
 DEFAULT_VERSION = "v1.0-synthtown-mini"
 BASE_TIMESTAMP_US = 1_600_000_000_000_000  # 2020-09-13: nuScenes-like Unix microseconds
+DEFAULT_FRAMES = 16  # keyframes per exported scene (8 s): room for 6 history + 6 future frames, as evaluate's longest
 EMPTY_TABLES = ("category", "attribute", "visibility", "instance", "sample_annotation")
 
 
@@ -245,8 +246,9 @@ def export_synthtown(root: str, splits: dict[str, int], version: str = DEFAULT_V
 
     Scene i of a split is clip i of `SynthTownDataset(split, n, config)` (same
     town seeds, so the splits stay disjoint), extended to `frames` keyframes
-    (default `num_history + num_future`); frames past the history get their
-    cameras rendered by the same town. Returns the version folder.
+    (default `max(DEFAULT_FRAMES, num_history + num_future)`); frames past the
+    history get their cameras rendered by the same town. The reader's first
+    window of a scene is that dataset clip. Returns the version folder.
     """
     from tqdm import tqdm
 
@@ -255,7 +257,7 @@ def export_synthtown(root: str, splits: dict[str, int], version: str = DEFAULT_V
 
     config = WorldConfig() if config is None else config
     H = config.num_history
-    T = H + config.num_future if frames is None else int(frames)
+    T = max(DEFAULT_FRAMES, H + config.num_future) if frames is None else int(frames)
     if T < H:
         raise ValueError(f"export_synthtown: frames={T} is fewer than num_history={H}")
     bad = {k: v for k, v in splits.items() if not isinstance(v, int) or v < 0}
@@ -291,7 +293,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--version", default=DEFAULT_VERSION, help=f"version folder name (default {DEFAULT_VERSION})")
     parser.add_argument("--train", type=int, default=8, help="number of train scenes (default 8)")
     parser.add_argument("--val", type=int, default=2, help="number of val scenes (default 2)")
-    parser.add_argument("--frames", type=int, default=None, help="keyframes per scene (default num_history + num_future)")
+    parser.add_argument("--test", type=int, default=2, help="number of test scenes (default 2; `vidar-world evaluate` reads test)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help=f"keyframes per scene (default max({DEFAULT_FRAMES}, num_history + num_future))")
     parser.add_argument("--config", default=None, help="WorldConfig as a JSON file (default: the CPU default world)")
     parser.add_argument("--jpeg-quality", type=int, default=95)
     parser.add_argument("--overwrite", action="store_true", help="replace an existing <out>/<version>")
@@ -306,9 +310,9 @@ def run(args) -> int:
 
         with open(args.config) as f:
             config = from_dict(WorldConfig, json.load(f))
-    splits = {k: v for k, v in (("train", args.train), ("val", args.val)) if v > 0}
+    splits = {k: v for k, v in (("train", args.train), ("val", args.val), ("test", args.test)) if v > 0}
     if not splits:
-        raise SystemExit("export-nuscenes: nothing to export (--train 0 --val 0)")
+        raise SystemExit("export-nuscenes: nothing to export (--train 0 --val 0 --test 0)")
     vdir = export_synthtown(args.out, splits, args.version, config, args.frames, args.jpeg_quality, args.overwrite, not args.no_progress)
     print(f"wrote {sum(splits.values())} scenes ({', '.join(f'{k}: {v}' for k, v in splits.items())}) to {vdir}")
     return 0
