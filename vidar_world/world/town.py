@@ -236,7 +236,9 @@ def build_town(seed: int, cfg: TownConfig) -> Town:
                         mb.add(v, f, BUILDING, np.clip(color * 0.9, 0, 1))
                 else:  # a small park
                     for _ in range(rng.integers(1, 4)):
-                        add_tree(rng.uniform(px0 + 2, px1 - 2), rng.uniform(py0 + 2, py1 - 2), scale=rng.uniform(1.0, 1.5))
+                        tx = rng.uniform(px0 + 2, px1 - 2) if px1 - px0 > 4 else (px0 + px1) / 2
+                        ty = rng.uniform(py0 + 2, py1 - 2) if py1 - py0 > 4 else (py0 + py1) / 2
+                        add_tree(tx, ty, scale=rng.uniform(1.0, 1.5))
 
     # Street furniture and parked cars along every road segment, both curbs.
     parked = []

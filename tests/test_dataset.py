@@ -1,0 +1,123 @@
+"""SynthTownDataset, the clip cache, and the world-demo / make-cache commands."""
+import json
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from vidar_world import cli
+from vidar_world.clip import collate
+from vidar_world.config_utils import from_dict
+from vidar_world.data import cache as cache_mod
+from vidar_world.data.cache import CACHE_VERSION, CacheError, ClipCache, config_hash, load_clip, save_clip
+from vidar_world.data.dataset import SPLIT_SEED_BASE, SynthTownDataset
+from vidar_world.world.config import WorldConfig
+from vidar_world.world.synthtown import SynthTown
+
+SMALL = {"camera": {"height": 16, "width": 28}, "lidar": {"azimuths": 64}, "clips_per_town": 3, "num_future": 3}
+
+
+def small_cfg(**over):
+    d = json.loads(json.dumps(SMALL))
+    d.update(over)
+    return from_dict(WorldConfig, d)
+
+
+def same_clip(a, b):
+    keys = ("images", "intrinsics", "cam_to_ego", "lidar_to_ego", "ego_poses", "history_points", "history_valid",
+            "future_points", "future_valid", "actions")
+    return all(getattr(a, k).dtype == getattr(b, k).dtype and np.array_equal(getattr(a, k), getattr(b, k)) for k in keys) and a.meta == b.meta
+
+
+def test_dataset_items_splits_and_lru(monkeypatch):
+    cfg = small_cfg()
+    ds = SynthTownDataset("val", 7, cfg)
+    assert len(ds) == 7
+    assert [ds.locate(i) for i in (0, 2, 3, 6)] == [(1_000_000, 0), (1_000_000, 2), (1_000_001, 0), (1_000_002, 0)]
+    built = []
+    orig = SynthTown.__init__
+
+    def counting(self, seed, config=None):
+        built.append(seed)
+        orig(self, seed, config)
+
+    monkeypatch.setattr(SynthTown, "__init__", counting)
+    clips = [ds[i] for i in range(7)]
+    assert built == [1_000_000, 1_000_001, 1_000_002]  # each town built once
+    assert same_clip(clips[4], SynthTown(1_000_001, cfg).clip(1))
+    assert same_clip(ds[-1], clips[6])
+    with pytest.raises(IndexError):
+        ds[7]
+    batch = collate(clips[:2])
+    assert batch.images.shape == (2, 2, 6, 3, 16, 28) and batch.future_points.shape == (2, 3, 32 * 64, 3)
+    loader = torch.utils.data.DataLoader(ds, batch_size=2, collate_fn=collate)
+    assert next(iter(loader)).batch_size == 2
+
+
+def test_splits_use_disjoint_seeds():
+    cfg = small_cfg()
+    seeds = {s: {SynthTownDataset(s, 10_000, cfg).locate(i)[0] for i in (0, 9_999)} for s in SPLIT_SEED_BASE}
+    lo_hi = sorted((min(v), max(v)) for v in seeds.values())
+    assert all(a[1] < b[0] for a, b in zip(lo_hi, lo_hi[1:]))
+    with pytest.raises(ValueError, match="split"):
+        SynthTownDataset("training", 3)
+    with pytest.raises(ValueError, match="num_clips"):
+        SynthTownDataset("train", -1)
+
+
+def test_cache_roundtrip_stale_and_corrupt(tmp_path):
+    cfg = small_cfg()
+    ds = SynthTownDataset("test", 2, cfg, cache_dir=str(tmp_path))
+    c0 = ds[0]
+    path = ds.cache.path(*ds.locate(0))
+    assert path.exists() and path.suffix == ".npz"
+    assert f"synthtown-v{CACHE_VERSION}-{config_hash(cfg)}" in str(path)
+    again = SynthTownDataset("test", 2, cfg, cache_dir=str(tmp_path))[0]
+    assert same_clip(c0, again)
+    # another config lives in another folder
+    assert ClipCache(tmp_path, small_cfg(num_future=2)).dir != ds.cache.dir
+    # corrupt file -> clear error from load_clip, regenerated (with a warning) by the dataset
+    path.write_bytes(b"not a zip file")
+    with pytest.raises(CacheError, match="corrupt"):
+        load_clip(path)
+    with pytest.warns(RuntimeWarning, match="corrupt"):
+        regen = SynthTownDataset("test", 2, cfg, cache_dir=str(tmp_path))[0]
+    assert same_clip(c0, regen)
+    # stale stamp (e.g. an older CACHE_VERSION) -> regenerated, never returned
+    wrong = SynthTown(ds.locate(0)[0], cfg).clip(1)  # a different clip, written under item 0's name
+    save_clip(path, wrong, {**ds.cache.stamp(*ds.locate(0)), "cache_version": CACHE_VERSION - 1})
+    with pytest.raises(CacheError, match="stale"):
+        load_clip(path, ds.cache.stamp(*ds.locate(0)))
+    with pytest.warns(RuntimeWarning, match="stale"):
+        regen = SynthTownDataset("test", 2, cfg, cache_dir=str(tmp_path))[0]
+    assert same_clip(c0, regen)
+    with pytest.raises(FileNotFoundError):
+        load_clip(tmp_path / "missing.npz")
+    assert not list(ds.cache.dir.glob("*.tmp.npz"))  # atomic writes leave no temporaries
+
+
+def test_make_cache_and_world_demo_commands(tmp_path, capsys):
+    cfg_json = json.dumps(SMALL)
+    assert cli.main(["make-cache", "--split", "val", "--num-clips", "2", "--cache-dir", str(tmp_path / "c"), "--config", cfg_json]) == 0
+    out = capsys.readouterr().out
+    assert "2 clips" in out
+    files = list((tmp_path / "c").glob("synthtown-v*/*.npz"))
+    assert len(files) == 2
+    assert cli.main(["world-demo", "--seed", "1", "--out", str(tmp_path / "d"), "--config", cfg_json]) == 0
+    png = tmp_path / "d" / "synthtown_seed1_clip0.png"
+    assert png.exists() and png.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="unknown"):
+        cli.main(["make-cache", "--num-clips", "1", "--cache-dir", str(tmp_path), "--config", '{"camera": {"hight": 3}}'])
+
+
+def test_benchmark_script_runs(tmp_path):
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, str(root / "benchmarks" / "bench_world.py"), "--clips", "2", "--small"],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    for word in ("camera", "lidar", "clips/s", "cached clip"):
+        assert word in r.stdout, r.stdout
