@@ -50,12 +50,15 @@ def main(argv: list[str] | None = None):
     if model is None:
         return None
     world = world_for_model(model, args.seed, lidar=args.lidar or ((16, 128) if args.tiny else None))
-    clip = world.clip(args.index)
+    from vidar_world.demo import pick_clip
+
+    index = pick_clip(world, yaw_step=args.yaw_step, speed=args.speed) if args.index is None else args.index
+    clip = world.clip(index)
     name = "random tiny model" if args.tiny else (args.checkpoint or "shipped default")
     return run_counterfactual(
         model, world, clip, args.out, yaw_step=args.yaw_step, speed=args.speed, rerun_sink=args.rerun,
         rerun_url=args.rerun_url, color_by=args.color_by, log_occupancy=args.occupancy,
-        title=f"{name}: town {world.seed} clip {args.index}; imagined (top) vs SynthTown truth (bottom); x forward = up, y left = left",
+        title=f"{name}: town {world.seed} clip {index}; imagined (top) vs SynthTown truth (bottom); x forward = up, y left = left",
     )
 
 

@@ -79,6 +79,8 @@ class CounterfactualResult:
     clip: object = None
     logits: np.ndarray | None = None  # [K, T, Z, H, W]
     timings: dict = field(default_factory=dict)
+    true_collision: np.ndarray | None = None  # [K, T] bool: the ego box hits something in SynthTown
+    imagined_collision_prob: np.ndarray | None = None  # [K, T]: predicted occupancy in the ego footprint
 
     @property
     def num_steps(self) -> int:
@@ -130,7 +132,34 @@ def imagine_and_compare(model, world, clip, actions: np.ndarray, names=BRANCHES,
         pred_points=pred, pred_valid=pvalid, true_points=tp, true_valid=tv, rewards=rewards, cd=cd,
         lidar_to_ego=np.asarray(clip.lidar_to_ego, np.float64), clip=clip, logits=logits,
         timings={"imagine_s": t1 - t0, "true_future_s": t2 - t1},
+        true_collision=branch_collisions(world, clip, actions),
+        imagined_collision_prob=_numpy(out.get("collision_prob")),
     )
+
+
+def branch_collisions(world, clip, actions: np.ndarray) -> np.ndarray:
+    """`[K, T]` bool: does the ego box collide in the true world at each step of each branch?"""
+    H = clip.num_history
+    start, t0 = np.asarray(clip.ego_poses[H - 1]), float(clip.meta["start_time"])
+    return np.array([[world.collides(P, world.frame_time(t0, H + t)) for t, P in enumerate(poses_from_actions(a, start)[1:])]
+                     for a in actions])
+
+
+def pick_clip(world, start: int = 0, tries: int = 30, yaw_step: float = 0.12, speed: float | None = None) -> int:
+    """The first clip index >= `start` whose left, straight and right branches all stay collision-free
+    in the true world (so that the three futures are drivable and differ); `start` if none does."""
+    H, F = world.config.num_history, world.config.num_future
+    for index in range(start, start + tries):
+        poses, acts, t0 = world.ego_trajectory(index, H + F)
+        v = float(np.clip(acts[H - 2, 0], 3.0, 8.0)) if speed is None and H > 1 else (speed or 5.0)
+        ok = True
+        for a in branch_actions(v, steps=F, yaw_step=yaw_step):
+            if any(world.collides(P, world.frame_time(t0, H + t)) for t, P in enumerate(poses_from_actions(a, poses[H - 1])[1:])):
+                ok = False
+                break
+        if ok:
+            return index
+    return start
 
 
 # -- outputs ------------------------------------------------------------------------------
@@ -141,6 +170,12 @@ def cd_table(result: CounterfactualResult) -> str:
     for t in range(result.num_steps):
         rows.append(f"| {(t + 1) * KEYFRAME_DT:.1f} | " + " | ".join(f"{result.cd[k, t]:.3f}" for k in range(len(result.names))) + " |")
     rows.append("| mean | " + " | ".join(f"{np.nanmean(result.cd[k]):.3f}" for k in range(len(result.names))) + " |")
+    if result.true_collision is not None:
+        first = lambda c: f"{(np.argmax(c) + 1) * KEYFRAME_DT:.1f} s" if c.any() else "none"
+        rows.append("| true collision | " + " | ".join(first(result.true_collision[k]) for k in range(len(result.names))) + " |")
+    if result.imagined_collision_prob is not None:
+        rows.append("| max imagined collision prob | "
+                    + " | ".join(f"{result.imagined_collision_prob[k].max():.2f}" for k in range(len(result.names))) + " |")
     return "\n".join(rows)
 
 
@@ -184,6 +219,8 @@ def write_png(result: CounterfactualResult, path: str | Path, title: str = "", e
             ax = fig.add_subplot(gs[row, k])
             cloud = _to_now_lidar(result, k, t, pts[k, t][val[k, t]])
             label = f"{name}: {what} at {(t + 1) * KEYFRAME_DT:.1f} s" + (f", CD {result.cd[k, t]:.2f} m²" if row == 0 else "")
+            if row == 1 and result.true_collision is not None and result.true_collision[k].any():
+                label += f", collides at {(np.argmax(result.true_collision[k]) + 1) * KEYFRAME_DT:.1f} s"
             plot_bev(ax, cloud, color_by="height", extent=extent, ego=True, title=label, s=1.0)
             # plot_bev puts y on the horizontal axis (inverted, +y to the left) and x up: plot (y, x).
             ax.plot(track[:, 1], track[:, 0], "-", color=color, lw=2.5, zorder=5)
@@ -277,7 +314,8 @@ def run_counterfactual(model, world, clip, out_dir, *, yaw_step: float = 0.12, s
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     parser.add_argument("--seed", type=int, default=None, help="SynthTown town seed (default: the test split's first)")
-    parser.add_argument("--index", type=int, default=0, help="clip index within the town (default: 0)")
+    parser.add_argument("--index", type=int, default=None,
+                        help="clip index within the town (default: the first whose three branches are collision-free in truth)")
     parser.add_argument("--yaw-step", type=float, default=0.12, help="heading change per 0.5 s step of the turns, rad")
     parser.add_argument("--speed", type=float, default=None, help="metres per 0.5 s step (default: from the history)")
     parser.add_argument("--rerun", choices=("file", "spawn", "grpc", "none"), default="file",
@@ -332,7 +370,11 @@ def run(args) -> int:
     if model is None:
         return 1
     world = world_for_model(model, args.seed)
-    clip = world.clip(args.index)
+    index = pick_clip(world, yaw_step=args.yaw_step, speed=args.speed) if args.index is None else args.index
+    clip = world.clip(index)
+    name = args.checkpoint or "shipped default (vidar_world/assets/vidar_default.pt)"
     run_counterfactual(model, world, clip, args.out, yaw_step=args.yaw_step, speed=args.speed, rerun_sink=args.rerun,
-                       rerun_url=args.rerun_url, color_by=args.color_by, log_occupancy=args.occupancy)
+                       rerun_url=args.rerun_url, color_by=args.color_by, log_occupancy=args.occupancy,
+                       title=f"{name}: town {world.seed} clip {index}; imagined (top) vs SynthTown truth (bottom); "
+                             "x forward = up, y left = left")
     return 0
