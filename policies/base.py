@@ -166,25 +166,41 @@ class RecedingHorizon(Policy):
     `make_objective(obs, env) -> objective` builds the objective from the current
     situation (for imagination: encode the current camera history; for the true
     simulator: the env's world, pose and time). Each `act` plans T steps and
-    returns the first action; the rest warm-starts the next plan.
+    returns the first action; the rest warm-starts the next plan. With
+    `replan_every = n` the first n actions of a plan are executed before the
+    next plan (n times cheaper; the camera history is still recorded every step).
     """
 
-    def __init__(self, planner: SamplingPlanner, make_objective: Callable, name: str = "planner"):
+    def __init__(self, planner: SamplingPlanner, make_objective: Callable, name: str = "planner", replan_every: int = 1):
+        if int(replan_every) < 1 or int(replan_every) > planner.cfg.horizon:
+            raise ValueError(f"RecedingHorizon: replan_every must be in [1, horizon={planner.cfg.horizon}], got {replan_every}")
         self.planner, self.make_objective, self.name = planner, make_objective, name
+        self.replan_every = int(replan_every)
         self.last: PlanResult | None = None
         self.plan_seconds: list[float] = []
+        self._queue: list[np.ndarray] = []
 
     def reset(self, seed: int | None = None) -> None:
         self.planner.reset(seed)
         self.last = None
+        self._queue = []
 
     def start_episode(self, env, info: dict) -> None:
         if hasattr(self.make_objective, "start_episode"):
             self.make_objective.start_episode(env, info)
 
     def act(self, obs: dict, env=None) -> np.ndarray:
+        if hasattr(self.make_objective, "observe"):  # e.g. record this step's cameras, planned or not
+            self.make_objective.observe(env)
+        if self._queue:  # replan_every > 1: keep executing the last plan
+            return self._queue.pop(0)
         t0 = time.perf_counter()
         objective = self.make_objective(obs, env)
         self.last = self.planner.plan(objective)
         self.plan_seconds.append(time.perf_counter() - t0)
+        if self.replan_every > 1:
+            self._queue = [a.copy() for a in self.last.actions[1:self.replan_every]]
+            # the warm start must begin after the executed actions
+            w = self.planner.warm
+            self.planner.warm = torch.cat([w[self.replan_every - 1:], w[-1:].expand(self.replan_every - 1, 3)], 0)
         return self.last.actions[0].copy()

@@ -83,6 +83,9 @@ class ImaginationObjective:
         self.history.start_episode(env, info)
         self.cost = OccupancyCost(self.grid, env.unwrapped.lidar_to_ego, self.cost_cfg, self.footprint)
 
+    def observe(self, env) -> None:
+        self.history.observe(env)
+
     def __call__(self, obs, env):
         self.history.observe(env)
         state = self.history.encode(env)

@@ -1,0 +1,213 @@
+"""Planning and learning in imagination, scored in the true world.
+
+Every policy drives the same `SynthTown-v0` episodes (same seeds -> same
+scenes) with ego-motion actions:
+- scripted baselines: straight, left, right (constant actions), lane keeping from the cloud;
+- `cem_imagined` / `mppi_imagined`: the sampling planner in the ViDAR model's
+  imagination (each plan: encode the last 2 camera frames, one batched
+  `branch_rollout` of K sequences x T steps per iteration, cost from the
+  predicted occupancy);
+- `cem_truth`: the same planner and cost with the true simulator as its model
+  (SynthTown's obstacle boxes and collision check): the upper bound;
+- `ppo_imagined`: stable-baselines3 PPO trained only in `ViDAR-Imagine-v0`
+  (vector env, one batched forward for all envs), then scored here.
+
+An episode succeeds when it drives `--steps` steps without a true collision.
+Prints a Markdown table (success, collisions, progress, time per plan) and
+writes it to `--out`/mbrl_table.md with the per-episode rows in mbrl_results.json.
+
+    python examples/mbrl_rollouts.py --checkpoint runs/cpu/last.pt      # or the shipped one (default)
+    python examples/mbrl_rollouts.py --checkpoint random-tiny --episodes 1 --steps 4 --ppo-steps 64   # smoke
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ALL = ("straight", "left", "right", "lane_keeping", "cem_imagined", "mppi_imagined", "cem_truth", "ppo_imagined")
+DEFAULT = ("straight", "left", "right", "lane_keeping", "cem_imagined", "cem_truth", "ppo_imagined")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", default="pretrained",
+                   help="checkpoint path, 'pretrained' (vidar_world.load_pretrained()) or 'random-tiny' (untrained, smoke runs)")
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--steps", type=int, default=10, help="steps of 0.5 s per episode")
+    p.add_argument("--seed", type=int, default=0, help="episode i uses env seed seed + i; planners and PPO are seeded from it")
+    p.add_argument("--policies", default=",".join(DEFAULT), help=f"comma list from {','.join(ALL)}")
+    p.add_argument("--samples", type=int, default=16, help="K sequences per planner iteration")
+    p.add_argument("--horizon", type=int, default=4, help="T planning steps of 0.5 s")
+    p.add_argument("--iterations", type=int, default=2)
+    p.add_argument("--elites", type=int, default=4)
+    p.add_argument("--replan-every", type=int, default=1, help="execute this many actions of each plan")
+    p.add_argument("--ppo-steps", type=int, default=1024, help="PPO environment steps in imagination")
+    p.add_argument("--ppo-envs", type=int, default=8)
+    p.add_argument("--ppo-azimuths", type=int, default=128, help="LiDAR azimuths of the imagined training env (read-out cost)")
+    p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
+    p.add_argument("--out", default="out/mbrl")
+    return p.parse_args(argv)
+
+
+def load_model(spec: str):
+    if spec == "random-tiny":
+        from vidar_world.model.config import preset
+        from vidar_world.model.vidar import ViDAR
+
+        torch.manual_seed(0)
+        return ViDAR(preset("tiny")).eval()
+    if spec == "pretrained":
+        import vidar_world
+
+        return vidar_world.load_pretrained().eval()
+    if not Path(spec).exists():
+        raise FileNotFoundError(f"--checkpoint {spec}: no such file (or use 'pretrained' / 'random-tiny')")
+    from vidar_world.checkpoints import load_model as load
+
+    return load(spec).eval()
+
+
+def make_policies(names, model, args, world_config):
+    from vidar_world import policies as P
+    from vidar_world.policies.imagination import ImaginationObjective, TruthObjective
+
+    grid = model.config.grid
+    pc = P.PlannerConfig(num_samples=args.samples, horizon=args.horizon, iterations=args.iterations,
+                         num_elites=args.elites, seed=args.seed)
+    lidar_height = float(world_config.lidar.mount[2])
+    out = {}
+    for n in names:
+        if n == "straight":
+            out[n] = P.straight()
+        elif n == "left":
+            out[n] = P.left()
+        elif n == "right":
+            out[n] = P.right()
+        elif n == "lane_keeping":
+            out[n] = P.LaneKeepingPolicy(lidar_height=lidar_height)
+        elif n == "cem_imagined":
+            out[n] = P.RecedingHorizon(P.CEMPlanner(pc), ImaginationObjective(model), n, args.replan_every)
+        elif n == "mppi_imagined":
+            out[n] = P.RecedingHorizon(P.MPPIPlanner(pc), ImaginationObjective(model), n, args.replan_every)
+        elif n == "cem_truth":
+            out[n] = P.RecedingHorizon(P.CEMPlanner(pc), TruthObjective(grid), n, args.replan_every)
+        elif n == "ppo_imagined":
+            out[n] = None  # trained below
+        else:
+            raise ValueError(f"--policies: unknown policy {n!r}; known: {', '.join(ALL)}")
+    return out
+
+
+def train_ppo(model, args, world_config, lidar_height):
+    """PPO in imagination only: `ViDAR-Imagine-v0` vector env, sector features, default reward (progress - predicted collision)."""
+    import dataclasses
+
+    from stable_baselines3 import PPO
+
+    from vidar_world.envs.sb3 import make_sb3_vec_env
+    from vidar_world.policies.learned import SB3Policy, make_feature_vec_env
+
+    wc = dataclasses.replace(world_config, lidar=dataclasses.replace(world_config.lidar, azimuths=args.ppo_azimuths))
+    venv = make_sb3_vec_env("ViDAR-Imagine-v0", num_envs=args.ppo_envs, model=model, world_config=wc, horizon=args.steps)
+    venv.seed(args.seed + 10_000)  # training scenes: other seeds than the scored episodes
+    venv = make_feature_vec_env(venv, lidar_height)
+    n_steps = max(8, args.ppo_steps // args.ppo_envs // 2)
+    agent = PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=min(64, n_steps * args.ppo_envs), n_epochs=4,
+                learning_rate=3e-4, gamma=0.95, seed=args.seed, device="cpu", verbose=0)
+    t0 = time.perf_counter()
+    agent.learn(total_timesteps=args.ppo_steps)
+    seconds = time.perf_counter() - t0
+    venv.close()
+    return SB3Policy(agent, lidar_height), seconds
+
+
+def run_episode(env, policy, seed: int, steps: int, bar=None):
+    obs, info = env.reset(seed=seed)
+    policy.reset(seed)
+    policy.start_episode(env, info)
+    progress, collided, n = 0.0, False, 0
+    plan_before = len(getattr(policy, "plan_seconds", []))
+    t0 = time.perf_counter()
+    for n in range(1, steps + 1):
+        action = policy.act(obs, env)
+        obs, reward, terminated, truncated, info = env.step(action)
+        progress += float(info["ego_motion"][0])
+        if bar is not None:
+            bar.update(1)
+        if info["collision"]:
+            collided = True
+            break
+    if bar is not None and n < steps:
+        bar.update(steps - n)
+    plans = getattr(policy, "plan_seconds", [])[plan_before:]
+    return {"seed": seed, "steps": n, "collision": collided, "success": (not collided) and n == steps,
+            "progress_m": progress, "seconds": time.perf_counter() - t0,
+            "plan_s": float(np.mean(plans)) if plans else 0.0}
+
+
+def table(rows_by_policy: dict, args, extra: dict) -> str:
+    lines = [
+        f"| policy | success | collisions | progress (m), mean | progress per episode (m; x = collision) | time per plan (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, rows in rows_by_policy.items():
+        succ = sum(r["success"] for r in rows)
+        coll = sum(r["collision"] for r in rows)
+        prog = np.mean([r["progress_m"] for r in rows])
+        per = " ".join(f"{r['progress_m']:.1f}{'x' if r['collision'] else ''}" for r in rows)
+        plan = np.mean([r["plan_s"] for r in rows])
+        lines.append(f"| {name} | {succ}/{len(rows)} | {coll} | {prog:.1f} | {per} | {plan:.2f} |" if plan else
+                     f"| {name} | {succ}/{len(rows)} | {coll} | {prog:.1f} | {per} | - |")
+    notes = (f"\n{args.episodes} episodes x {args.steps} steps (0.5 s) in SynthTown-v0, env seeds {args.seed}..{args.seed + args.episodes - 1}; "
+             f"planners K={args.samples} x T={args.horizon}, {args.iterations} iterations, replan every {args.replan_every}; "
+             f"checkpoint {args.checkpoint}.")
+    if "ppo_seconds" in extra:
+        notes += f" PPO: {args.ppo_steps} imagined steps ({args.ppo_envs} envs) in {extra['ppo_seconds']:.0f} s."
+    notes += f" Total {extra['total_seconds']:.0f} s, {args.threads} torch threads."
+    return "\n".join(lines) + "\n" + notes + "\n"
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(max(1, args.threads))
+    from tqdm import tqdm
+
+    import vidar_world  # noqa: F401  (registers the envs)
+    from vidar_world.envs.core import default_world_config
+    from vidar_world.envs.synthtown_env import SynthTownEnv
+
+    t_start = time.perf_counter()
+    names = [n.strip() for n in args.policies.split(",") if n.strip()]
+    model = load_model(args.checkpoint)
+    world_config = default_world_config(model.config.image_size)
+    # episodes end at the first true collision (the env's default termination)
+    env = SynthTownEnv(world_config=world_config, action_mode="ego_motion", horizon=args.steps)
+    policies = make_policies(names, model, args, world_config)
+    extra = {}
+    if "ppo_imagined" in policies:
+        print(f"training PPO in imagination: {args.ppo_steps} steps on {args.ppo_envs} envs ...", flush=True)
+        policies["ppo_imagined"], extra["ppo_seconds"] = train_ppo(model, args, world_config, float(world_config.lidar.mount[2]))
+    results = {}
+    with tqdm(total=len(policies) * args.episodes * args.steps, desc="mbrl", unit="step") as bar:
+        for name, pol in policies.items():
+            bar.set_postfix_str(name)
+            results[name] = [run_episode(env, pol, args.seed + i, args.steps, bar) for i in range(args.episodes)]
+    extra["total_seconds"] = time.perf_counter() - t_start
+    md = table(results, args, extra)
+    print(md)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "mbrl_table.md").write_text(md)
+    (out / "mbrl_results.json").write_text(json.dumps({"args": vars(args), "results": results, **extra}, indent=1))
+    print(f"wrote {out / 'mbrl_table.md'} and {out / 'mbrl_results.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
