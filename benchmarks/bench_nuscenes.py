@@ -12,11 +12,13 @@ Cases:
   64x112 (skipped with `--synthtown 0`).
 
 One process, single-threaded, no DataLoader workers: multiply by workers for a
-loader's throughput when the disk keeps up.
+loader's throughput when the disk keeps up. A last line times building the
+table index on trainval-shaped tables (`--index-scenes`), with and without the cache.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import tempfile
@@ -72,6 +74,39 @@ def nuscenes_sized_scene(frames: int, seed: int = 0) -> tuple[Clip, np.ndarray]:
     return clip, imgs[H:]
 
 
+def trainval_like_tables(vdir: str, scenes: int, samples: int = 40, records_per_sample: int = 78) -> int:
+    """Tables only (no files) shaped like nuScenes: 40 keyframes a scene and ~78 sample_data records per
+    keyframe (6 cameras at 12 Hz, LiDAR at 20 Hz, 5 radars at 13 Hz); 850 scenes = v1.0-trainval's 2.6 M."""
+    from vidar_world.clip import CAMERA_NAMES
+    from vidar_world.data.nuscenes_writer import token
+
+    channels = list(CAMERA_NAMES) + ["LIDAR_TOP"] + [f"RADAR_{i}" for i in range(5)]
+    sensor = [{"token": token("s", c), "channel": c, "modality": "camera" if c.startswith("CAM") else c.split("_")[0].lower()} for c in channels]
+    cal = [{"token": token("cs", c), "sensor_token": token("s", c), "translation": [1.0, 0.0, 1.5], "rotation": [1.0, 0, 0, 0],
+            "camera_intrinsic": [[1266.0, 0, 816.0], [0, 1266.0, 491.0], [0, 0, 1]] if c.startswith("CAM") else []} for c in channels]
+    scene, sample, sd, ego = [], [], [], []
+    pose = {"translation": [100.0, 200.0, 0.0], "rotation": [1.0, 0.0, 0.0, 0.0]}
+    for s in range(scenes):
+        toks = [token("smp", s, k) for k in range(samples)]
+        scene.append({"token": token("sc", s), "name": f"scene-{s:04d}", "log_token": "", "nbr_samples": samples,
+                      "first_sample_token": toks[0], "last_sample_token": toks[-1], "description": ""})
+        for k, t in enumerate(toks):
+            sample.append({"token": t, "timestamp": 10**15 + k * 500_000, "scene_token": token("sc", s),
+                           "prev": toks[k - 1] if k else "", "next": toks[k + 1] if k + 1 < samples else ""})
+            for r in range(records_per_sample):
+                c = channels[r % len(channels)]
+                et = token("ep", s, k, r)
+                ego.append({"token": et, "timestamp": 10**15 + k * 500_000 + r, **pose})
+                sd.append({"token": token("sd", s, k, r), "sample_token": t, "ego_pose_token": et, "calibrated_sensor_token": token("cs", c),
+                           "timestamp": 10**15 + k * 500_000 + r, "fileformat": "jpg", "is_key_frame": r < len(channels),
+                           "height": 900, "width": 1600, "filename": f"samples/{c}/{s}_{k}_{r}.jpg", "prev": "", "next": ""})
+    os.makedirs(vdir, exist_ok=True)
+    for name, recs in (("scene", scene), ("sample", sample), ("sample_data", sd), ("ego_pose", ego), ("calibrated_sensor", cal), ("sensor", sensor)):
+        with open(os.path.join(vdir, f"{name}.json"), "w") as f:
+            json.dump(recs, f)
+    return len(sd)
+
+
 def time_reads(ds, n: int, post=None) -> float:
     ds[0]  # warm the page cache and the import paths
     t = time.perf_counter()
@@ -86,6 +121,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--clips", type=int, default=8, help="clips read per case")
     ap.add_argument("--synthtown", type=int, default=2, help="SynthTown scenes to export (0 = skip that case)")
+    ap.add_argument("--index-scenes", type=int, default=85, help="scenes of the table-index case (850 = v1.0-trainval; 0 = skip)")
     args = ap.parse_args(argv)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -112,12 +148,30 @@ def main(argv=None) -> int:
             ds = NuScenesDataset(sroot, None, "train", H, F)
             n_pts = int(ds[0].future_valid.sum(1).mean())
             rows.append(("synthtown-mini", f"64x112 JPEG, ~{n_pts} pts", "64x112", time_reads(ds, args.clips)))
+        if args.index_scenes:
+            from vidar_world.data.nuscenes import NuScenesIndex
+
+            vdir = os.path.join(tmp, "tables", "v1.0-trainval")
+            n_sd = trainval_like_tables(vdir, args.index_scenes)
+            mb = sum(os.path.getsize(os.path.join(vdir, f)) for f in os.listdir(vdir)) / 2**20
+            t = time.perf_counter()
+            NuScenesIndex.load(os.path.dirname(vdir), "v1.0-trainval", os.path.join(tmp, "cache"))
+            t_build = time.perf_counter() - t
+            t = time.perf_counter()
+            NuScenesIndex.load(os.path.dirname(vdir), "v1.0-trainval", os.path.join(tmp, "cache"))
+            t_cached = time.perf_counter() - t
+            index_row = (args.index_scenes, n_sd, mb, t_build, t_cached)
     print(f"\nnuScenes-layout read speed: H={H} history frames x 6 cameras + {H + F} LiDAR sweeps per clip, "
           f"one process, OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')} (table index of one scene: {t_index * 1e3:.1f} ms)\n")
     print("| folder | stored | read as | clips/s | ms/clip |")
     print("|---|---|---|---:|---:|")
     for name, desc, size, cps in rows:
         print(f"| {name} | {desc} | {size} | {cps:.1f} | {1e3 / cps:.0f} |")
+    if args.index_scenes:
+        n, n_sd, mb, tb, tc = index_row
+        print(f"\nTable index: {n} scenes x 40 keyframes, {n_sd:,} sample_data records ({mb:.0f} MB of JSON): "
+              f"parse + index {tb:.1f} s, from the index cache {tc:.2f} s "
+              f"(v1.0-trainval is 850 scenes, ~2.6 M records: scale the first number by about {850 / n:.0f}).")
     return 0
 
 

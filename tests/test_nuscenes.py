@@ -427,3 +427,21 @@ def test_imagine_env_from_nuscenes_history(synthtown_export):
     obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
     assert np.isfinite(reward) and obs["points"].shape == (8 * 64, 3)
     env.close()
+
+
+def test_index_cache_is_reused_and_invalidated(tmp_path):
+    root = write_synthetic(tmp_path / "ns", [synthetic_clip(8)])
+    cache = str(tmp_path / "cache")
+    a = nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3, cache_dir=cache)
+    files = os.listdir(cache)
+    assert len(files) == 1 and files[0].startswith(f"nuscenes-index-{VERSION}-")
+    b = nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3, cache_dir=cache)
+    assert b.index.keyframe_data == a.index.keyframe_data and len(os.listdir(cache)) == 1
+    np.testing.assert_array_equal(a[0].future_points, b[0].future_points)
+    # Editing a table makes a new cache entry (the stale one is never read).
+    scene_json = os.path.join(root, VERSION, "scene.json")
+    scenes = json.load(open(scene_json))
+    scenes[0]["name"] = "renamed"
+    json.dump(scenes, open(scene_json, "w"))
+    c = nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3, cache_dir=cache)
+    assert c.scene_names == ["renamed"] and len(os.listdir(cache)) == 2

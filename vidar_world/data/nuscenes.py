@@ -46,8 +46,10 @@ not copied here); for `v1.0-mini`, "train"/"val" mean "mini_train"/"mini_val".
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import pickle
 from dataclasses import dataclass
 
 import numpy as np
@@ -289,6 +291,31 @@ class NuScenesIndex:
                 tok = samples[tok]["next"]
             self.scenes[s["name"]] = Scene(s["token"], s["name"], tuple(chain))
 
+    @classmethod
+    def load(cls, root: str, version: str | None = None, cache_dir: str | None = None) -> "NuScenesIndex":
+        """The index, from `cache_dir` when a copy built from the same table files (path, size, mtime) is there.
+
+        Parsing v1.0-trainval's tables takes about a minute and several GB; the
+        reduced index is a few tens of MB and loads in a second.
+        """
+        if cache_dir is None:
+            return cls(root, version)
+        root = os.path.abspath(root)
+        vdir = os.path.join(root, resolve_version(root, version))
+        stamp = [vdir] + [(n, os.stat(os.path.join(vdir, f"{n}.json")).st_size, os.stat(os.path.join(vdir, f"{n}.json")).st_mtime_ns)
+                          for n in REQUIRED_TABLES if os.path.isfile(os.path.join(vdir, f"{n}.json"))]
+        key = hashlib.md5(repr(stamp).encode()).hexdigest()[:16]
+        path = os.path.join(cache_dir, f"nuscenes-index-{os.path.basename(vdir)}-{key}.pkl")
+        if os.path.isfile(path):
+            with open(path, "rb") as f:
+                return pickle.load(f)  # our own cache file, written below
+        index = cls(root, version)
+        os.makedirs(cache_dir, exist_ok=True)
+        with open(path + ".tmp", "wb") as f:
+            pickle.dump(index, f, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(path + ".tmp", path)
+        return index
+
     def sensor_file(self, sample_token: str, channel: str, scene: Scene) -> SensorFile:
         f = self.keyframe_data.get((sample_token, channel))
         if f is None:
@@ -332,6 +359,7 @@ class NuScenesDataset(torch.utils.data.Dataset):
         image_size: `(h, w)` to decode images at (intrinsics scaled to match), None = as stored.
         skip_short: skip scenes with fewer than `num_history + num_future` keyframes
             instead of raising `ValueError`.
+        cache_dir: keep the parsed table index there (`NuScenesIndex.load`), None = parse every time.
 
     Item `i` is the `i`-th window over the split's scenes in table order.
     Missing or broken files raise when the clip that needs them is read, naming
@@ -348,12 +376,13 @@ class NuScenesDataset(torch.utils.data.Dataset):
         stride: int = 1,
         image_size: tuple[int, int] | None = None,
         skip_short: bool = False,
+        cache_dir: str | None = None,
     ):
         if num_history < 1 or num_future < 0 or stride < 1:
             raise ValueError(f"NuScenesDataset: need num_history >= 1, num_future >= 0, stride >= 1; got {num_history}, {num_future}, {stride}")
         if image_size is not None and (len(image_size) != 2 or min(image_size) <= 0):
             raise ValueError(f"NuScenesDataset: image_size must be (h, w) > 0, got {image_size}")
-        self.index = NuScenesIndex(root, version)
+        self.index = NuScenesIndex.load(root, version, cache_dir)
         self.root, self.version = self.index.root, self.index.version
         self.num_history, self.num_future, self.stride = num_history, num_future, stride
         self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))

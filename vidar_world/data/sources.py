@@ -52,7 +52,7 @@ def dataset_from_spec(spec: str, split: str, num_clips: int | None, world_config
         world_config: WorldConfig; gives num_history / num_future (and SynthTown's world).
             For nuScenes it also gives the image size (`camera.height, camera.width`)
             unless `image_size` is passed, so both sources feed the model the same size.
-        cache_dir: SynthTown's on-disk clip cache (ignored for nuScenes).
+        cache_dir: SynthTown's on-disk clip cache; for nuScenes, where the parsed table index is kept.
         image_size: `(h, w)` for nuScenes images; None = world_config's, or as stored.
     """
     kind, opts = parse_spec(spec)
@@ -70,7 +70,7 @@ def dataset_from_spec(spec: str, split: str, num_clips: int | None, world_config
     H, F = (2, 6) if world_config is None else (world_config.num_history, world_config.num_future)
     if image_size is None and world_config is not None:
         image_size = (world_config.camera.height, world_config.camera.width)
-    ds = NuScenesDataset(opts["root"], opts["version"], split, H, F, image_size=image_size)
+    ds = NuScenesDataset(opts["root"], opts["version"], split, H, F, image_size=image_size, cache_dir=cache_dir)
     if num_clips is None or num_clips >= len(ds):
         return ds
     return torch.utils.data.Subset(ds, _spread(len(ds), num_clips))
