@@ -26,7 +26,7 @@ class ModelConfig:
     pillar_points: int = 4  # heights per BEV pillar projected into the cameras
     num_heads: int = 4  # heads of every deformable attention
     sca_points: int = 1  # sampling points per pillar point and head in spatial cross-attention
-    tsa_points: int = 4  # sampling points per head and value map in temporal self-attention
+    tsa_points: int = 2  # sampling points per head and value map in temporal self-attention
     ffn_ratio: int = 2
     history_grad: bool = False  # earlier history frames encoded without grad (BEVFormer's obtain_history_bev)
     # Latent rendering.
@@ -35,7 +35,7 @@ class ModelConfig:
     render_after_layer: int = 2
     # Future decoder.
     decoder_layers: int = 3
-    decoder_points: int = 4
+    decoder_points: int = 2
     # Loss / rays.
     loss: str = "ray_ce"  # "ray_ce" (ViDAR) | "dvr" (4D-Occ differentiable ray casting, L1 depth)
     rays_per_future: int = 4096  # GT points subsampled per supervised future

@@ -72,21 +72,38 @@ class SpatialCrossAttention(nn.Module):
 
     def forward(self, query: torch.Tensor, feats: torch.Tensor, grid: torch.Tensor, visible: torch.Tensor):
         """`query [B, Q, C]`, `feats [B, Ncam, C, h, w]`, `grid [B, Ncam, Q, Zp, 2]`,
-        `visible [B, Ncam, Q, Zp]` -> `[B, Q, C]`."""
+        `visible [B, Ncam, Q, Zp]` -> `[B, Q, C]`.
+
+        As BEVFormer, each camera only processes the queries it sees (a pillar is seen by
+        ~1-2 of 6 cameras): their indices are gathered, padded to the longest list, sampled
+        and scattered back, which cuts the sampling cost several times."""
         B, Q, C = query.shape
         Ncam, h, w = feats.shape[1], feats.shape[-2], feats.shape[-1]
         M, Zp, P, Dh = self.heads, self.pillar, self.points, C // self.heads
+        seen = visible.any(-1)  # [B, Ncam, Q]
+        n = int(seen.sum(-1).max().clamp_min(1))
+        # Visible query indices first (stable sort keeps the order), padded with unseen ones (weight 0).
+        idx = torch.argsort((~seen).to(torch.int8), dim=-1, stable=True)[..., :n]  # [B, Ncam, n]
+        sel = seen.gather(-1, idx)  # [B, Ncam, n] real (not padding)
         v = self.value(feats.flatten(0, 1)).view(B * Ncam * M, Dh, h, w)
         scale = torch.tensor([2.0 / w, 2.0 / h], device=query.device)  # offsets in feature cells
-        off = self.offsets(query).view(B, 1, Q, M, Zp, P, 2) * scale
-        loc = grid[:, :, :, None, :, None, :] + off  # [B, Ncam, Q, M, Zp, P, 2]
-        loc = loc.permute(0, 1, 3, 2, 4, 5, 6).reshape(B * Ncam * M, Q, Zp * P, 2)
-        s = F.grid_sample(v, loc, mode="bilinear", padding_mode="zeros", align_corners=False)  # [B*Ncam*M, Dh, Q, Zp*P]
-        wgt = self.weights(query).view(B, Q, M, Zp * P).softmax(-1).view(B, 1, Q, M, Zp, P)
-        wgt = wgt * visible[:, :, :, None, :, None].to(wgt.dtype)  # points a camera cannot see count 0
-        wgt = wgt.permute(0, 1, 3, 2, 4, 5).reshape(B * Ncam * M, 1, Q, Zp * P)
-        out = (s * wgt).sum(-1).view(B, Ncam, M * Dh, Q).sum(1)  # [B, C, Q]
-        count = visible.any(-1).sum(1).clamp_min(1).to(out.dtype)  # [B, Q] cameras that see the pillar
+        off = (self.offsets(query).view(B, Q, M * Zp * P * 2))
+        off = off.gather(1, idx.reshape(B, Ncam * n, 1).expand(-1, -1, off.shape[-1])).view(B, Ncam, n, M, Zp, P, 2)
+        g = grid.gather(2, idx[..., None, None].expand(-1, -1, -1, Zp, 2))  # [B, Ncam, n, Zp, 2]
+        loc = g[:, :, :, None, :, None, :] + off * scale  # [B, Ncam, n, M, Zp, P, 2]
+        # [B*Ncam*M, Zp*P, n, 2]: points before queries (contiguous rows of n for the weighted sum).
+        loc = loc.permute(0, 1, 3, 4, 5, 2, 6).reshape(B * Ncam * M, Zp * P, n, 2)
+        s = F.grid_sample(v, loc, mode="bilinear", padding_mode="zeros", align_corners=False)  # [B*Ncam*M, Dh, Zp*P, n]
+        # Softmax over the points axis of [B, M, Zp*P, Q] (not innermost: much faster on CPU).
+        wgt = self.weights(query).view(B, Q, M, Zp * P).permute(0, 2, 3, 1).softmax(2)
+        wgt = wgt[:, None].expand(B, Ncam, M, Zp * P, Q).gather(4, idx[:, :, None, None, :].expand(-1, -1, M, Zp * P, -1))
+        vis = visible.gather(2, idx[..., None].expand(-1, -1, -1, Zp)) & sel[..., None]  # [B, Ncam, n, Zp]
+        vis = vis.permute(0, 1, 3, 2)[:, :, None, :, None, :].expand(B, Ncam, 1, Zp, P, n).reshape(B, Ncam, 1, Zp * P, n)
+        wgt = (wgt * vis.to(wgt.dtype)).reshape(B * Ncam * M, 1, Zp * P, n)  # points a camera cannot see count 0
+        part = (s * wgt).sum(2).view(B, Ncam, C, n).permute(0, 2, 1, 3).reshape(B, C, Ncam * n)
+        out = torch.zeros(B, C, Q, dtype=part.dtype, device=part.device)
+        out = out.scatter_add(2, idx.reshape(B, 1, Ncam * n).expand(-1, C, -1), part)  # sum over cameras
+        count = seen.sum(1).clamp_min(1).to(out.dtype)  # [B, Q] cameras that see the pillar
         return self.out(out.transpose(1, 2) / count[..., None])
 
 

@@ -18,6 +18,7 @@ As the official code, f is one channel per group and the groups are mapped back 
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from torch import nn
@@ -29,11 +30,16 @@ EPS = 1e-6
 def bev_rays(size: int, step: float = 1.0):
     """Fixed 2-D rays of a `size x size` BEV map, one per cell, origin at the map centre.
 
-    Returns (in `grid_sample` coordinates, `align_corners=False`):
-    - `waypoints [H*W, K, 2]` (gx, gy) of `w_k = o + k * step * d_q`, k = 0..K-1
-    - `inside [H*W, K]` bool: waypoint within the map (beyond the border it is ignored)
-    - `nearer [H*W, K]` bool: `k * step < |q - o|` (strictly nearer than the cell centre)
-    Distances are in cells. K covers the longest ray (to a corner).
+    Waypoint index first (so sums along a ray run over contiguous rows of cells). Returns:
+    - `waypoints [K, H*W, 2]` `grid_sample` coords (gx, gy), `align_corners=False`, of
+      `w_k = o + k * step * d_q`, k = 0..K-1 (distances in cells). Waypoints inside the map
+      are clamped to the outermost cell centres (a read there takes the border value rather
+      than blending with zero padding); waypoints beyond the border are moved far outside,
+      so the zero padding of `grid_sample` makes them free space (p = 0) and ignored.
+    - `inside [K, H*W]` bool: waypoint within the map
+    - `num_nearer [H*W]` long: number of waypoints with `k * step < |q - o|` (strictly nearer
+      than the cell centre; they are the first ones, k = 0 always is)
+    K covers the longest ray (to a corner).
     """
     c = torch.arange(size, dtype=torch.float64) + 0.5 - size / 2.0  # cell centre rel. to origin, in cells
     ci, cj = torch.meshgrid(c, c, indexing="ij")
@@ -42,43 +48,141 @@ def bev_rays(size: int, step: float = 1.0):
     d = rel / r.clamp_min(1e-9)[:, None]
     K = int(math.floor(size / 2.0 * math.sqrt(2.0) / step)) + 1
     k = torch.arange(K, dtype=torch.float64) * step
-    pos = d[:, None, :] * k[None, :, None]  # [HW, K, 2] rel. to origin, cells
+    pos = d[None, :, :] * k[:, None, None]  # [K, HW, 2] rel. to origin, cells
     inside = (pos.abs() <= size / 2.0).all(-1)
-    nearer = k[None, :] < r[:, None]
-    g = pos / (size / 2.0)  # -> [-1, 1]; (row, col) -> (gy, gx)
-    waypoints = torch.stack([g[..., 1], g[..., 0]], -1).float()
-    return waypoints, inside, nearer
+    num_nearer = (k[:, None] < r[None, :]).sum(0)
+    g = (pos / (size / 2.0)).clamp(-1 + 1.0 / size, 1 - 1.0 / size)  # -> [-1, 1], border cell centres
+    g = torch.where(inside[..., None], g, torch.full_like(g, 4.0))
+    waypoints = torch.stack([g[..., 1], g[..., 0]], -1).float()  # (row, col) -> (gx, gy)
+    return waypoints.contiguous(), inside, num_nearer
 
 
-def sample_on_rays(x: torch.Tensor, waypoints: torch.Tensor) -> torch.Tensor:
-    """Bilinear reads of `x [B, G, H, W]` at `waypoints [Q, K, 2]` -> `[B, G, Q, K]`.
+def bilinear_matrix(waypoints: torch.Tensor, size: int) -> torch.Tensor:
+    """The fixed bilinear reads at `waypoints [K, Q, 2]` as a sparse CSR matrix `[K*Q, size*size]`
+    (`grid_sample` semantics: `align_corners=False`, zero padding). Reading the map through
+    a precomputed sparse matrix costs ~3x less than `grid_sample` forward + backward on CPU."""
+    K, Q = waypoints.shape[:2]
+    ix = ((waypoints[..., 0].double() + 1) * size - 1) / 2  # column
+    iy = ((waypoints[..., 1].double() + 1) * size - 1) / 2  # row
+    x0, y0 = ix.floor(), iy.floor()
+    fx, fy = ix - x0, iy - y0
+    r = torch.arange(K * Q).view(K, Q)
+    rows, cols, vals = [], [], []
+    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        xx, yy = x0 + dx, y0 + dy
+        ok = (xx >= 0) & (xx < size) & (yy >= 0) & (yy < size) & (w > 0)
+        rows.append(r[ok])
+        cols.append((yy * size + xx)[ok].long())
+        vals.append(w[ok].float())
+    A = torch.sparse_coo_tensor(torch.stack([torch.cat(rows), torch.cat(cols)]), torch.cat(vals), (K * Q, size * size),
+                                check_invariants=False)
+    return A.coalesce()
 
-    `padding_mode="border"`: waypoints between the last cell centre and the map edge
-    take the border value instead of blending with zeros."""
-    B = x.shape[0]
-    grid = waypoints[None].expand(B, -1, -1, -1)
-    return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+def _csr(A: torch.Tensor) -> torch.Tensor:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
+        return A.to_sparse_csr()
 
 
-def render_terms(p: torch.Tensor, f: torch.Tensor, waypoints: torch.Tensor, inside: torch.Tensor,
-                 nearer: torch.Tensor, eps: float = EPS):
+class _SparseRead(torch.autograd.Function):
+    """`A [R, S] (sparse) @ x [S, N]` with the transposed product as backward."""
+
+    @staticmethod
+    def forward(ctx, x, A, At):
+        ctx.At = At
+        return A @ x
+
+    @staticmethod
+    def backward(ctx, g):
+        return ctx.At @ g.contiguous(), None, None
+
+
+class _RenderTerms(torch.autograd.Function):
+    """Fused conditional probability + ray feature with a hand-written backward.
+
+    Input `both [K, Q, 2, N]`: p and f read at the waypoints (K waypoints, Q cells, N = groups
+    x batch innermost), processed in blocks of cells so that each block's temporaries stay in
+    cache; sums along rays are small triangular matmuls (far faster than `cumsum` over a
+    non-innermost axis on CPU). Forward, per block:
+      l = log(1 - p_w), c_k = sum_{j<=k} l_j, T_k = exp(c_k - l_k), P_w = p_w T_k,
+      R = sum_k P_w f_w / (sum_k P_w + eps),  P = p_q exp(c_{n_q - 1})
+    Backward (gR, gP):
+      gP_w = (f_w - R) gR / den,  gf_w = P_w gR / den,  gp_q = gP exp(c_{n_q-1}),
+      gl_j = sum_{k>j} gP_w,k P_w,k + [j < n_q] gP P,  gp_w = gP_w T - gl / (1 - p_w).
+    """
+
+    BLOCK = 256
+
+    @staticmethod
+    def _prefix(both, tri, s, e):
+        raw, fw = both[:, s:e, 0], both[:, s:e, 1]  # [K, q, N] each
+        K = raw.shape[0]
+        l = torch.log1p(-raw.clamp(max=1.0 - 1e-6))  # clamp: a certain cell must not give log(0)
+        c = (tri @ l.reshape(K, -1)).view_as(l)  # inclusive cumulative sum over waypoints
+        T = torch.exp(c - l)
+        return raw, fw, c, T, raw * T
+
+    @staticmethod
+    def forward(ctx, both, pq, num_nearer, eps):
+        K, Q, _, N = both.shape
+        tri = torch.ones(K, K, dtype=both.dtype, device=both.device).tril()
+        P = torch.empty(Q, N, dtype=both.dtype, device=both.device)
+        R = torch.empty(Q, N, dtype=both.dtype, device=both.device)
+        for s in range(0, Q, _RenderTerms.BLOCK):
+            e = min(s + _RenderTerms.BLOCK, Q)
+            raw, fw, c, T, Pw = _RenderTerms._prefix(both, tri, s, e)
+            R[s:e] = (Pw * fw).sum(0) / (Pw.sum(0) + eps)
+            cq = c.gather(0, (num_nearer[s:e] - 1).view(1, -1, 1).expand(1, -1, N))[0]
+            P[s:e] = pq[s:e] * torch.exp(cq)
+        ctx.save_for_backward(both, pq, num_nearer, P, R)
+        ctx.eps = eps
+        return P, R
+
+    @staticmethod
+    def backward(ctx, gP, gR):
+        both, pq, num_nearer, P, R = ctx.saved_tensors
+        K, Q, _, N = both.shape
+        tri = torch.ones(K, K, dtype=both.dtype, device=both.device).tril()
+        strict_upper = tri.T - torch.eye(K, dtype=both.dtype, device=both.device)  # sum over k > j
+        gP = torch.zeros_like(P) if gP is None else gP.contiguous()
+        gR = torch.zeros_like(R) if gR is None else gR.contiguous()
+        gboth, gpq = torch.empty_like(both), torch.empty_like(pq)
+        k = torch.arange(K, device=both.device).view(K, 1, 1)
+        for s in range(0, Q, _RenderTerms.BLOCK):
+            e = min(s + _RenderTerms.BLOCK, Q)
+            raw, fw, c, T, Pw = _RenderTerms._prefix(both, tri, s, e)
+            gr = gR[s:e] / (Pw.sum(0) + ctx.eps)  # [q, N]
+            gPw = (fw - R[s:e]) * gr
+            gboth[:, s:e, 1] = Pw * gr
+            nq = num_nearer[s:e].view(1, -1, 1)
+            cq = c.gather(0, (nq - 1).expand(1, -1, N))[0]
+            gpq[s:e] = gP[s:e] * torch.exp(cq)
+            gl = (strict_upper @ (gPw * Pw).reshape(K, -1)).view_as(raw)
+            gl = gl + (k < nq) * (gP[s:e] * P[s:e])
+            direct = gPw * T
+            # Where the clamp is active the log term has no gradient.
+            gboth[:, s:e, 0] = torch.where(raw < 1.0 - 1e-6, direct - gl / (1 - raw), direct)
+        return gboth, gpq, None, None
+
+
+def render_terms(p: torch.Tensor, f: torch.Tensor, A: torch.Tensor, At: torch.Tensor, num_nearer: torch.Tensor,
+                 eps: float = EPS):
     """Conditional probability and ray feature of every cell.
 
     `p [B, G, H, W]` independent probabilities in (0, 1), `f [B, G, H, W]` per-group
-    features, rays from `bev_rays`. Returns `(P [B, G, H, W], R [B, G, H, W])`.
+    features; `A = bilinear_matrix(waypoints)` `[K*Q, H*W]`, `At` its transpose (CSR),
+    `num_nearer [Q]` from `bev_rays`. Returns `(P [B, G, H, W], R [B, G, H, W])`.
     """
     B, G, H, W = p.shape
-    pw = sample_on_rays(p, waypoints) * inside  # [B, G, Q, K]; outside the map: p = 0 (free)
-    fw = sample_on_rays(f, waypoints)
-    # log-transmittance: log prod (1 - p) as a cumulative sum, stable and with clean gradients.
-    log_free = torch.log1p(-pw.clamp(max=1.0 - 1e-6))
-    cum = torch.cumsum(log_free, -1)
-    excl = torch.cat([torch.zeros_like(cum[..., :1]), cum[..., :-1]], -1)  # sum over j < k
-    Pw = pw * torch.exp(excl)  # [B, G, Q, K] conditional probability of each waypoint
-    R = (Pw * fw).sum(-1) / (Pw.sum(-1) + eps)  # [B, G, Q]
-    T_cell = torch.exp((log_free * nearer).sum(-1))  # waypoints strictly nearer than the cell
-    P = p.flatten(2) * T_cell  # [B, G, Q]
-    return P.view(B, G, H, W), R.view(B, G, H, W)
+    Q = H * W
+    K = A.shape[0] // Q
+    x = torch.stack([p, f], 1).permute(3, 4, 1, 2, 0).reshape(Q, 2 * G * B)  # [HW, 2 x G x B]
+    both = _SparseRead.apply(x, A, At).view(K, Q, 2, G * B)  # one read for p and f; beyond the map 0
+    pq = p.permute(2, 3, 1, 0).reshape(Q, G * B)
+    P, R = _RenderTerms.apply(both, pq, num_nearer, eps)  # [Q, G*B]
+    back = lambda t: t.view(H, W, G, B).permute(3, 2, 0, 1)
+    return back(P), back(R)
 
 
 class LatentRendering(nn.Module):
@@ -89,10 +193,13 @@ class LatentRendering(nn.Module):
         self.density = nn.Conv2d(dim, groups, 1)
         self.feature = nn.Conv2d(dim, groups, 1)
         self.back = nn.Conv2d(groups, dim, 1)
-        wp, inside, nearer = bev_rays(size, step)
+        wp, _, num_nearer = bev_rays(size, step)
+        A = bilinear_matrix(wp, size)
         self.register_buffer("waypoints", wp, persistent=False)
-        self.register_buffer("inside", inside.float(), persistent=False)
-        self.register_buffer("nearer", nearer.float(), persistent=False)
+        self.register_buffer("num_nearer", num_nearer, persistent=False)
+        # Sparse buffers are not module buffers (state_dict / .to would choke on them); CPU only.
+        self._A = _csr(A)
+        self._At = _csr(A.t().coalesce())
         # The [B, G, H*W, K] ray tensors are large (64 x 16 x 4096 x 46 floats at batch 64), so the
         # batch is processed in chunks; autograd keeps them anyway, so this only helps inference.
         self.batch_chunk = batch_chunk
@@ -100,9 +207,11 @@ class LatentRendering(nn.Module):
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
         p = torch.sigmoid(self.density(bev))
         f = self.feature(bev)
+        if self._A.device != bev.device or self._A.dtype != bev.dtype:
+            self._A, self._At = self._A.to(bev.device, bev.dtype), self._At.to(bev.device, bev.dtype)
         outs = []
         for s in range(0, bev.shape[0], self.batch_chunk):
-            P, R = render_terms(p[s:s + self.batch_chunk], f[s:s + self.batch_chunk], self.waypoints,
-                                self.inside, self.nearer)
+            P, R = render_terms(p[s:s + self.batch_chunk], f[s:s + self.batch_chunk], self._A, self._At,
+                                self.num_nearer)
             outs.append(P * R)
         return self.back(torch.cat(outs, 0))
