@@ -10,7 +10,7 @@ import numpy as np
 
 from vidar_world.world.town import BLOCK, BUILDING, CAR, CROWN, GROUND, POLE, TRUNK, Town
 
-SUN = np.array([0.45, 0.30, 0.84]) / np.linalg.norm([0.45, 0.30, 0.84])
+SUN = np.array([0.55, 0.35, 0.70]) / np.linalg.norm([0.55, 0.35, 0.70])  # about 45 deg elevation: visible shadows
 SKY_TOP = np.array([0.35, 0.55, 0.85])
 SKY_HORIZON = np.array([0.78, 0.85, 0.93])
 FOG_DISTANCE = 220.0  # metres: e-folding distance of the haze
@@ -33,6 +33,13 @@ def value_noise(x: np.ndarray, y: np.ndarray, scale: float, salt: int = 0) -> np
     a, b = hash01(ix, iy, salt), hash01(ix + 1, iy, salt)
     c, d = hash01(ix, iy + 1, salt), hash01(ix + 1, iy + 1, salt)
     return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+
+
+def face_forward(normal: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Unit normals `[N, 3]` flipped to face against the rays `[N, 3]`."""
+    n = normal.astype(np.float64)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return n * -np.sign(np.sum(n * directions, axis=1, keepdims=True) + 1e-12)
 
 
 def sky(directions: np.ndarray) -> np.ndarray:
@@ -113,20 +120,20 @@ def shade(
     normal: np.ndarray,
     material: np.ndarray,
     base: np.ndarray,
+    sunlit: np.ndarray | None = None,
 ) -> np.ndarray:
     """Colour of camera rays.
 
     directions `[N, 3]` unit (world), dist `[N]` (inf = sky), hit_pos `[N, 3]`, normal `[N, 3]`
-    (any length/sign), material `[N]` int, base `[N, 3]` albedo -> rgb `[N, 3]` float in [0, 1].
+    (any length/sign), material `[N]` int, base `[N, 3]` albedo, sunlit `[N]` bool (False = in shadow;
+    None = all lit) -> rgb `[N, 3]` float in [0, 1].
     """
     out = sky(directions)
     hit = np.isfinite(dist)
     if not hit.any():
         return out
     d, p, m, b = directions[hit], hit_pos[hit], material[hit], base[hit].astype(np.float64)
-    nrm = normal[hit].astype(np.float64)
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
-    nrm *= -np.sign(np.sum(nrm * d, axis=1, keepdims=True) + 1e-12)  # face the camera
+    nrm = face_forward(normal[hit], d)
     alb = b.copy()
     for mat, fn in ((GROUND, lambda s: _road_albedo(town, p[s])), (BLOCK, lambda s: _block_albedo(town, p[s], nrm[s], b[s])),
                     (BUILDING, lambda s: _building_albedo(p[s], nrm[s], b[s])), (CAR, lambda s: _car_albedo(p[s], nrm[s], b[s]))):
@@ -138,6 +145,8 @@ def shade(
         if s.any():
             alb[s] *= (0.75 + 0.5 * value_noise(p[s, 0] + p[s, 2], p[s, 1] - p[s, 2], scale, salt))[:, None]
     lambert = np.clip(nrm @ SUN, 0.0, 1.0)
+    if sunlit is not None:
+        lambert = lambert * sunlit[hit]
     col = alb * (0.45 + 0.65 * lambert)[:, None]
     fog = 1.0 - np.exp(-dist[hit] / FOG_DISTANCE)
     out[hit] = col * (1 - fog[:, None]) + SKY_HORIZON * fog[:, None]

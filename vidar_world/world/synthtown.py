@@ -18,10 +18,12 @@ from vidar_world.world.actors import MovingCars
 from vidar_world.world.config import WorldConfig
 from vidar_world.world.ego import EgoDriver, boxes_overlap, footprint
 from vidar_world.world.sensors import CameraRig, LidarRig, RayScene, cast_nearest, lidar_scan
-from vidar_world.world.shading import shade
+from vidar_world.world.shading import SUN, face_forward, shade
 from vidar_world.world.town import CAR, build_town
 
 CAMERA_FAR = 2000.0  # metres; beyond this a camera ray shows sky
+SHADOWS = True
+SHADOW_REACH = 120.0  # metres: occluders further along the sun ray are ignored
 DYNAMIC_RADIUS = 150.0  # only moving cars this close to the ego are put into the per-time scene
 
 
@@ -93,8 +95,16 @@ class SynthTown:
         st, dy = which == 0, which == 1
         material[st], base[st] = self.town.face_material[prim[st]], self.town.face_color[prim[st]]
         material[dy], base[dy] = CAR, car_colors[prim[dy]]
-        hit_pos = o + np.where(np.isfinite(dist), dist, 0.0)[:, None] * d
-        rgb = shade(self.town, d, dist, hit_pos, normal, material, base)
+        hit = np.isfinite(dist)
+        hit_pos = o + np.where(hit, dist, 0.0)[:, None] * d
+        # Shadow rays towards the sun: cast shadows are a strong monocular depth cue.
+        sunlit = np.ones(n, bool)
+        if hit.any() and SHADOWS:
+            nf = face_forward(normal[hit], d[hit])
+            so = hit_pos[hit] + 0.03 * nf
+            st_, _, _, _ = cast_nearest(scenes, so, np.broadcast_to(SUN, so.shape), SHADOW_REACH)
+            sunlit[hit] = ~np.isfinite(st_)
+        rgb = shade(self.town, d, dist, hit_pos, normal, material, base, sunlit)
         return (rgb * 255.0 + 0.5).astype(np.uint8).reshape(6, h, w, 3)
 
     def collides(self, ego_pose: np.ndarray, time: float) -> bool:
