@@ -50,6 +50,8 @@ def parse_args(argv=None):
     p.add_argument("--ppo-steps", type=int, default=1024, help="PPO environment steps in imagination")
     p.add_argument("--ppo-envs", type=int, default=8)
     p.add_argument("--ppo-azimuths", type=int, default=128, help="LiDAR azimuths of the imagined training env (read-out cost)")
+    p.add_argument("--town-seeds", default=None, help="comma list of SynthTown seeds (default: the envs' default towns)")
+    p.add_argument("--small-town", action="store_true", help="a 2 x 2 town with 4 moving cars (fast smoke runs)")
     p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     p.add_argument("--out", default="out/mbrl")
     return p.parse_args(argv)
@@ -114,7 +116,8 @@ def train_ppo(model, args, world_config, lidar_height):
     from vidar_world.policies.learned import SB3Policy, make_feature_vec_env
 
     wc = dataclasses.replace(world_config, lidar=dataclasses.replace(world_config.lidar, azimuths=args.ppo_azimuths))
-    venv = make_sb3_vec_env("ViDAR-Imagine-v0", num_envs=args.ppo_envs, model=model, world_config=wc, horizon=args.steps)
+    venv = make_sb3_vec_env("ViDAR-Imagine-v0", num_envs=args.ppo_envs, model=model, world_config=wc, horizon=args.steps,
+                            **town_kwargs(args))
     venv.seed(args.seed + 10_000)  # training scenes: other seeds than the scored episodes
     venv = make_feature_vec_env(venv, lidar_height)
     n_steps = max(8, args.ppo_steps // args.ppo_envs // 2)
@@ -125,6 +128,10 @@ def train_ppo(model, args, world_config, lidar_height):
     seconds = time.perf_counter() - t0
     venv.close()
     return SB3Policy(agent, lidar_height), seconds
+
+
+def town_kwargs(args) -> dict:
+    return {"town_seeds": tuple(int(s) for s in args.town_seeds.split(","))} if args.town_seeds else {}
 
 
 def run_episode(env, policy, seed: int, steps: int, bar=None):
@@ -186,8 +193,12 @@ def main(argv=None) -> int:
     names = [n.strip() for n in args.policies.split(",") if n.strip()]
     model = load_model(args.checkpoint)
     world_config = default_world_config(model.config.image_size)
+    if args.small_town:
+        import dataclasses
+
+        world_config.town = dataclasses.replace(world_config.town, grid=2, moving_cars=4)
     # episodes end at the first true collision (the env's default termination)
-    env = SynthTownEnv(world_config=world_config, action_mode="ego_motion", horizon=args.steps)
+    env = SynthTownEnv(world_config=world_config, action_mode="ego_motion", horizon=args.steps, **town_kwargs(args))
     policies = make_policies(names, model, args, world_config)
     extra = {}
     if "ppo_imagined" in policies:

@@ -111,3 +111,37 @@ def test_planner_stops_when_the_road_is_walled_off():
                           lambda obs, env: make_objective(world.rollout(obs["pose"], obs["time"]), cost))
     hit, end = _drive(world, np.eye(4), mpc, steps=6)
     assert not hit and end[0, 3] < 13.0  # stopped short of the wall (x in [13, 15])
+
+
+def test_replan_every_executes_the_plan_between_plans():
+    world, pose = straight_ahead_scene(distance=40.0)
+    cost = OccupancyCost(world.grid, world.lidar_to_ego, CostConfig(), world.footprint)
+    calls = []
+
+    def factory(obs, env):
+        calls.append(1)
+        return make_objective(world.rollout(obs["pose"], obs["time"]), cost)
+
+    mpc = RecedingHorizon(CEMPlanner(PlannerConfig(**SMALL)), factory, replan_every=2)
+    first = mpc.act({"pose": pose, "time": 0.0})
+    second = mpc.act({"pose": pose, "time": 0.5})
+    assert len(calls) == 1 and np.array_equal(second, mpc.last.actions[1])
+    mpc.act({"pose": pose, "time": 1.0})
+    assert len(calls) == 2
+    with pytest.raises(ValueError, match="replan_every"):
+        RecedingHorizon(CEMPlanner(PlannerConfig(**SMALL)), factory, replan_every=9)
+
+
+def test_rasterize_boxes_matches_point_in_box():
+    from vidar_world.policies.truth import rasterize_boxes
+
+    rng = np.random.default_rng(1)
+    M = 6
+    centre, half, yaw = rng.uniform(-8, 8, (M, 2)), rng.uniform(0.1, 3, (M, 2)), rng.uniform(-3, 3, M)
+    got = rasterize_boxes(centre, half, yaw, np.array([-10.0, -10.0]), 50, 0.4)
+    xs = -10 + (np.arange(50) + 0.5) * 0.4
+    gx, gy = np.meshgrid(xs, xs, indexing="ij")
+    ref = np.zeros((50, 50), bool)
+    for c, h, th in zip(centre, half, yaw):
+        ref |= Box(c[0], c[1], 2 * h[0], 2 * h[1], th).contains(np.stack([gx, gy], -1))
+    assert np.array_equal(got, ref)

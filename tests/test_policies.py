@@ -146,3 +146,25 @@ def test_swept_footprint_catches_a_jump_over_an_obstacle():
     assert clear[1, 0] == pytest.approx(0.5)
     # dx = 0 gives the static mask
     assert torch.equal(cost.swept_masks(torch.zeros(1, 1, 3))[0, 0], cost.collision_mask)
+
+
+def test_normalized_mapping_matches_the_envs():
+    from vidar_world.envs.spaces import ego_motion_to_normalized, normalized_to_ego_motion
+
+    a = np.random.default_rng(0).uniform(-1, 1, (20, 3))
+    assert np.allclose(from_normalized(a), normalized_to_ego_motion(a))
+    m = from_normalized(a)
+    assert np.allclose(to_normalized(m), ego_motion_to_normalized(m))
+
+
+def test_sector_features_by_hand():
+    from vidar_world.policies.learned import sector_features
+
+    # LiDAR 1.8 m up; obstacle returns at z_ego = 1: 10 m ahead, 5 m to the left, and a ground return ahead at 2 m
+    pts = np.array([[10.0, 0.0, -0.8], [0.0, 5.0, -0.8], [2.0, 0.0, -1.8], [-3.0, 0.0, -0.8]], np.float32)
+    valid = np.array([True, True, True, False])
+    f = sector_features(pts[None], valid[None], lidar_height=1.8, sectors=4, max_range=20.0)
+    assert f.shape == (1, 4)
+    assert np.allclose(f[0], [0.5, 0.25, 1.0, 1.0])  # ahead, left, behind (invalid return), right
+    flat = sector_features(pts.reshape(1, -1), valid[None], lidar_height=1.8, sectors=4, max_range=20.0)
+    assert np.array_equal(flat, f)

@@ -1,0 +1,86 @@
+"""The planners on the real world and the real (tiny, untrained) model: the plumbing, not the driving quality."""
+import numpy as np
+import pytest
+import torch
+
+from vidar_world.envs.rewards import bev_from_points
+from vidar_world.geometry import ForecastGrid
+from vidar_world.policies import CEMPlanner, PlannerConfig, RecedingHorizon
+from vidar_world.policies.imagination import ImaginationObjective, TruthObjective
+from vidar_world.policies.truth import synthtown_rollout
+from vidar_world.world.config import CameraConfig, LidarConfig, TownConfig, WorldConfig
+
+
+@pytest.fixture(scope="module")
+def small():
+    from vidar_world.model.config import preset
+    from vidar_world.model.vidar import ViDAR
+
+    torch.manual_seed(0)
+    model = ViDAR(preset("tiny")).eval()
+    h, w = model.config.image_size
+    wc = WorldConfig(camera=CameraConfig(height=h, width=w), lidar=LidarConfig(azimuths=128),
+                     town=TownConfig(grid=2, moving_cars=4))
+    return model, wc
+
+
+def test_true_map_holds_the_true_lidar_obstacles(small):
+    from vidar_world.world.synthtown import SynthTown
+
+    _, wc = small
+    world = SynthTown(3, wc)
+    clip = world.clip(0, num_history=2, num_future=4)
+    grid = ForecastGrid(bev_size=64, z_bins=16)
+    now = clip.meta["start_time"] + 0.5
+    out = synthtown_rollout(world, clip.ego_poses[1], now, grid, substeps=1)(torch.tensor(clip.future_actions[None]))
+    lidar = bev_from_points(clip.future_points, clip.future_valid, grid, world.lidar_to_ego, min_height=0.4, max_height=2.5) > 0
+    occ = out["occupancy"][0].numpy() > 0
+    assert lidar.sum() > 20
+    assert (occ & lidar).sum() >= 0.75 * lidar.sum()  # returns of buildings, cars, poles lie in the true boxes
+    flags = [world.collides(clip.ego_poses[2 + t], now + 0.5 * (t + 1)) for t in range(4)]
+    assert out["collision"][0].tolist() == flags
+
+
+def test_imagination_and_truth_planners_drive_synthtown(small):
+    from vidar_world.envs.synthtown_env import SynthTownEnv
+
+    model, wc = small
+    env = SynthTownEnv(world_config=wc, town_seeds=(3,), num_scenes=4, action_mode="ego_motion", horizon=4)
+    pc = PlannerConfig(num_samples=8, horizon=3, iterations=2, num_elites=3, seed=5)
+    imag = ImaginationObjective(model)
+    for objective in (imag, TruthObjective(model.config.grid)):
+        plans = []
+        for _ in range(2):  # same seed, same scene -> same plan
+            mpc = RecedingHorizon(CEMPlanner(pc), objective)
+            obs, info = env.reset(seed=0)
+            mpc.reset(0)
+            mpc.start_episode(env, info)
+            a0 = mpc.act(obs, env)
+            obs, _, term, _, info = env.step(a0)
+            a1 = mpc.act(obs, env)
+            plans.append((a0, a1))
+            assert np.all(a0 >= np.array(pc.low) - 1e-6) and np.all(a0 <= np.array(pc.high) + 1e-6)
+        assert np.array_equal(plans[0][0], plans[1][0]) and np.array_equal(plans[0][1], plans[1][1])
+    # the camera history now holds the reset frame and the new one, 0.5 s apart, encoded at the model's size
+    times = [f[2] for f in imag.history.frames]
+    assert len(times) == 2 and times[1] - times[0] == pytest.approx(0.5)
+    state = imag.history.encode(env)
+    assert state.batch_size == 1
+
+
+def test_mbrl_script_smoke(tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "mbrl_rollouts.py"
+    spec = importlib.util.spec_from_file_location("mbrl_rollouts", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rc = mod.main(["--checkpoint", "random-tiny", "--episodes", "1", "--steps", "2", "--samples", "8", "--horizon", "2",
+                   "--elites", "2", "--ppo-steps", "16", "--ppo-envs", "2", "--ppo-azimuths", "32", "--small-town",
+                   "--town-seeds", "3", "--threads", "1", "--out", str(tmp_path),
+                   "--policies", "straight,lane_keeping,cem_imagined,cem_truth,ppo_imagined"])
+    assert rc == 0
+    md = (tmp_path / "mbrl_table.md").read_text()
+    for name in ("straight", "lane_keeping", "cem_imagined", "cem_truth", "ppo_imagined"):
+        assert f"| {name} |" in md
