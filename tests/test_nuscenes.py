@@ -445,3 +445,25 @@ def test_index_cache_is_reused_and_invalidated(tmp_path):
     json.dump(scenes, open(scene_json, "w"))
     c = nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3, cache_dir=cache)
     assert c.scene_names == ["renamed"] and len(os.listdir(cache)) == 2
+
+
+def test_nuscenes_devkit_reads_the_export(synthtown_export):
+    """Optional: with nuscenes-devkit installed, the devkit opens the export and agrees on LiDAR and poses."""
+    pytest.importorskip("nuscenes.nuscenes", reason="nuscenes-devkit not installed (optional)")
+    from nuscenes.nuscenes import NuScenes
+    from nuscenes.utils.data_classes import LidarPointCloud
+
+    root, cfg = synthtown_export
+    nusc = NuScenes(version=VERSION, dataroot=root, verbose=False)
+    clip = nu.NuScenesDataset(root, VERSION, "train", cfg.num_history, cfg.num_future)[0]
+    sample = nusc.get("sample", clip.meta["sample_tokens"][0])
+    assert set(sample["data"]) == set(CAMERA_NAMES) | {"LIDAR_TOP"}
+    sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    pc = LidarPointCloud.from_file(nusc.get_sample_data_path(sd["token"]))
+    ego_devkit = pc.points[:3].T @ nu.quaternion_to_matrix(cs["rotation"]).T + cs["translation"]
+    L = clip.lidar_to_ego.astype(np.float64)
+    ours = clip.history_points[0][clip.history_valid[0]] @ L[:3, :3].T + L[:3, 3]
+    np.testing.assert_allclose(ego_devkit, ours, atol=1e-5)
+    ep = nusc.get("ego_pose", sd["ego_pose_token"])
+    np.testing.assert_allclose(nu.pose_matrix(ep["translation"], ep["rotation"]), clip.ego_poses[0], atol=1e-9)
