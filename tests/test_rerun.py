@@ -15,6 +15,8 @@ from vidar_world.geometry import ForecastGrid, se2_matrix
 from vidar_world.viz.rerun_log import RerunLogger, colorize, default_blueprint, open_recording, read_rrd_summary
 
 GRID = ForecastGrid(bev_size=8, z_bins=4)
+LIDAR_TO_EGO = se2_matrix(0.9, 0.0, 0.0)
+LIDAR_TO_EGO[2, 3] = 1.8  # the SynthTown mount: 0.9 m ahead of the rear axle, 1.8 m up
 
 
 def _rerun_cli() -> str | None:
@@ -28,7 +30,7 @@ def _write(tmp_path, branches=("left", "right"), steps=3):
     path = tmp_path / "rec.rrd"
     log = RerunLogger.open("file", path=path, branches=branches, grid=GRID, recording_id="test")
     K = np.tile(np.array([[40.0, 0, 28], [0, 40, 16], [0, 0, 1]]), (6, 1, 1))
-    log.log_rig(K, np.tile(np.eye(4), (6, 1, 1)), np.eye(4), (32, 56))
+    log.log_rig(K, np.tile(np.eye(4), (6, 1, 1)), LIDAR_TO_EGO, (32, 56))
     for k, step in enumerate((-1, 0)):
         log.log_cameras(step, rng.integers(0, 255, (6, 32, 56, 3), dtype=np.uint8))
         log.log_step(step, true_points=rng.normal(size=(20, 3)), ego_pose=se2_matrix(5.0 * step, 0, 0))
@@ -65,6 +67,35 @@ def test_rrd_round_trip_entities_timelines_and_point_counts(tmp_path):
         assert f"/world/ego/cam/{name}" in summary  # the static cam_to_ego transform
     assert summary["/world/ego/lidar/true"]["points"] == [20, 20]
     assert summary["/world/ego"]["steps"] == [-1, 0]
+
+
+def _static_translations(path, component="Transform3D:translation"):
+    from rerun.chunk import RrdReader
+
+    out = {}
+    for chunk in RrdReader(path).stream():
+        batch = chunk.to_record_batch()
+        if chunk.is_static and component in batch.schema.names:
+            out[chunk.entity_path] = np.asarray(batch.column(component).to_pylist()[-1], dtype=np.float64).ravel()
+    return out
+
+
+def test_lidar_mount_is_logged_for_every_root(tmp_path):
+    """Clouds live in their own LiDAR frame: each root's `ego/lidar` must carry lidar_to_ego,
+    also for a branch logged before the rig was known (and for a logger built with `lidar_to_ego`)."""
+    path = tmp_path / "m.rrd"
+    log = RerunLogger(open_recording("file", path=path), grid=GRID)
+    log.log_step(1, branch="left", pred_points=np.zeros((3, 3)))  # before the rig
+    log.log_rig(np.tile(np.eye(3), (6, 1, 1)), np.tile(np.eye(4), (6, 1, 1)), LIDAR_TO_EGO, (8, 8))
+    log.close()
+    tr = _static_translations(path)
+    for root in ("/world", "/world/branch/left"):
+        np.testing.assert_allclose(tr[f"{root}/ego/lidar"], [0.9, 0.0, 1.8])
+    path2 = tmp_path / "n.rrd"
+    log = RerunLogger(open_recording("file", path=path2), lidar_to_ego=LIDAR_TO_EGO)
+    log.log_step(0, pred_points=np.zeros((3, 3)))
+    log.close()
+    np.testing.assert_allclose(_static_translations(path2)["/world/ego/lidar"], [0.9, 0.0, 1.8])
 
 
 def test_rrd_carries_the_default_blueprint(tmp_path):

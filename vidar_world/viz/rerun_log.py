@@ -144,7 +144,8 @@ class RerunLogger:
     counterfactual script calls it once per (branch, step).
     """
 
-    def __init__(self, recording, *, color_by: str = "height", point_radius: float = 0.08, grid: ForecastGrid | None = None):
+    def __init__(self, recording, *, color_by: str = "height", point_radius: float = 0.08, grid: ForecastGrid | None = None,
+                 lidar_to_ego=None):
         if color_by not in COLOR_BY:
             raise ValueError(f"RerunLogger: color_by must be one of {COLOR_BY}, got {color_by!r}")
         self.rec = recording
@@ -152,8 +153,10 @@ class RerunLogger:
         self.point_radius = float(point_radius)
         self.grid = grid or ForecastGrid()
         self._paths: dict[str | None, dict[int, np.ndarray]] = {}  # branch -> step -> ego position [3]
-        self._rig_logged: set[str] = set()
-        self._lidar_to_ego = np.eye(4)
+        self._rig_logged: set[str] = set()  # roots whose static LiDAR mount and ego box are logged
+        self._world_logged = False
+        # where the LiDAR frame sits on the ego (clouds are logged in their own LiDAR frame)
+        self._lidar_to_ego = np.eye(4) if lidar_to_ego is None else _np(lidar_to_ego).astype(np.float64)
 
     @classmethod
     def open(cls, sink: str = "file", *, path=None, url=None, branches=(), application_id="vidar_world",
@@ -171,9 +174,9 @@ class RerunLogger:
 
     def _ensure_root(self, root: str) -> None:
         rr = _rr()
-        if "/world" not in self._rig_logged:
+        if not self._world_logged:
             self.rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            self._rig_logged.add("/world")
+            self._world_logged = True
         if root in self._rig_logged:
             return
         L = self._lidar_to_ego
@@ -195,6 +198,10 @@ class RerunLogger:
             raise ValueError(f"log_rig: expected intrinsics [{len(camera_names)},3,3] and cam_to_ego "
                              f"[{len(camera_names)},4,4], got {K.shape} and {C.shape}")
         self._lidar_to_ego = _np(lidar_to_ego).astype(np.float64)
+        roots = sorted(self._rig_logged | {"/world"})
+        self._rig_logged.clear()
+        for root in roots:  # (re-)log the LiDAR mount, also of roots logged before the rig was known
+            self._ensure_root(root)
         h, w = (int(v) for v in image_size)
         for name, k, c in zip(camera_names, K, C):
             self.rec.log(f"/world/ego/cam/{name}", rr.Transform3D(translation=c[:3, 3], mat3x3=c[:3, :3]), static=True)
@@ -202,8 +209,6 @@ class RerunLogger:
                          rr.Pinhole(image_from_camera=k, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF,
                                     image_plane_distance=1.0),
                          static=True)
-        self._rig_logged.discard("/world")
-        self._ensure_root("/world")
 
     def log_cameras(self, step: int, images, camera_names=CAMERA_NAMES) -> None:
         """The 6 camera images `[6, h, w, 3]` uint8 of one (history) frame."""
