@@ -430,6 +430,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
     def read_clip(self, scene_name: str, start: int = 0) -> Clip:
         """The clip of keyframes `start .. start + H + F - 1` of a scene."""
         idx = self.index
+        if scene_name not in idx.scenes:
+            raise ValueError(f"{idx.vdir}: no scene named {scene_name!r}")
         scene = idx.scenes[scene_name]
         H, F = self.num_history, self.num_future
         tokens = scene.samples[start : start + H + F]
@@ -456,18 +458,19 @@ class NuScenesDataset(torch.utils.data.Dataset):
         lidar_to_ego = np.eye(4)
         lidar_to_ego[:3, 3] = lidar_t  # axes as the ego's: the rotation goes into the points (module docstring)
 
-        images = np.zeros((H, NUM_CAMERAS), object)
+        frames = []  # H lists of 6 images [h, w, 3]
         for k in range(H):
+            frames.append([])
             for c, ch in enumerate(CAMERA_NAMES):
                 f = idx.sensor_file(tokens[k], ch, scene)
                 img, orig = read_jpeg(os.path.join(self.root, f.filename), self.image_size, where(f, tokens[k], ch))
-                images[k, c] = img
+                frames[k].append(img)
                 if k == H - 1 and orig != img.shape[:2]:
                     intrinsics[c] = scale_intrinsics(intrinsics[c], orig, img.shape[:2])
-        shapes = {a.shape for a in images.ravel()}
+        shapes = {a.shape for frame in frames for a in frame}
         if len(shapes) != 1:
             raise ValueError(f"scene {scene_name}: camera images differ in size {sorted(shapes)}; pass image_size to read them at one size")
-        images = np.stack([np.stack(list(row)) for row in images])
+        images = np.stack([np.stack(frame) for frame in frames])
 
         poses, clouds = [], []
         for tok in tokens:

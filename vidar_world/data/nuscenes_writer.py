@@ -116,7 +116,8 @@ class NuScenesWriter:
     """Accumulates scenes under `root`; `close()` writes the tables. Use as a context manager.
 
     Refuses to write into an existing `<root>/<version>` unless `overwrite=True`
-    (then that version's tables and its scenes' files are replaced).
+    (then that folder is replaced; files under `samples/` of scenes with the
+    same names and timestamps are overwritten, any others are left in place).
     """
 
     def __init__(self, root: str, version: str = DEFAULT_VERSION, jpeg_quality: int = 95, overwrite: bool = False):
