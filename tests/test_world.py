@@ -89,7 +89,16 @@ def test_moving_cars_do_not_depend_on_ego(town, clip):
     town.true_future(clip, np.tile([5.0, 0.0, 0.3], (2, 1)))
     assert np.array_equal(town.cars.poses(10.0), before)
     moved = np.linalg.norm(town.cars.poses(11.0)[:, :2] - before[:, :2], axis=1)
-    assert np.all(moved > 1.0)  # cars really move (>= 4 m/s on average, never reverse)
+    assert np.mean(moved > 1.0) > 0.8  # cars really move (some may queue behind another)
+    # and they follow each other instead of driving through each other
+    from vidar_world.world.ego import boxes_overlap
+
+    overlaps = 0
+    for t in np.arange(0.0, 60.0, 3.0):
+        cc, ch, cy = town.cars.footprints(t)
+        overlaps += sum(int(boxes_overlap(cc[m], ch[m], cy[m], np.delete(cc, m, 0), np.delete(ch, m, 0), np.delete(cy, m)).sum())
+                        for m in range(len(cc)))
+    assert overlaps / 2 <= 4  # pairs over 20 snapshots of 40 cars
 
 
 def test_lidar_points_are_in_own_sensor_frame(town, clip):

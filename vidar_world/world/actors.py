@@ -1,9 +1,11 @@
-"""Moving cars: scripted lane-following motion, a closed-form function of time, independent of the ego.
+"""Moving cars: scripted lane-following motion, a fixed function of time, independent of the ego.
 
-Car m drives its own random route at arc length
-`s_m(t) = v_m * t + a_m * sin(w_m * t + phi_m)` (with `a_m * w_m < v_m`, so it never
-reverses). Nothing the ego does can change where a car is at time t, which is
-what makes counterfactual futures well defined.
+Car m drives its own random route. Its wished speed varies slowly,
+`v_m (1 + 0.3 sin(w_m t + phi_m))`; the cars follow each other (a car slows for
+one ahead in its corridor, the lower index goes first when two block each
+other), simulated once per town at 5 Hz over the whole horizon and stored as a
+table of arc lengths `s_m(t)`. The ego never enters that simulation: nothing it
+does can change where a car is at time t, which makes counterfactual futures well defined.
 """
 from __future__ import annotations
 
@@ -19,12 +21,11 @@ class MovingCars:
         n = town.cfg.moving_cars
         rng = np.random.default_rng([int(seed), 7002])
         self.speed = rng.uniform(4.0, 11.0, n)
-        self.amp = rng.uniform(0.0, 4.0, n)
         self.omega = rng.uniform(0.1, 0.4, n)
-        self.amp = np.minimum(self.amp, 0.8 * self.speed / self.omega)
         self.phase = rng.uniform(0, 2 * np.pi, n)
         self.color = CAR_PALETTE[rng.integers(len(CAR_PALETTE), size=n)] if n else np.zeros((0, 3))
-        self.routes = [random_route(town, rng, self.speed[m] * horizon + 50.0, turn_probs=(0.3, 0.4, 0.3)) for m in range(n)]
+        self.horizon = float(horizon)
+        self.routes = [random_route(town, rng, 1.3 * self.speed[m] * horizon + 50.0, turn_probs=(0.3, 0.4, 0.3)) for m in range(n)]
         # Resample every route at a uniform 0.25 m so all cars are looked up in one vectorised gather.
         self.step = 0.25
         K = max([int(np.ceil(r.length / self.step)) + 1 for r in self.routes], default=1)
@@ -36,15 +37,12 @@ class MovingCars:
             self.table[m, : len(ss)] = xy
             self.table[m, len(ss) :] = xy[-1]  # park at the route's end (never reached within the horizon)
             self.table_len[m] = len(ss)
+        self.s_table = self._simulate()
 
-    def __len__(self) -> int:
-        return len(self.routes)
+    SIM_DT = 0.2
 
-    def poses(self, time: float) -> np.ndarray:
-        """`[M, 3]` (x, y, yaw) of every moving car at `time` seconds."""
-        if not len(self):
-            return np.zeros((0, 3))
-        s = self.speed * time + self.amp * (np.sin(self.omega * time + self.phase) - np.sin(self.phase))
+    def _lookup(self, s: np.ndarray) -> np.ndarray:
+        """Arc lengths `[M]` -> (x, y, yaw) `[M, 3]` from the uniform route tables."""
         u = np.clip(s / self.step, 0.0, self.table_len - 1.0)
         i0 = np.minimum(np.floor(u).astype(np.int64), self.table_len - 1)
         f = (u - i0)[:, None]
@@ -55,6 +53,49 @@ class MovingCars:
         ahead, behind = get(i0 + 4), get(i0 - 4)
         yaw = np.arctan2(ahead[:, 1] - behind[:, 1], ahead[:, 0] - behind[:, 0])
         return np.concatenate([xy, yaw[:, None]], 1)
+
+    def _simulate(self) -> np.ndarray:
+        """Car-following simulation of all cars together -> arc lengths `[T, M]` at `SIM_DT` steps from t = 0."""
+        n = len(self)
+        steps = int(np.ceil(self.horizon / self.SIM_DT)) + 2
+        s_tab = np.zeros((steps, n))
+        if n == 0:
+            return s_tab
+        s = np.zeros(n)
+        v = self.speed.copy()
+        lower = np.tril(np.ones((n, n), bool), -1)  # [m, k]: k < m
+        for k in range(1, steps):
+            t = (k - 1) * self.SIM_DT
+            p = self._lookup(s)
+            c, sn = np.cos(p[:, 2]), np.sin(p[:, 2])
+            rel = p[None, :, :2] - p[:, None, :2]  # [m, k, 2]: car k seen from car m
+            fx = rel[..., 0] * c[:, None] + rel[..., 1] * sn[:, None]
+            fy = -rel[..., 0] * sn[:, None] + rel[..., 1] * c[:, None]
+            ahead = (fx > 0.5) & (fx < 25.0) & (np.abs(fy) < 1.7)
+            np.fill_diagonal(ahead, False)
+            # two cars blocking each other (crossing at an intersection): the lower index goes first
+            mutual = ahead & ahead.T
+            ahead &= ~(mutual & ~lower)
+            gap = np.where(ahead, fx, np.inf).min(axis=1) - CAR_LENGTH
+            wish = self.speed * (1.0 + 0.3 * np.sin(self.omega * t + self.phase))
+            v = np.minimum(np.minimum(wish, v + 2.0 * self.SIM_DT), np.maximum(0.0, (gap - 2.0) / 1.2))
+            s = s + v * self.SIM_DT
+            s_tab[k] = s
+        return s_tab
+
+    def __len__(self) -> int:
+        return len(self.routes)
+
+    def poses(self, time: float) -> np.ndarray:
+        """`[M, 3]` (x, y, yaw) of every moving car at `time` seconds."""
+        if not len(self):
+            return np.zeros((0, 3))
+        # linear interpolation of the simulated arc lengths; before 0 / after the horizon: clamped
+        u = float(np.clip(time / self.SIM_DT, 0.0, len(self.s_table) - 1.0))
+        k = min(int(np.floor(u)), len(self.s_table) - 2)
+        f = u - k
+        s = self.s_table[k] * (1 - f) + self.s_table[k + 1] * f
+        return self._lookup(s)
 
     def mesh(self, time: float, near=None, radius: float = np.inf):
         """Triangles of the cars at `time` (optionally only those within `radius` of `near` [2]).
