@@ -9,7 +9,7 @@ import pytest
 from vidar_world import geometry as g
 from vidar_world.clip import CAMERA_NAMES, Clip, collate
 from vidar_world.data import nuscenes as nu
-from vidar_world.data.nuscenes_writer import NuScenesWriter, SceneFrames, scene_from_clip
+from vidar_world.data.nuscenes_writer import NuScenesWriter, scene_from_clip
 from vidar_world.data.resize import resize_clip, scale_intrinsics
 from vidar_world.data.sources import dataset_from_spec, parse_spec
 
