@@ -2,7 +2,6 @@
 import json
 import subprocess
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +11,6 @@ import torch
 from vidar_world import cli
 from vidar_world.clip import collate
 from vidar_world.config_utils import from_dict
-from vidar_world.data import cache as cache_mod
 from vidar_world.data.cache import CACHE_VERSION, CacheError, ClipCache, config_hash, load_clip, save_clip
 from vidar_world.data.dataset import SPLIT_SEED_BASE, SynthTownDataset
 from vidar_world.world.config import WorldConfig
