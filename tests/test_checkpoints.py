@@ -125,3 +125,31 @@ def test_atomic_write_keeps_old_file_on_failure(tmp_path, monkeypatch):
     assert sorted(os.listdir(tmp_path)) == ["ck.pt"]  # no temp file left behind
     monkeypatch.undo()
     assert ck.load_checkpoint(p, config_cls=TinyCfg)["step"] == 7
+
+
+def test_load_model_and_pretrained_with_the_real_model(tmp_path):
+    import vidar_world
+    from vidar_world.model.config import preset
+    from vidar_world.model.vidar import ViDAR
+
+    torch.manual_seed(0)
+    m = ViDAR(preset("tiny"))
+    p = ck.save_checkpoint(tmp_path / "tiny.pt", model=m, model_config=m.config, half=True)
+    loaded = vidar_world.load_pretrained(p)
+    assert isinstance(loaded, ViDAR) and not loaded.training and loaded.config == m.config
+    with pytest.raises(FileNotFoundError, match="no pretrained checkpoint"):
+        vidar_world.load_pretrained(tmp_path / "missing.pt")
+    # a checkpoint whose config builds a differently-sized model than its weights
+    ck.save_checkpoint(tmp_path / "bad.pt", model=m, model_config=preset("tiny", embed_dim=32))
+    with pytest.raises(ValueError, match="do not match"):
+        ck.load_model(tmp_path / "bad.pt")
+
+
+@pytest.mark.skipif(not ck.DEFAULT_CHECKPOINT.is_file(), reason="shipped checkpoint not trained yet")
+def test_shipped_checkpoint_loads_without_network():
+    import vidar_world
+
+    m = vidar_world.load_pretrained()
+    assert not m.training
+    size_mb = ck.DEFAULT_CHECKPOINT.stat().st_size / 1e6
+    assert size_mb < 20, f"shipped checkpoint is {size_mb:.1f} MB"

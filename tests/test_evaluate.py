@@ -77,3 +77,18 @@ def test_evaluate_command_writes_markdown_json_png(tiny_setup, tmp_path):
     assert set(res["tables"]) == {"1 s", "1.5 s"}
     assert (tmp_path / "eval" / "cd_vs_horizon.png").stat().st_size > 1000
     assert "LiDAR copy" in (tmp_path / "eval" / "table.md").read_text()
+
+
+def test_counterfactual_against_synthtown_truth(tiny_setup):
+    from vidar_world.data.dataset import SynthTownDataset
+
+    cfg, mcfg, model, _ = tiny_setup
+    wcfg = T.world_config(cfg, mcfg)
+    clip = SynthTownDataset("test", 1, wcfg)[0]
+    rows = E.evaluate_counterfactual(model, [clip], wcfg, mcfg.grid)
+    assert set(rows) == {"ViDAR, left turn", "LiDAR copy, left turn", "ViDAR, right turn", "LiDAR copy, right turn"}
+    for r in rows.values():
+        assert len(r["cd"]) == clip.num_future and r["frames"] == 1
+    # LiDAR copy moved by the counterfactual motion stays close to the counterfactual truth at 0.5 s
+    # (static town; only moving cars and newly seen surfaces differ), far closer than to a wrong turn.
+    assert rows["LiDAR copy, left turn"]["cd"][0] < 2.0
