@@ -52,6 +52,9 @@ def parse_args(argv=None):
     p.add_argument("--ppo-azimuths", type=int, default=128, help="LiDAR azimuths of the imagined training env (read-out cost)")
     p.add_argument("--town-seeds", default=None, help="comma list of SynthTown seeds (default: the envs' default towns)")
     p.add_argument("--small-town", action="store_true", help="a 2 x 2 town with 4 moving cars (fast smoke runs)")
+    p.add_argument("--calibrate", type=int, default=0, metavar="N",
+                   help="first compare the imagined obstacle map with the true one on N clips (logged actions) per logit threshold")
+    p.add_argument("--logit-threshold", type=float, default=None, help="override CostConfig.logit_threshold for the imagined cost")
     p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     p.add_argument("--out", default="out/mbrl")
     return p.parse_args(argv)
@@ -75,11 +78,63 @@ def load_model(spec: str):
     return load(spec).eval()
 
 
+@torch.no_grad()
+def calibrate(model, world_config, num_clips: int, thresholds=(-2.0, -1.0, 0.0, 1.0, 2.0, 3.0), near: float = 12.0, seed: int = 0) -> str:
+    """Imagined vs true obstacle map on `num_clips` SynthTown clips under their logged future actions.
+
+    Cells within `near` m of the ego (where the cost looks); precision / recall / F1 of
+    `logit > threshold` in the obstacle band against SynthTown's true boxes, and how often
+    the predicted footprint collision agrees with the true one.
+    """
+    from vidar_world.clip import collate
+    from vidar_world.envs.core import DEFAULT_TOWN_SEEDS, get_world
+    from vidar_world.envs.imagine import branch_rollout
+    from vidar_world.policies.costs import CostConfig, OccupancyCost, occupancy_from_logits
+    from vidar_world.policies.truth import synthtown_rollout
+
+    grid = model.config.grid
+    rng = np.random.default_rng(seed + 77)
+    preds, trues, tcoll, allacts = [], [], [], []
+    for i in range(num_clips):
+        world = get_world(DEFAULT_TOWN_SEEDS[i % len(DEFAULT_TOWN_SEEDS)], world_config)
+        clip = world.clip(int(rng.integers(256)), num_history=world_config.num_history, num_future=6)
+        batch = collate([clip])
+        batch.images = batch.images.contiguous()  # collate permutes; some model versions need contiguous images
+        state = model.encode_batch(batch)
+        acts = torch.as_tensor(clip.future_actions[None], dtype=torch.float32)
+        out = branch_rollout(model, state, acts, directions=np.array([[1.0, 0.0, 0.0]]))
+        now = float(clip.meta.get("start_time", 0.0)) + 0.5 * (clip.num_history - 1)
+        truth = synthtown_rollout(world, clip.ego_poses[clip.num_history - 1], now, grid, world.lidar_to_ego)(acts)
+        preds.append(out["logits"][0])
+        trues.append(truth["occupancy"][0])
+        tcoll.append(truth["collision"][0])
+        allacts.append(acts[0])
+    logits, true = torch.stack(preds), torch.stack(trues) > 0  # [C, T, Z, H, W], [C, T, H, W]
+    c = -grid.xy_range + (torch.arange(grid.bev_size) + 0.5) * grid.cell_xy
+    mask = (c[:, None] ** 2 + c[None, :] ** 2).sqrt() < near
+    lines = [f"imagined vs true obstacle map, {num_clips} clips x 6 steps, cells within {near:.0f} m of the LiDAR:",
+             "| logit threshold | precision | recall | F1 | predicted-collision rate | true-collision rate |", "|---|---|---|---|---|---|"]
+    L = world.lidar_to_ego
+    for th in thresholds:
+        cfg = CostConfig(logit_threshold=th)
+        occ = occupancy_from_logits(logits, grid, L, cfg) > 0
+        tp = (occ & true & mask).sum().item()
+        fp = (occ & ~true & mask).sum().item()
+        fn = (~occ & true & mask).sum().item()
+        prec, rec = tp / max(tp + fp, 1), tp / max(tp + fn, 1)
+        f1 = 2 * prec * rec / max(prec + rec, 1e-9)
+        cost = OccupancyCost(grid, L, cfg)
+        coll, _ = cost.step_terms(occ.float(), None, torch.stack(allacts))
+        lines.append(f"| {th:+.1f} | {prec:.2f} | {rec:.2f} | {f1:.2f} | {coll.mean().item():.2f} | {torch.stack(tcoll).float().mean().item():.2f} |")
+    return "\n".join(lines) + "\n"
+
+
 def make_policies(names, model, args, world_config):
     from vidar_world import policies as P
     from vidar_world.policies.imagination import ImaginationObjective, TruthObjective
 
     grid = model.config.grid
+    cost_cfg = P.CostConfig() if args.logit_threshold is None else P.CostConfig(logit_threshold=args.logit_threshold)
     pc = P.PlannerConfig(num_samples=args.samples, horizon=args.horizon, iterations=args.iterations,
                          num_elites=args.elites, seed=args.seed)
     lidar_height = float(world_config.lidar.mount[2])
@@ -94,9 +149,9 @@ def make_policies(names, model, args, world_config):
         elif n == "lane_keeping":
             out[n] = P.LaneKeepingPolicy(lidar_height=lidar_height)
         elif n == "cem_imagined":
-            out[n] = P.RecedingHorizon(P.CEMPlanner(pc), ImaginationObjective(model), n, args.replan_every)
+            out[n] = P.RecedingHorizon(P.CEMPlanner(pc), ImaginationObjective(model, cost_cfg), n, args.replan_every)
         elif n == "mppi_imagined":
-            out[n] = P.RecedingHorizon(P.MPPIPlanner(pc), ImaginationObjective(model), n, args.replan_every)
+            out[n] = P.RecedingHorizon(P.MPPIPlanner(pc), ImaginationObjective(model, cost_cfg), n, args.replan_every)
         elif n == "cem_truth":
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), TruthObjective(grid), n, args.replan_every)
         elif n == "ppo_imagined":
@@ -199,8 +254,11 @@ def main(argv=None) -> int:
         world_config.town = dataclasses.replace(world_config.town, grid=2, moving_cars=4)
     # episodes end at the first true collision (the env's default termination)
     env = SynthTownEnv(world_config=world_config, action_mode="ego_motion", horizon=args.steps, **town_kwargs(args))
-    policies = make_policies(names, model, args, world_config)
     extra = {}
+    if args.calibrate:
+        extra["calibration"] = calibrate(model, world_config, args.calibrate, seed=args.seed)
+        print(extra["calibration"], flush=True)
+    policies = make_policies(names, model, args, world_config)
     if "ppo_imagined" in policies:
         print(f"training PPO in imagination: {args.ppo_steps} steps on {args.ppo_envs} envs ...", flush=True)
         policies["ppo_imagined"], extra["ppo_seconds"] = train_ppo(model, args, world_config, float(world_config.lidar.mount[2]))
@@ -210,7 +268,7 @@ def main(argv=None) -> int:
             bar.set_postfix_str(name)
             results[name] = [run_episode(env, pol, args.seed + i, args.steps, bar) for i in range(args.episodes)]
     extra["total_seconds"] = time.perf_counter() - t_start
-    md = table(results, args, extra)
+    md = table(results, args, extra) + ("\n" + extra["calibration"] if "calibration" in extra else "")
     print(md)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
