@@ -37,7 +37,7 @@ DEFAULT = ("straight", "left", "right", "lane_keeping", "cem_imagined", "cem_tru
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", default="pretrained",
-                   help="checkpoint path, 'pretrained' (vidar_world.load_pretrained()) or 'random-tiny' (untrained, smoke runs)")
+                   help="checkpoint path, 'pretrained' (vidar_world.load_pretrained()), 'random-tiny' or 'random:<preset>' (untrained: smoke runs)")
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--steps", type=int, default=10, help="steps of 0.5 s per episode")
     p.add_argument("--seed", type=int, default=0, help="episode i uses env seed seed + i; planners and PPO are seeded from it")
@@ -61,12 +61,12 @@ def parse_args(argv=None):
 
 
 def load_model(spec: str):
-    if spec == "random-tiny":
+    if spec == "random-tiny" or spec.startswith("random:"):
         from vidar_world.model.config import preset
         from vidar_world.model.vidar import ViDAR
 
         torch.manual_seed(0)
-        return ViDAR(preset("tiny")).eval()
+        return ViDAR(preset("tiny" if spec == "random-tiny" else spec.split(":", 1)[1])).eval()
     if spec == "pretrained":
         import vidar_world
 
