@@ -145,3 +145,32 @@ def test_rasterize_boxes_matches_point_in_box():
     for c, h, th in zip(centre, half, yaw):
         ref |= Box(c[0], c[1], 2 * h[0], 2 * h[1], th).contains(np.stack([gx, gy], -1))
     assert np.array_equal(got, ref)
+
+
+def _as_source(rollout, source, grid):
+    """Re-express an analytic rollout's obstacle map as model-like logits or as a point cloud."""
+
+    def wrapped(actions):
+        out = rollout(actions)
+        occ = out["occupancy"]  # [K, T, H, W]
+        if source == "logits":  # +5 in every height bin where occupied, -5 elsewhere (the cost keeps the obstacle band)
+            return {"logits": (occ[:, :, None] * 10 - 5).expand(-1, -1, grid.z_bins, -1, -1)}
+        K, T, H, W = occ.shape
+        c = -grid.xy_range + (torch.arange(H) + 0.5) * grid.cell_xy
+        gx, gy = torch.meshgrid(c, c, indexing="ij")
+        pts = torch.stack([gx, gy, torch.full_like(gx, 1.0)], -1).reshape(1, 1, H * W, 3).expand(K, T, -1, -1)
+        return {"points": pts, "valid": occ.reshape(K, T, H * W) > 0}  # z = 1 m in the LiDAR (= ego) frame
+
+    return wrapped
+
+
+@pytest.mark.parametrize("source", ["logits", "points"])
+def test_planner_avoids_obstacle_through_logits_and_points(source):
+    world, pose = straight_ahead_scene(distance=16.0)
+    grid = world.grid
+    cost = OccupancyCost(grid, world.lidar_to_ego, CostConfig(), world.footprint)
+    # no exact collision flags: the planner sees the obstacle only through the map
+    mpc = RecedingHorizon(CEMPlanner(PlannerConfig(num_samples=32, horizon=4, iterations=2, num_elites=6, seed=1)),
+                          lambda obs, env: make_objective(_as_source(world.rollout(obs["pose"], obs["time"]), source, grid), cost))
+    hit, end = _drive(world, pose, mpc, steps=6)
+    assert not hit and end[0, 3] > 20.0
