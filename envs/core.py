@@ -42,6 +42,15 @@ class Frame:
     occupancy: torch.Tensor | None = None  # [b, Z, H, W] logits (imagination only)
 
 
+@dataclass
+class SceneStart:
+    """What the true world needs of a drawn clip: its poses `[H, 4, 4]`, H and meta (no images)."""
+
+    ego_poses: np.ndarray
+    num_history: int
+    meta: dict
+
+
 # ----------------------------------------------------------------------------- worlds and scenes
 _WORLDS: "OrderedDict[tuple, Any]" = OrderedDict()
 _MAX_WORLDS = 8  # an embree scene per town is built once and shared by every env of the process
@@ -170,8 +179,14 @@ class DrivingCore:
         town = self.town_seeds[int(rng.integers(len(self.town_seeds)))]
         index = int(rng.integers(self.num_scenes))
         world = get_world(town, self.world_config)
-        clip = world.clip(index, num_history=self.world_config.num_history if self.world_config else None, num_future=0)
-        return clip, world
+        H = self.world_config.num_history if self.world_config else None
+        if not getattr(self.sim, "needs_images", True):
+            # the true world needs the start pose and time only: skip rendering the history cameras
+            H = H or world.config.num_history
+            poses, _, t0 = world.ego_trajectory(index, H)
+            return SceneStart(poses, H, {"source": "synthtown", "town_seed": world.seed, "index": index,
+                                         "start_time": t0}), world
+        return world.clip(index, num_history=H, num_future=0), world
 
     def reset_rows(self, rows, rngs, histories) -> tuple[list[dict], list[dict]]:
         """Start new episodes in `rows` (one rng and one history clip or None per row)."""

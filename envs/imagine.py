@@ -29,10 +29,38 @@ from .rewards import EgoFootprint, StepContext, footprint_indices, footprint_occ
 _PRETRAINED = None
 
 
+class SharedModel:
+    """A handle on a model that `copy.deepcopy` leaves shared.
+
+    gym.make keeps the keywords in `env.spec` and deep-copies them on every
+    `spec.make()` (check_env re-makes the env once per render mode): envs built
+    from one spec share one read-only model instead of copying it (the model
+    may not even be deep-copyable).
+    """
+
+    def __init__(self, model):
+        self.model = model
+
+    def __deepcopy__(self, memo):
+        return self
+
+    def __repr__(self) -> str:
+        return f"SharedModel({type(self.model).__name__})"
+
+
+def share_model_in_spec(spec):
+    """Replace a model object in `spec.kwargs` by a `SharedModel` (see there)."""
+    if spec is not None and isinstance(spec.kwargs.get("model"), torch.nn.Module):
+        spec.kwargs["model"] = SharedModel(spec.kwargs["model"])
+    return spec
+
+
 def resolve_model(model):
     """`None` -> `vidar_world.load_pretrained()` (cached per process); a path -> `checkpoints.load_model`;
     a `ViDAR` -> itself. Always returned in eval mode."""
     global _PRETRAINED
+    if isinstance(model, SharedModel):
+        model = model.model
     if model is None:
         if _PRETRAINED is None:
             import vidar_world
@@ -223,6 +251,14 @@ class ImagineEnv(DrivingEnv, gym.Env):
         self._setup(sim, world_config=world_config, town_seeds=town_seeds, num_scenes=num_scenes,
                     action_mode=action_mode, horizon=horizon, reward_fn=reward_fn, termination_fn=termination_fn,
                     bev=bev, flat=flat, render_mode=render_mode, rerun=rerun)
+
+    @property
+    def spec(self):
+        return getattr(self, "_spec", None)
+
+    @spec.setter
+    def spec(self, value):
+        self._spec = share_model_in_spec(value)
 
     @property
     def state(self):

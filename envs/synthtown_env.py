@@ -22,6 +22,7 @@ class TruthSimulator:
     """B rows of true LiDAR: SynthTown ray casts, one row after another."""
 
     imagined = False
+    needs_images = False  # a drawn scene is its start pose and time (core.SceneStart)
 
     def __init__(self, world_config, num_envs: int, grid: ForecastGrid | None = None):
         from vidar_world.world.sensors import LidarRig

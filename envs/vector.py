@@ -57,6 +57,16 @@ class DrivingVectorEnv(VectorEnv):
         self._autoreset = np.zeros(self.num_envs, bool)
 
     @property
+    def spec(self):
+        return getattr(self, "_spec", None)
+
+    @spec.setter
+    def spec(self, value):
+        from .imagine import share_model_in_spec
+
+        self._spec = share_model_in_spec(value)
+
+    @property
     def model(self):
         return getattr(self.core.sim, "model", None)
 

@@ -73,6 +73,7 @@ def test_gymnasium_check_env_imagine(model, tmp_path, render_mode):
         check_env(env.unwrapped)  # also re-makes the env in every declared render mode
         env.reset(seed=3)  # the passive checker of gym.make's wrappers must stay silent too
         env.step(env.action_space.sample())
+    assert env.unwrapped.spec.make().unwrapped.model is model  # re-made envs share the model, no deep copy
     env.close()
 
 

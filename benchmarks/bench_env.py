@@ -1,0 +1,125 @@
+"""Env steps per second: ViDAR-Imagine-v0 (batched, N = 1, 8, 64) vs SynthTown-v0 (true world), as a table.
+
+    OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_env.py [--sizes 1 8 64] [--model shipped|cpu|tiny]
+
+Model: the shipped checkpoint when it exists (`--model shipped`, the default),
+else a randomly initialised preset (same cost: timing does not depend on the
+weights). Rig: the default `WorldConfig` LiDAR (32 x 512 = 16,384 rays) unless
+`--beams/--azimuths`. Each row steps a vector env `--steps` times after a warm-up
+step, with no resets inside the timed loop (horizon and termination off), and
+reports env steps/s (N x vector steps / s), ms per vector step, the share of
+step time spent inside the model (decoder step + occupancy head + ray read-out)
+and outside it (action checks, pose bookkeeping, footprint collision, rewards,
+observation dicts, BEV, torch <-> numpy), and the reset (history encode) cost.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+
+def timed_model(model, clock: dict):
+    """Count the seconds spent inside the model's per-step calls (instance-level wrappers, installed once)."""
+    object.__setattr__(model, "_bench_clock", clock)
+    for name in ("step", "occupancy", "read_out"):
+        fn = getattr(model, name)
+
+        def wrap(*a, _fn=fn, **k):
+            t = time.perf_counter()
+            out = _fn(*a, **k)
+            clock["model"] += time.perf_counter() - t
+            return out
+
+        object.__setattr__(model, name, wrap)
+    return model
+
+
+def bench_vector(env_id, n, steps, seed=0, **kwargs):
+    import gymnasium as gym
+
+    from vidar_world.envs.rewards import never_terminate
+
+    venv = gym.make_vec(env_id, num_envs=n, horizon=10**6, termination_fn=never_terminate, **kwargs)
+    model = venv.unwrapped.model
+    clock = getattr(model, "_bench_clock", {"model": 0.0})
+    t = time.perf_counter()
+    venv.reset(seed=seed)
+    t_reset = time.perf_counter() - t
+    rng = np.random.default_rng(seed)
+    venv.step(rng.uniform(-0.3, 0.3, (n, 3)).astype(np.float32))  # warm-up
+    clock["model"] = 0.0
+    t = time.perf_counter()
+    for _ in range(steps):
+        venv.step(rng.uniform(-0.3, 0.3, (n, 3)).astype(np.float32))
+    dt = time.perf_counter() - t
+    venv.close()
+    share_model = clock["model"] / dt if model is not None else 0.0
+    return {"steps_per_s": n * steps / dt, "ms_per_vec_step": 1000 * dt / steps, "model_share": share_model,
+            "reset_ms_per_env": 1000 * t_reset / n}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--sizes", type=int, nargs="+", default=[1, 8, 64])
+    p.add_argument("--steps", type=int, default=None, help="timed vector steps per size (default: 16 / 6 / 3 for N=1 / 8 / 64)")
+    p.add_argument("--truth-steps", type=int, default=16)
+    p.add_argument("--model", default="shipped", help="shipped | cpu | tiny | gpu (a random preset) | a checkpoint path")
+    p.add_argument("--beams", type=int, default=None)
+    p.add_argument("--azimuths", type=int, default=None)
+    p.add_argument("--device", default="cpu")
+    args = p.parse_args(argv)
+
+    import vidar_world  # noqa: F401
+    from vidar_world.envs.core import default_world_config
+    from vidar_world.model import ViDAR, preset
+
+    label = args.model
+    if args.model == "shipped":
+        from vidar_world.checkpoints import DEFAULT_CHECKPOINT
+
+        if DEFAULT_CHECKPOINT.is_file():
+            model = vidar_world.load_pretrained(device=args.device)
+        else:
+            model, label = ViDAR(preset("cpu")), "cpu preset, random weights (no shipped checkpoint yet)"
+    elif args.model in ("cpu", "tiny", "gpu"):
+        torch.manual_seed(0)
+        model, label = ViDAR(preset(args.model)), f"{args.model} preset, random weights"
+    else:
+        from vidar_world.checkpoints import load_model
+
+        model = load_model(args.model)
+    model = timed_model(model.to(args.device).eval(), {"model": 0.0})
+    lidar = {k: v for k, v in (("beams", args.beams), ("azimuths", args.azimuths)) if v is not None}
+    wc = default_world_config(model.config.image_size, lidar)
+    rays = wc.lidar.beams * wc.lidar.azimuths
+    print(f"# bench_env: model = {label}; grid {model.config.grid.bev_size}^2 x {model.config.grid.z_bins}, "
+          f"{rays} rays ({wc.lidar.beams} x {wc.lidar.azimuths}); torch threads {torch.get_num_threads()}, "
+          f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, device {args.device}")
+    rows = []
+    for n in args.sizes:
+        steps = args.steps or (16 if n == 1 else 6 if n <= 8 else 3)
+        r = bench_vector("ViDAR-Imagine-v0", n, steps, model=model, world_config=wc)
+        rows.append(("ViDAR-Imagine-v0", n, r))
+        print(f"  imagine N={n}: {r['steps_per_s']:.1f} steps/s", file=sys.stderr)
+    for n in (1, 8):
+        if n in args.sizes:
+            r = bench_vector("SynthTown-v0", n, max(4, args.truth_steps // n), world_config=wc)
+            rows.append(("SynthTown-v0 (ray casts)", n, r))
+    print()
+    print("| env | N | env steps/s | ms / vector step | inside model | outside model | reset ms / env |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name, n, r in rows:
+        inside = f"{100 * r['model_share']:.0f} %" if "Imagine" in name else "-"
+        outside = f"{100 * (1 - r['model_share']):.0f} %" if "Imagine" in name else "-"
+        print(f"| {name} | {n} | {r['steps_per_s']:.1f} | {r['ms_per_vec_step']:.1f} | {inside} | {outside} | "
+              f"{r['reset_ms_per_env']:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
