@@ -22,7 +22,8 @@ import warnings
 
 import torch
 from torch import nn
-import torch.nn.functional as F
+
+from vidar_world.model.numerics import flush_denormals
 
 EPS = 1e-6
 
@@ -38,7 +39,9 @@ def bev_rays(size: int, step: float = 1.0):
       so the zero padding of `grid_sample` makes them free space (p = 0) and ignored.
     - `inside [K, H*W]` bool: waypoint within the map
     - `num_nearer [H*W]` long: number of waypoints with `k * step < |q - o|` (strictly nearer
-      than the cell centre; they are the first ones, k = 0 always is)
+      than the cell centre; they are the first ones). In an odd-sized map the centre cell
+      contains the origin: its direction is 0, all its waypoints sit at the origin and none is
+      nearer, so P = p there.
     K covers the longest ray (to a corner).
     """
     c = torch.arange(size, dtype=torch.float64) + 0.5 - size / 2.0  # cell centre rel. to origin, in cells
@@ -58,9 +61,9 @@ def bev_rays(size: int, step: float = 1.0):
 
 
 def bilinear_matrix(waypoints: torch.Tensor, size: int) -> torch.Tensor:
-    """The fixed bilinear reads at `waypoints [K, Q, 2]` as a sparse CSR matrix `[K*Q, size*size]`
-    (`grid_sample` semantics: `align_corners=False`, zero padding). Reading the map through
-    a precomputed sparse matrix costs ~3x less than `grid_sample` forward + backward on CPU."""
+    """The fixed bilinear reads at `waypoints [K, Q, 2]` as a sparse COO matrix `[K*Q, size*size]`,
+    row k*Q + q (`grid_sample` semantics: `align_corners=False`, zero padding). Reading the map
+    through precomputed sparse matrices costs ~3x less than `grid_sample` forward + backward on CPU."""
     K, Q = waypoints.shape[:2]
     ix = ((waypoints[..., 0].double() + 1) * size - 1) / 2  # column
     iy = ((waypoints[..., 1].double() + 1) * size - 1) / 2  # row
@@ -85,102 +88,111 @@ def _csr(A: torch.Tensor) -> torch.Tensor:
         return A.to_sparse_csr()
 
 
-class _SparseRead(torch.autograd.Function):
-    """`A [R, S] (sparse) @ x [S, N]` with the transposed product as backward."""
+def block_matrices(A: torch.Tensor, K: int, Q: int, block: int):
+    """Split `A [K*Q, S]` (rows k*Q + q) into per-block CSR pairs `(A_b [K*q_b, S], A_b^T)` over cells
+    [s, s + q_b), rows re-indexed k*q_b + (q - s): a block reads only its own cells' rays."""
+    A = A.coalesce()
+    rows, cols = A.indices()
+    vals = A.values()
+    k, q = rows // Q, rows % Q
+    out = []
+    for s in range(0, Q, block):
+        e = min(s + block, Q)
+        m = (q >= s) & (q < e)
+        r = k[m] * (e - s) + (q[m] - s)
+        Ab = torch.sparse_coo_tensor(torch.stack([r, cols[m]]), vals[m], (K * (e - s), A.shape[1]),
+                                     check_invariants=False).coalesce()
+        out.append((s, e, _csr(Ab), _csr(Ab.t().coalesce())))
+    return out
 
-    @staticmethod
-    def forward(ctx, x, A, At):
-        ctx.At = At
-        return A @ x
 
-    @staticmethod
-    def backward(ctx, g):
-        return ctx.At @ g.contiguous(), None, None
-
-
-class _RenderTerms(torch.autograd.Function):
+class _LatentRender(torch.autograd.Function):
     """Fused conditional probability + ray feature with a hand-written backward.
 
-    Input `both [K, Q, 2, N]`: p and f read at the waypoints (K waypoints, Q cells, N = groups
-    x batch innermost), processed in blocks of cells so that each block's temporaries stay in
-    cache; sums along rays are small triangular matmuls (far faster than `cumsum` over a
-    non-innermost axis on CPU). Forward, per block:
+    Input `x [S, 2, N]`: p and f of every cell (S = H*W cells, N = groups x batch innermost).
+    Cells are processed in blocks; each block reads its rays' waypoints through its own sparse
+    bilinear matrix, so the `[K, Q, N]` ray tensors never exist in full (memory and cache
+    friendly) and are recomputed in backward instead of saved. Sums along rays are small
+    triangular matmuls (far faster than `cumsum` over a non-innermost axis on CPU). Per block:
       l = log(1 - p_w), c_k = sum_{j<=k} l_j, T_k = exp(c_k - l_k), P_w = p_w T_k,
       R = sum_k P_w f_w / (sum_k P_w + eps),  P = p_q exp(c_{n_q - 1})
     Backward (gR, gP):
       gP_w = (f_w - R) gR / den,  gf_w = P_w gR / den,  gp_q = gP exp(c_{n_q-1}),
-      gl_j = sum_{k>j} gP_w,k P_w,k + [j < n_q] gP P,  gp_w = gP_w T - gl / (1 - p_w).
+      gl_j = sum_{k>j} gP_w,k P_w,k + [j < n_q] gP P,  gp_w = gP_w T - gl / (1 - p_w),
+    and the waypoint gradients go back to the cells through the transposed sparse matrices.
     """
 
-    BLOCK = 256
-
     @staticmethod
-    def _prefix(both, tri, s, e):
-        raw, fw = both[:, s:e, 0], both[:, s:e, 1]  # [K, q, N] each
-        K = raw.shape[0]
-        l = torch.log1p(-raw.clamp(max=1.0 - 1e-6))  # clamp: a certain cell must not give log(0)
+    def _block(x, Ab, K, s, e, num_nearer, tri):
+        S, _, N = x.shape
+        y = (Ab @ x.view(S, 2 * N)).view(K, e - s, 2, N)
+        raw, fw = y[:, :, 0], y[:, :, 1]  # [K, q, N]; beyond the map 0 (free space)
+        free = (1.0 - raw).clamp_min_(1e-6)  # clamp: a certain cell must not give log(0)
+        l = free.log()  # (log is vectorised on CPU, log1p is not)
         c = (tri @ l.reshape(K, -1)).view_as(l)  # inclusive cumulative sum over waypoints
         T = torch.exp(c - l)
-        return raw, fw, c, T, raw * T
+        nq = num_nearer[s:e].view(1, -1, 1)
+        # [q, N] log-transmittance before the cell; 0 for a cell with no nearer waypoint (the
+        # centre cell of an odd-sized map, which contains the origin).
+        cq = (c.gather(0, (nq - 1).clamp_min(0).expand(1, -1, N)) * (nq > 0))[0]
+        return raw, fw, T, raw * T, cq, free
 
     @staticmethod
-    def forward(ctx, both, pq, num_nearer, eps):
-        K, Q, _, N = both.shape
-        tri = torch.ones(K, K, dtype=both.dtype, device=both.device).tril()
-        P = torch.empty(Q, N, dtype=both.dtype, device=both.device)
-        R = torch.empty(Q, N, dtype=both.dtype, device=both.device)
-        for s in range(0, Q, _RenderTerms.BLOCK):
-            e = min(s + _RenderTerms.BLOCK, Q)
-            raw, fw, c, T, Pw = _RenderTerms._prefix(both, tri, s, e)
-            R[s:e] = (Pw * fw).sum(0) / (Pw.sum(0) + eps)
-            cq = c.gather(0, (num_nearer[s:e] - 1).view(1, -1, 1).expand(1, -1, N))[0]
-            P[s:e] = pq[s:e] * torch.exp(cq)
-        ctx.save_for_backward(both, pq, num_nearer, P, R)
-        ctx.eps = eps
-        return P, R
+    def forward(ctx, x, blocks, num_nearer, K, eps):
+        with flush_denormals():
+            S, _, N = x.shape
+            tri = torch.ones(K, K, dtype=x.dtype, device=x.device).tril()
+            P = torch.empty(S, N, dtype=x.dtype, device=x.device)
+            R = torch.empty(S, N, dtype=x.dtype, device=x.device)
+            for s, e, Ab, _ in blocks:
+                raw, fw, T, Pw, cq, _ = _LatentRender._block(x, Ab, K, s, e, num_nearer, tri)
+                R[s:e] = (Pw * fw).sum(0) / (Pw.sum(0) + eps)
+                P[s:e] = x[s:e, 0] * torch.exp(cq)
+            ctx.save_for_backward(x, num_nearer, P, R)
+            ctx.blocks, ctx.K, ctx.eps = blocks, K, eps
+            return P, R
 
     @staticmethod
     def backward(ctx, gP, gR):
-        both, pq, num_nearer, P, R = ctx.saved_tensors
-        K, Q, _, N = both.shape
-        tri = torch.ones(K, K, dtype=both.dtype, device=both.device).tril()
-        strict_upper = tri.T - torch.eye(K, dtype=both.dtype, device=both.device)  # sum over k > j
-        gP = torch.zeros_like(P) if gP is None else gP.contiguous()
-        gR = torch.zeros_like(R) if gR is None else gR.contiguous()
-        gboth, gpq = torch.empty_like(both), torch.empty_like(pq)
-        k = torch.arange(K, device=both.device).view(K, 1, 1)
-        for s in range(0, Q, _RenderTerms.BLOCK):
-            e = min(s + _RenderTerms.BLOCK, Q)
-            raw, fw, c, T, Pw = _RenderTerms._prefix(both, tri, s, e)
-            gr = gR[s:e] / (Pw.sum(0) + ctx.eps)  # [q, N]
-            gPw = (fw - R[s:e]) * gr
-            gboth[:, s:e, 1] = Pw * gr
-            nq = num_nearer[s:e].view(1, -1, 1)
-            cq = c.gather(0, (nq - 1).expand(1, -1, N))[0]
-            gpq[s:e] = gP[s:e] * torch.exp(cq)
-            gl = (strict_upper @ (gPw * Pw).reshape(K, -1)).view_as(raw)
-            gl = gl + (k < nq) * (gP[s:e] * P[s:e])
-            direct = gPw * T
-            # Where the clamp is active the log term has no gradient.
-            gboth[:, s:e, 0] = torch.where(raw < 1.0 - 1e-6, direct - gl / (1 - raw), direct)
-        return gboth, gpq, None, None
+        with flush_denormals():
+            x, num_nearer, P, R = ctx.saved_tensors
+            K = ctx.K
+            S, _, N = x.shape
+            tri = torch.ones(K, K, dtype=x.dtype, device=x.device).tril()
+            strict_upper = tri.T - torch.eye(K, dtype=x.dtype, device=x.device)  # sum over k > j
+            gP = torch.zeros_like(P) if gP is None else gP.contiguous()
+            gR = torch.zeros_like(R) if gR is None else gR.contiguous()
+            gx = torch.zeros_like(x)
+            k = torch.arange(K, device=x.device).view(K, 1, 1)
+            gy = None
+            for s, e, Ab, Abt in ctx.blocks:
+                raw, fw, T, Pw, cq, free = _LatentRender._block(x, Ab, K, s, e, num_nearer, tri)
+                gr = gR[s:e] / (Pw.sum(0) + ctx.eps)  # [q, N]
+                gPw = (fw - R[s:e]) * gr
+                if gy is None or gy.shape[1] != e - s:
+                    gy = torch.empty(K, e - s, 2, N, dtype=x.dtype, device=x.device)
+                gy[:, :, 1] = Pw * gr
+                gl = (strict_upper @ (gPw * Pw).reshape(K, -1)).view_as(raw)
+                nearer = (k < num_nearer[s:e].view(1, -1, 1)).to(x.dtype)  # [K, q, 1]
+                gl = gl + nearer * (gP[s:e] * P[s:e])
+                direct = gPw * T
+                # Where the clamp is active (free == 1e-6) the log term has no gradient.
+                gy[:, :, 0] = direct - gl * (free > 1e-6) / free
+                gx.view(S, 2 * N).add_(Abt @ gy.view(K * (e - s), 2 * N))
+                gx[s:e, 0] += gP[s:e] * torch.exp(cq)
+            return gx, None, None, None, None
 
 
-def render_terms(p: torch.Tensor, f: torch.Tensor, A: torch.Tensor, At: torch.Tensor, num_nearer: torch.Tensor,
-                 eps: float = EPS):
+def render_terms(p: torch.Tensor, f: torch.Tensor, blocks, num_nearer: torch.Tensor, K: int, eps: float = EPS):
     """Conditional probability and ray feature of every cell.
 
     `p [B, G, H, W]` independent probabilities in (0, 1), `f [B, G, H, W]` per-group
-    features; `A = bilinear_matrix(waypoints)` `[K*Q, H*W]`, `At` its transpose (CSR),
-    `num_nearer [Q]` from `bev_rays`. Returns `(P [B, G, H, W], R [B, G, H, W])`.
+    features; `blocks = block_matrices(bilinear_matrix(waypoints), K, H*W, block)`,
+    `num_nearer [H*W]` from `bev_rays`, K waypoints per ray. Returns `(P [B, G, H, W], R [B, G, H, W])`.
     """
     B, G, H, W = p.shape
-    Q = H * W
-    K = A.shape[0] // Q
-    x = torch.stack([p, f], 1).permute(3, 4, 1, 2, 0).reshape(Q, 2 * G * B)  # [HW, 2 x G x B]
-    both = _SparseRead.apply(x, A, At).view(K, Q, 2, G * B)  # one read for p and f; beyond the map 0
-    pq = p.permute(2, 3, 1, 0).reshape(Q, G * B)
-    P, R = _RenderTerms.apply(both, pq, num_nearer, eps)  # [Q, G*B]
+    x = torch.stack([p, f], 1).permute(3, 4, 1, 2, 0).reshape(H * W, 2, G * B)  # [HW, 2, G x B]
+    P, R = _LatentRender.apply(x, blocks, num_nearer, K, eps)  # [HW, G*B]
     back = lambda t: t.view(H, W, G, B).permute(3, 2, 0, 1)
     return back(P), back(R)
 
@@ -188,30 +200,31 @@ def render_terms(p: torch.Tensor, f: torch.Tensor, A: torch.Tensor, At: torch.Te
 class LatentRendering(nn.Module):
     """`[B, C, H, W]` -> `[B, C, H, W]` geometric features (no residual, as the official code)."""
 
+    BLOCK = 256  # cells per block: a block's [K, 256, 2, G*B] ray tensor stays in cache
+
     def __init__(self, dim: int, groups: int, size: int, step: float = 1.0, batch_chunk: int = 8):
         super().__init__()
         self.density = nn.Conv2d(dim, groups, 1)
         self.feature = nn.Conv2d(dim, groups, 1)
         self.back = nn.Conv2d(groups, dim, 1)
         wp, _, num_nearer = bev_rays(size, step)
-        A = bilinear_matrix(wp, size)
+        self.K = wp.shape[0]
         self.register_buffer("waypoints", wp, persistent=False)
         self.register_buffer("num_nearer", num_nearer, persistent=False)
-        # Sparse buffers are not module buffers (state_dict / .to would choke on them); CPU only.
-        self._A = _csr(A)
-        self._At = _csr(A.t().coalesce())
-        # The [B, G, H*W, K] ray tensors are large (64 x 16 x 4096 x 46 floats at batch 64), so the
-        # batch is processed in chunks; autograd keeps them anyway, so this only helps inference.
-        self.batch_chunk = batch_chunk
+        # Sparse matrices are plain attributes, not buffers (state_dict would choke on them);
+        # moved to the input's device/dtype on first use.
+        self._blocks = block_matrices(bilinear_matrix(wp, size), self.K, size * size, self.BLOCK)
+        self.batch_chunk = batch_chunk  # bounds the per-call working set at large batch (env at 64)
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
         p = torch.sigmoid(self.density(bev))
         f = self.feature(bev)
-        if self._A.device != bev.device or self._A.dtype != bev.dtype:
-            self._A, self._At = self._A.to(bev.device, bev.dtype), self._At.to(bev.device, bev.dtype)
+        A0 = self._blocks[0][2]
+        if A0.device != bev.device or A0.dtype != bev.dtype:
+            self._blocks = [(s, e, A.to(bev.device, bev.dtype), At.to(bev.device, bev.dtype)) for s, e, A, At in self._blocks]
         outs = []
         for s in range(0, bev.shape[0], self.batch_chunk):
-            P, R = render_terms(p[s:s + self.batch_chunk], f[s:s + self.batch_chunk], self._A, self._At,
-                                self.num_nearer)
+            P, R = render_terms(p[s:s + self.batch_chunk], f[s:s + self.batch_chunk], self._blocks,
+                                self.num_nearer, self.K)
             outs.append(P * R)
         return self.back(torch.cat(outs, 0))
