@@ -105,9 +105,10 @@ def test_make_cache_and_world_demo_commands(tmp_path, capsys):
     assert "2 clips" in out
     files = list((tmp_path / "c").glob("synthtown-v*/*.npz"))
     assert len(files) == 2
-    assert cli.main(["world-demo", "--seed", "1", "--out", str(tmp_path / "d"), "--config", cfg_json]) == 0
-    png = tmp_path / "d" / "synthtown_seed1_clip0.png"
-    assert png.exists() and png.read_bytes()[:4] == b"\x89PNG"
+    assert cli.main(["world-demo", "--seed", "1", "--out", str(tmp_path / "d"), "--config", cfg_json, "--map"]) == 0
+    for name in ("synthtown_seed1_clip0.png", "synthtown_seed1_map.png"):
+        png = tmp_path / "d" / name
+        assert png.exists() and png.read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(ValueError, match="unknown"):
         cli.main(["make-cache", "--num-clips", "1", "--cache-dir", str(tmp_path), "--config", '{"camera": {"hight": 3}}'])
 

@@ -79,7 +79,10 @@ def _block_albedo(town: Town, p: np.ndarray, normal: np.ndarray, base: np.ndarra
     """Raised blocks: concrete curb sides, tiled sidewalk ring, grass lots."""
     x, y = p[:, 0], p[:, 1]
     rf = town.road_frame(p[:, :2])
-    dist_to_curb = np.minimum(np.abs(rf["lat_ns"]), np.abs(rf["lat_ew"])) - town.half_width
+    x0, x1, y0, y1 = town.extent  # roads end at the outermost intersections: no sidewalk beyond them
+    d_ns = np.where((y >= y0) & (y <= y1), np.abs(rf["lat_ns"]), np.inf)
+    d_ew = np.where((x >= x0) & (x <= x1), np.abs(rf["lat_ew"]), np.inf)
+    dist_to_curb = np.minimum(d_ns, d_ew) - town.half_width
     top = np.abs(normal[:, 2]) > 0.5
     sidewalk = dist_to_curb < town.cfg.sidewalk_width
     tiles = ((np.mod(x, 1.5) < 0.05) | (np.mod(y, 1.5) < 0.05))

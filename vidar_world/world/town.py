@@ -225,10 +225,20 @@ def build_town(seed: int, cfg: TownConfig) -> Town:
                         continue
                     height = rng.uniform(5.0, 16.0) if rng.random() < 0.6 else rng.uniform(16.0, 40.0)
                     color = np.clip(BUILDING_PALETTE[rng.integers(len(BUILDING_PALETTE))] * rng.uniform(0.85, 1.12, 3), 0, 1)
-                    v, f = box_mesh(((fx0 + fx1) / 2, (fy0 + fy1) / 2, ch + height / 2), (fx1 - fx0, fy1 - fy0, height))
-                    mb.add(v, f, BUILDING, color)
-                    obstacles.append(((fx0 + fx1) / 2, (fy0 + fy1) / 2, (fx1 - fx0) / 2, (fy1 - fy0) / 2, 0.0))
-                    if rng.random() < 0.3 and fx1 - fx0 > 10 and fy1 - fy0 > 10:
+                    parts = [(fx0, fx1, fy0, fy1, height)]
+                    if rng.random() < 0.3 and fx1 - fx0 > 14 and fy1 - fy0 > 14:
+                        # L-shaped footprint: cut one corner away, the wing gets its own height
+                        cx, cy = rng.uniform(0.35, 0.65) * (fx1 - fx0), rng.uniform(0.35, 0.65) * (fy1 - fy0)
+                        left, low = rng.random() < 0.5, rng.random() < 0.5
+                        ya, yb = (fy0, fy0 + cy) if low else (fy1 - cy, fy1)
+                        yc, yd = (fy0 + cy, fy1) if low else (fy0, fy1 - cy)
+                        xc, xd = (fx0, fx0 + cx) if left else (fx1 - cx, fx1)
+                        parts = [(fx0, fx1, ya, yb, height), (xc, xd, yc, yd, height * rng.uniform(0.5, 1.2))]
+                    for (qx0, qx1, qy0, qy1, qh) in parts:
+                        v, f = box_mesh(((qx0 + qx1) / 2, (qy0 + qy1) / 2, ch + qh / 2), (qx1 - qx0, qy1 - qy0, qh))
+                        mb.add(v, f, BUILDING, color)
+                        obstacles.append(((qx0 + qx1) / 2, (qy0 + qy1) / 2, (qx1 - qx0) / 2, (qy1 - qy0) / 2, 0.0))
+                    if len(parts) == 1 and rng.random() < 0.3 and fx1 - fx0 > 10 and fy1 - fy0 > 10:
                         # a setback tower on top: varied silhouettes
                         s = rng.uniform(0.4, 0.7)
                         h2 = rng.uniform(4.0, 15.0)
