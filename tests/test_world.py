@@ -276,3 +276,49 @@ def test_many_towns_and_configs_build_valid_clips(town_cfg):
         c = w.clip(seed).validate()
         assert c.images.shape[2:4] == (8, 12)
         assert np.all(c.actions >= EGO_MOTION_LOW) and np.all(c.actions <= EGO_MOTION_HIGH)
+
+
+def test_same_bytes_in_a_fresh_process():
+    """Determinism does not hinge on process state (hash seeds, embree threads, import order)."""
+    import hashlib
+    import subprocess
+    import sys
+
+    code = (
+        "import hashlib; from vidar_world.config_utils import from_dict; from vidar_world.world.config import WorldConfig;"
+        "from vidar_world.world.synthtown import SynthTown;"
+        "c = SynthTown(21, from_dict(WorldConfig, {'camera': {'height': 12, 'width': 20}, 'lidar': {'azimuths': 64}})).clip(2);"
+        "h = hashlib.sha256(); [h.update(getattr(c, k).tobytes()) for k in ('images', 'ego_poses', 'future_points', 'actions')];"
+        "print(h.hexdigest())"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env={"PYTHONHASHSEED": "123", "OMP_NUM_THREADS": "2", "PATH": ""})
+    assert out.returncode == 0, out.stderr
+    c = SynthTown(21, from_dict(WorldConfig, {"camera": {"height": 12, "width": 20}, "lidar": {"azimuths": 64}})).clip(2)
+    h = hashlib.sha256()
+    for k in ("images", "ego_poses", "future_points", "actions"):
+        h.update(getattr(c, k).tobytes())
+    assert out.stdout.strip() == h.hexdigest()
+
+
+def test_plot_bev_axes_and_errors():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from vidar_world.viz.bev import plot_bev
+
+    fig, ax = plt.subplots()
+    pts = np.array([[10.0, 0.0, 0.0], [0.0, 5.0, 1.0]])  # ahead, and to the left
+    art = plot_bev(ax, pts, title="t")
+    off = art.get_offsets()
+    disp = ax.transData.transform(off)
+    assert disp[0, 1] > disp[1, 1]  # the point ahead is drawn higher
+    assert disp[1, 0] < ax.transData.transform([[0.0, 0.0]])[0, 0]  # the left point is drawn left of the ego
+    plot_bev(ax, pts, color_by="range", ego=False)
+    plot_bev(ax, pts, color_by=np.array([0.0, 1.0]))
+    with pytest.raises(ValueError, match="color_by"):
+        plot_bev(ax, pts, color_by="colour")
+    with pytest.raises(ValueError, match="2 points"):
+        plot_bev(ax, pts, color_by=np.zeros(3))
+    plt.close(fig)
