@@ -191,6 +191,9 @@ def render_terms(p: torch.Tensor, f: torch.Tensor, blocks, num_nearer: torch.Ten
     `num_nearer [H*W]` from `bev_rays`, K waypoints per ray. Returns `(P [B, G, H, W], R [B, G, H, W])`.
     """
     B, G, H, W = p.shape
+    # Clamp once, before the reads, so that every conditional probability uses the same p:
+    # then they telescope and sum to <= 1 along a ray exactly (1 - p >= 1e-6 keeps log finite).
+    p = p.clamp(max=1.0 - 1e-6)
     x = torch.stack([p, f], 1).permute(3, 4, 1, 2, 0).reshape(H * W, 2, G * B)  # [HW, 2, G x B]
     P, R = _LatentRender.apply(x, blocks, num_nearer, K, eps)  # [HW, G*B]
     back = lambda t: t.view(H, W, G, B).permute(3, 2, 0, 1)
