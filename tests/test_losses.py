@@ -1,0 +1,76 @@
+"""Ray-wise cross-entropy and the DVR (4D-Occ) expected depth against hand-computed values."""
+import math
+
+import pytest
+import torch
+
+from vidar_world.geometry import ForecastGrid
+from vidar_world.model.losses import dvr_expected_depth, dvr_loss, ray_ce_loss, sample_gt_rays
+from vidar_world.raycast import ray_waypoints, trilinear
+
+GRID = ForecastGrid(bev_size=8, z_bins=4, xy_range=6.4, z_min=-2.0, z_max=2.0)
+
+
+def test_ray_ce_constant_volume_is_log_of_waypoint_count():
+    # All reads equal c: softmax over (GT + inside waypoints) is uniform -> loss = log(n + 1).
+    logits = torch.full((1, 4, 8, 8), 0.7)
+    g = torch.tensor([[[3.0, 0.0, 0.0]]])  # along +x: waypoints 1.6, 3.2, 4.8 inside
+    loss = ray_ce_loss(logits, g, torch.ones(1, 1, dtype=torch.bool), GRID)
+    assert loss.item() == pytest.approx(math.log(4.0))
+
+
+def test_ray_ce_one_ray_hand_computed():
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.randn(1, 4, 8, 8, generator=gen, dtype=torch.float64)
+    g = torch.tensor([[[2.5, -1.0, -0.7]]], dtype=torch.float64)
+    wp, _, inside = ray_waypoints(g[0], GRID)
+    lw = trilinear(logits, wp[0][None], GRID)[0]
+    lg = trilinear(logits, g, GRID)[0, 0]
+    inside_logits = [float(v) for v, i in zip(lw, inside[0]) if i]
+    expected = -(float(lg) - math.log(math.exp(float(lg)) + sum(math.exp(v) for v in inside_logits)))
+    loss = ray_ce_loss(logits, g, torch.ones(1, 1, dtype=torch.bool), GRID)
+    assert loss.item() == pytest.approx(expected, rel=1e-10)
+    # Padded rays (mask False) do not count; two copies of the same ray give the same mean.
+    rays = torch.cat([g, g, torch.zeros_like(g)], 1)
+    mask = torch.tensor([[True, True, False]])
+    assert ray_ce_loss(logits, rays, mask, GRID).item() == pytest.approx(expected, rel=1e-10)
+    # Raising the logit at the GT point lowers the loss.
+    logits.requires_grad_(True)
+    ray_ce_loss(logits, g, torch.ones(1, 1, dtype=torch.bool), GRID).backward()
+    assert logits.grad.abs().sum() > 0
+
+
+def test_dvr_expected_depth_closed_form():
+    # Constant sigma on M inside waypoints at lambda_j = (j + 1) * D: alpha = 1 - exp(-sigma), r = 1 - alpha,
+    # E[depth] = sum_j alpha r^j (j + 1) D = alpha D (1 - (M + 1) r^M + M r^(M+1)) / (1 - r)^2.
+    sigma, M, D = 0.3, 12, 1.6
+    depth = torch.arange(1, M + 1, dtype=torch.float64) * D
+    got = dvr_expected_depth(torch.full((M,), sigma, dtype=torch.float64), depth, torch.ones(M, dtype=torch.bool))
+    a = 1 - math.exp(-sigma)
+    r = 1 - a
+    closed = a * D * (1 - (M + 1) * r ** M + M * r ** (M + 1)) / (1 - r) ** 2
+    assert got.item() == pytest.approx(closed, rel=1e-12)
+    # Negative logits are empty space (relu), outside waypoints contribute nothing.
+    assert dvr_expected_depth(-torch.ones(M), depth.float(), torch.ones(M, dtype=torch.bool)).item() == 0.0
+    inside = torch.arange(M) < 3
+    part = dvr_expected_depth(torch.full((M,), sigma, dtype=torch.float64), depth, inside)
+    assert part.item() == pytest.approx(sum(a * r ** j * (j + 1) * D for j in range(3)), rel=1e-12)
+
+
+def test_dvr_loss_is_l1_of_expected_depth():
+    logits = torch.full((1, 4, 8, 8), 50.0)  # opaque: all weight on the first waypoint (1.6 m along +x)
+    g = torch.tensor([[[4.0, 0.0, 0.5]]])
+    loss = dvr_loss(logits, g, torch.ones(1, 1, dtype=torch.bool), GRID)
+    _, depth, _ = ray_waypoints(g[0], GRID)
+    assert loss.item() == pytest.approx(abs(depth[0, 0].item() - g.norm().item()), rel=1e-5)
+
+
+def test_sample_gt_rays_drops_outside_and_invalid_and_is_seeded():
+    pts = torch.tensor([[[1.0, 1.0, 0.0], [100.0, 0.0, 0.0], [0.0, 0.0, 0.0], [2.0, -1.0, -1.0], [3.0, 3.0, 5.0]]])
+    valid = torch.tensor([[True, True, True, False, True]])
+    rays, mask = sample_gt_rays(pts, valid, GRID, num=10)
+    assert mask.sum() == 1 and torch.equal(rays[0, 0], pts[0, 0])  # outside / at sensor / invalid dropped
+    big = torch.rand(2, 500, 3) * 8 - 4
+    a = sample_gt_rays(big, torch.ones(2, 500, dtype=torch.bool), GRID, 64, torch.Generator().manual_seed(5))
+    b = sample_gt_rays(big, torch.ones(2, 500, dtype=torch.bool), GRID, 64, torch.Generator().manual_seed(5))
+    assert a[0].shape == (2, 64, 3) and torch.equal(a[0], b[0]) and a[1].all()
