@@ -11,7 +11,7 @@ Cases:
 - synthtown-mini: `vidar-world export-nuscenes` output at the world's default
   64x112 (skipped with `--synthtown 0`).
 
-One process, single-threaded, no DataLoader workers: multiply by workers for a
+Best of 3 passes per case. One process, single-threaded, no DataLoader workers: multiply by workers for a
 loader's throughput when the disk keeps up. A last line times building the
 table index on trainval-shaped tables (`--index-scenes`), with and without the cache.
 """
@@ -107,14 +107,18 @@ def trainval_like_tables(vdir: str, scenes: int, samples: int = 40, records_per_
     return len(sd)
 
 
-def time_reads(ds, n: int, post=None) -> float:
+def time_reads(ds, n: int, post=None, repeat: int = 3) -> float:
+    """Best clips/s of `repeat` passes over `n` reads (the best pass is the least disturbed by other jobs)."""
     ds[0]  # warm the page cache and the import paths
-    t = time.perf_counter()
-    for i in range(n):
-        c = ds[i % len(ds)]
-        if post is not None:
-            post(c)
-    return n / (time.perf_counter() - t)
+    best = 0.0
+    for _ in range(repeat):
+        t = time.perf_counter()
+        for i in range(n):
+            c = ds[i % len(ds)]
+            if post is not None:
+                post(c)
+        best = max(best, n / (time.perf_counter() - t))
+    return best
 
 
 def main(argv=None) -> int:
