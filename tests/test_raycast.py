@@ -52,7 +52,7 @@ def test_waypoints_are_one_voxel_apart():
     assert torch.allclose(depth[1, :2], torch.tensor([1.0, 2.0]))  # along z: 1 m bins
     assert torch.allclose(depth[2, 1] - depth[2, 0], torch.tensor(1.6))  # unit length in voxel space
     assert inside[0].sum() == 3  # 1.6, 3.2, 4.8 inside 6.4; 6.4 is outside (half-open)
-    assert inside[1].sum() == 1  # only -1 m is inside [-2, 2)
+    assert inside[1].sum() == 2  # -1 m and -2 m: the lower face is inside [-2, 2)
     assert np.array_equal(GRID.contains(pts.numpy()), inside.numpy())
     with pytest.raises(ValueError, match="non-zero"):
         ray_waypoints(torch.zeros(1, 3), GRID)
