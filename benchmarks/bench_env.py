@@ -29,10 +29,12 @@ def timed_model(model, clock: dict):
     for name in ("step", "occupancy", "read_out"):
         fn = getattr(model, name)
 
-        def wrap(*a, _fn=fn, **k):
+        def wrap(*a, _fn=fn, _name=name, **k):
             t = time.perf_counter()
             out = _fn(*a, **k)
-            clock["model"] += time.perf_counter() - t
+            dt = time.perf_counter() - t
+            clock["model"] += dt
+            clock[_name] = clock.get(_name, 0.0) + dt
             return out
 
         object.__setattr__(model, name, wrap)
@@ -52,7 +54,8 @@ def bench_vector(env_id, n, steps, seed=0, **kwargs):
     t_reset = time.perf_counter() - t
     rng = np.random.default_rng(seed)
     venv.step(rng.uniform(-0.3, 0.3, (n, 3)).astype(np.float32))  # warm-up
-    clock["model"] = 0.0
+    for key in list(clock):
+        clock[key] = 0.0
     t = time.perf_counter()
     for _ in range(steps):
         venv.step(rng.uniform(-0.3, 0.3, (n, 3)).astype(np.float32))
@@ -60,6 +63,7 @@ def bench_vector(env_id, n, steps, seed=0, **kwargs):
     venv.close()
     share_model = clock["model"] / dt if model is not None else 0.0
     return {"steps_per_s": n * steps / dt, "ms_per_vec_step": 1000 * dt / steps, "model_share": share_model,
+            "decoder_share": clock.get("step", 0.0) / dt, "readout_share": clock.get("read_out", 0.0) / dt,
             "reset_ms_per_env": 1000 * t_reset / n}
 
 
@@ -111,11 +115,13 @@ def main(argv=None) -> int:
             r = bench_vector("SynthTown-v0", n, max(4, args.truth_steps // n), world_config=wc)
             rows.append(("SynthTown-v0 (ray casts)", n, r))
     print()
-    print("| env | N | env steps/s | ms / vector step | inside model | outside model | reset ms / env |")
+    print("| env | N | env steps/s | ms / vector step | inside model (decoder + read-out) | outside model | reset ms / env |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for name, n, r in rows:
-        inside = f"{100 * r['model_share']:.0f} %" if "Imagine" in name else "-"
-        outside = f"{100 * (1 - r['model_share']):.0f} %" if "Imagine" in name else "-"
+        im = "Imagine" in name
+        inside = (f"{100 * r['model_share']:.0f} % ({100 * r['decoder_share']:.0f} + {100 * r['readout_share']:.0f})"
+                  if im else "-")
+        outside = f"{100 * (1 - r['model_share']):.1f} %" if im else "-"
         print(f"| {name} | {n} | {r['steps_per_s']:.1f} | {r['ms_per_vec_step']:.1f} | {inside} | {outside} | "
               f"{r['reset_ms_per_env']:.0f} |")
     return 0

@@ -153,3 +153,15 @@ def test_sb3_vec_env_and_a_short_ppo_run(model):
     assert agent.num_timesteps >= 256
     action, _ = agent.predict(venv.reset(), deterministic=True)
     assert action.shape == (4, 3)
+
+
+def test_vector_render_and_shared_attributes(model):
+    venv = gym.make_vec("SynthTown-v0", num_envs=2, render_mode="rgb_array", **kw())
+    venv.reset(seed=0)
+    frames = venv.render()
+    assert len(frames) == 2 and frames[0].shape == (256, 256, 3) and frames[0].dtype == np.uint8
+    sb3 = SB3VecEnv(venv.unwrapped)
+    assert sb3.get_attr("horizon") == [2, 2] and sb3.env_is_wrapped(gym.Wrapper) == [False, False]
+    assert len(sb3.get_images()) == 2
+    with pytest.raises(ValueError, match="DrivingVectorEnv"):
+        SB3VecEnv(gym.make("SynthTown-v0", **kw()))
