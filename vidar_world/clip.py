@@ -26,7 +26,7 @@ CAMERA_NAMES = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "C
 @dataclass
 class Clip:
     images: np.ndarray  # [H, 6, h, w, 3] uint8
-    intrinsics: np.ndarray  # [6, 3, 3] float32, pixel units
+    intrinsics: np.ndarray  # [6, 3, 3] float32, pixel units; pixel (row i, col j) has its centre at (u, v) = (j + 0.5, i + 0.5)
     cam_to_ego: np.ndarray  # [6, 4, 4] float32, camera frame is OpenCV (x right, y down, z forward)
     lidar_to_ego: np.ndarray  # [4, 4] float32, LiDAR frame axes as ego (x fwd, y left, z up)
     ego_poses: np.ndarray  # [H+F, 4, 4] float64, world-from-ego
