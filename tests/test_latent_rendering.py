@@ -102,9 +102,9 @@ def test_cell_behind_a_near_certain_cell_gets_near_zero():
 
 def test_fused_backward_matches_autograd_of_the_formulas():
     g = torch.Generator().manual_seed(3)
-    for size in (5, 6):
-        p = (torch.rand(2, 2, size, size, generator=g, dtype=torch.float64) * 0.9 + 0.05).requires_grad_()
-        f = torch.randn(2, 2, size, size, generator=g, dtype=torch.float64, requires_grad=True)
+    for size, groups in ((5, 2), (4, 1)):
+        p = (torch.rand(1, groups, size, size, generator=g, dtype=torch.float64) * 0.9 + 0.05).requires_grad_()
+        f = torch.randn(1, groups, size, size, generator=g, dtype=torch.float64, requires_grad=True)
         assert torch.autograd.gradcheck(lambda p, f: fast_render(p, f, block=4), (p, f))
 
 

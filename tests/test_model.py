@@ -1,8 +1,15 @@
+"""ViDAR end to end on a synthetic Batch: API, gradients, warping, determinism, bad input."""
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
+from vidar_world import geometry
+from vidar_world.config_utils import from_dict, to_dict
+from vidar_world.geometry import ForecastGrid
 from vidar_world.model import BEVState, ModelConfig, ViDAR, preset
+from vidar_world.model.attention import bev_cell_centres, metric_to_bev_grid, warp_bev, warp_reference_points
 from vidar_world.model.synthetic import synthetic_batch
 
 
@@ -13,6 +20,14 @@ def tiny():
     return ViDAR(cfg), synthetic_batch(cfg, batch_size=2, num_future=3, num_points=500)
 
 
+def seed_for_future(s, T=3):
+    """A generator seed whose first draw in `loss` supervises future s (1-based)."""
+    for seed in range(100):
+        if int(torch.randint(T, (1,), generator=torch.Generator().manual_seed(seed))) + 1 == s:
+            return seed
+    raise AssertionError
+
+
 def test_end_to_end_loss_and_read_out(tiny):
     model, batch = tiny
     model.zero_grad()
@@ -21,10 +36,154 @@ def test_end_to_end_loss_and_read_out(tiny):
     loss.backward()
     assert set(stats) >= {"loss", "loss_t1", "loss_t2", "loss_t3", "supervised_future", "rays"}
     assert all(isinstance(v, float) for v in stats.values())
+    assert stats["loss"] == stats[f"loss_t{int(stats['supervised_future'])}"]
     state = model.encode_batch(batch)
+    assert isinstance(state, BEVState) and state.batch_size == 2
     state = model.step(state, batch.future_actions[:, 0])
     logits = model.occupancy(state)
     cfg = model.config
     assert logits.shape == (2, cfg.grid.z_bins, cfg.grid.bev_size, cfg.grid.bev_size)
     pts, depth, valid = model.read_out(logits, torch.randn(50, 3))
     assert pts.shape == (2, 50, 3) and depth.shape == (2, 50) and valid.dtype == torch.bool
+    assert torch.allclose(pts.norm(dim=-1), depth, atol=1e-4)
+
+
+@pytest.mark.parametrize("s", [1, 3])
+def test_supervised_future_gradient_reaches_action_embedding_encoder_and_backbone(tiny, s):
+    model, batch = tiny
+    model.zero_grad()
+    loss, stats = model.loss(batch, 3, torch.Generator().manual_seed(seed_for_future(s)))
+    assert stats["supervised_future"] == s
+    loss.backward()
+    for name, p in [("action embedding", model.decoder.action_embed.mlp[0].weight),
+                    ("image backbone", model.backbone.stem[0].weight),
+                    ("encoder queries", model.encoder.queries),
+                    ("latent rendering", model.encoder.render.density.weight),
+                    ("decoder", model.decoder.layers[0].cross_attn.value.weight)]:
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+def test_action_changes_the_future(tiny):
+    model, batch = tiny
+    with torch.no_grad():
+        state = model.encode_batch(batch)
+        a = model.occupancy(model.step(state, torch.tensor([[2.0, 0, 0], [2.0, 0, 0]])))
+        b = model.occupancy(model.step(state, torch.tensor([[6.0, 0.5, 0.3], [6.0, 0.5, 0.3]])))
+    assert (a - b).abs().max() > 1e-4
+
+
+def test_warp_shifts_a_blob_by_the_ego_motion():
+    grid = ForecastGrid(bev_size=64, z_bins=16)
+    prev = torch.zeros(1, 1, 64, 64)
+    prev[0, 0, 40, 20] = 1.0  # x = (40.5 - 32) * 1.6 = 13.6 m, y = -19.2 m in frame t-1
+    L = torch.eye(4)[None].clone()
+    L[0, :3, 3] = torch.tensor([1.0, 0.0, 1.8])  # lever arm: irrelevant without yaw
+    out = warp_bev(prev, torch.tensor([[3.2, -1.6, 0.0]]), L, grid)  # 2 cells forward, 1 right
+    i, j = divmod(int(out[0, 0].argmax()), 64)
+    assert (i, j) == (38, 21) and out[0, 0, i, j].item() == pytest.approx(1.0)
+    # With yaw and a lever arm the reference points equal geometry.lidar_motion (numpy).
+    action = np.array([4.0, 0.5, 0.3])
+    Ln = np.eye(4)
+    Ln[:3, 3] = [1.2, 0.1, 1.8]
+    ref = warp_reference_points(bev_cell_centres(grid).double(), torch.tensor(action)[None],
+                                torch.tensor(Ln)[None], grid)
+    T = geometry.lidar_motion(action, Ln)
+    c = bev_cell_centres(grid).double().numpy()
+    moved = c @ T[:2, :2].T + T[:2, 3]
+    expected = metric_to_bev_grid(torch.tensor(moved), grid)
+    assert torch.allclose(ref[0].double(), expected, atol=1e-5)
+
+
+def test_determinism_under_manual_seed():
+    cfg = preset("tiny")
+    batch = synthetic_batch(cfg, 1, seed=3)
+    out = []
+    for _ in range(2):
+        torch.manual_seed(123)
+        m = ViDAR(cfg)
+        loss, stats = m.loss(batch, generator=torch.Generator().manual_seed(7))
+        out.append((loss.item(), stats))
+    assert out[0] == out[1]
+
+
+def test_bev_state_batch_ops():
+    s = BEVState(torch.arange(3.0).view(3, 1, 1, 1).expand(3, 2, 2, 2).clone(), torch.eye(4).repeat(3, 1, 1))
+    r = s.repeat_interleave(2)
+    assert r.batch_size == 6 and r.bev[:, 0, 0, 0].tolist() == [0, 0, 1, 1, 2, 2]
+    sel = r.index_select([5, 0])
+    assert sel.bev[:, 0, 0, 0].tolist() == [2, 0] and sel.lidar_to_ego.shape == (2, 4, 4)
+    c = BEVState.cat([s, sel])
+    assert c.batch_size == 5 and c.bev[:, 0, 0, 0].tolist() == [0, 1, 2, 2, 0]
+    with pytest.raises(ValueError):
+        BEVState.cat([])
+
+
+def test_bad_input_raises_value_error_naming_it(tiny):
+    model, batch = tiny
+    b = batch
+    args = dict(images=b.images, intrinsics=b.intrinsics, cam_to_ego=b.cam_to_ego, lidar_to_ego=b.lidar_to_ego,
+                history_actions=b.history_actions)
+    with pytest.raises(ValueError, match="cameras"):
+        model.encode(**{**args, "images": b.images[:, :, :5]})
+    with pytest.raises(ValueError, match="intrinsics"):
+        model.encode(**{**args, "intrinsics": b.intrinsics[:, :5]})
+    with pytest.raises(ValueError, match="intrinsics"):
+        model.encode(**{**args, "intrinsics": b.intrinsics[..., :2, :]})
+    with pytest.raises(ValueError, match="image_size"):
+        model.encode(**{**args, "images": b.images[..., :-1]})
+    bad = b.history_actions.clone()
+    bad[0, 0, 1] = float("nan")
+    with pytest.raises(ValueError, match="history_actions.*NaN"):
+        model.encode(**{**args, "history_actions": bad})
+    state = model.encode_batch(b)
+    with pytest.raises(ValueError, match="action.*NaN"):
+        model.step(state, torch.tensor([[1.0, float("nan"), 0.0], [1.0, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match="action.*NaN"):
+        model.step(state, torch.tensor([[1.0, float("inf"), 0.0], [1.0, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match="action must be"):
+        model.step(state, torch.zeros(3))
+    fut = dataclasses.replace(b, future_actions=b.future_actions.clone())
+    fut.future_actions[1, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match="future_actions"):
+        model.loss(fut)
+
+
+def test_placement_between_and_dvr_loss_run():
+    cfg = preset("tiny", render_placement="between", loss="dvr")
+    torch.manual_seed(0)
+    m = ViDAR(cfg)
+    loss, _ = m.loss(synthetic_batch(cfg, 1, num_future=2), num_train_futures=3)
+    loss.backward()
+    assert torch.isfinite(loss) and m.encoder.render.density.weight.grad.abs().sum() > 0
+
+
+def test_config_round_trip_and_validation():
+    cfg = preset("cpu")
+    assert from_dict(ModelConfig, to_dict(cfg)) == cfg
+    assert cfg.grid == ForecastGrid(64, 16) and cfg.embed_dim == 64 and cfg.render_groups == 16
+    assert ModelConfig() == cfg
+    with pytest.raises(ValueError, match="render_placement"):
+        ModelConfig(render_placement="after")
+    with pytest.raises(ValueError, match="loss"):
+        ModelConfig(loss="l2")
+    with pytest.raises(ValueError, match="embed_dim"):
+        ModelConfig(embed_dim=30, num_heads=4)
+    with pytest.raises(ValueError, match="preset"):
+        preset("huge")
+    with pytest.raises(ValueError, match="bogus"):
+        preset("tiny", bogus=1)
+    with pytest.raises(ValueError, match="unknown config key"):
+        from_dict(ModelConfig, {"embed_dims": 3})
+
+
+def test_inference_chunking_matches_one_pass(tiny):
+    model, _ = tiny
+    batch = synthetic_batch(model.config, batch_size=5, seed=9)
+    with torch.no_grad():
+        whole = model.encode_batch(batch)
+        model.config.inference_chunk = 2
+        try:
+            parts = model.encode_batch(batch)
+        finally:
+            model.config.inference_chunk = 8
+    assert torch.allclose(whole.bev, parts.bev, atol=1e-5)

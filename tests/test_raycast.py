@@ -88,7 +88,7 @@ def test_read_out_validity_rule_and_chunking():
     g = torch.Generator().manual_seed(1)
     vol = torch.randn(3, 4, 8, 8, generator=g)
     dirs = torch.randn(3, 37, 3, generator=g)
-    a = read_out(vol, dirs, GRID, chunk=5)
+    a = read_out(vol, dirs, GRID, chunk=14)  # 14 // 3 = 4 rays per chunk
     b = read_out(vol, dirs, GRID, chunk=4096)
     for x, y in zip(a, b):
         assert torch.equal(x, y)

@@ -74,7 +74,7 @@ def trilinear(volume: torch.Tensor, points: torch.Tensor, grid: ForecastGrid) ->
 
 
 def read_out(logits: torch.Tensor, directions: torch.Tensor, grid: ForecastGrid, step: float = 1.0,
-             min_logit: float | None = None, chunk: int = 4096):
+             min_logit: float | None = None, chunk: int = 65536):
     """Argmax read-out of a logits volume along rays from the LiDAR at the origin.
 
     `logits [B, Z, H, W]`, `directions [B, N, 3]` or `[N, 3]` (shared by the batch).
@@ -85,7 +85,8 @@ def read_out(logits: torch.Tensor, directions: torch.Tensor, grid: ForecastGrid,
     volume without a peak before the border: no surface inside) or (b) `min_logit` is
     given and the peak logit is below it. Invalid rays keep their point (for plotting)
     but should be ignored. Rays are processed `chunk` at a time, so memory stays at
-    `B * chunk * M` floats (M waypoints, 47 for the default grid).
+    about `chunk * M` floats (M waypoints, 47 for the default grid): `chunk` counts
+    (batch x ray) pairs, so a batch of B reads `max(1, chunk // B)` rays at a time.
     """
     if logits.dim() != 4 or logits.shape[1] != grid.z_bins or logits.shape[2] != grid.bev_size or logits.shape[3] != grid.bev_size:
         raise ValueError(f"read_out: logits must be [B, {grid.z_bins}, {grid.bev_size}, {grid.bev_size}], got {tuple(logits.shape)}")
@@ -96,9 +97,10 @@ def read_out(logits: torch.Tensor, directions: torch.Tensor, grid: ForecastGrid,
         raise ValueError(f"read_out: directions must be [N, 3] or [B={B}, N, 3], got {tuple(directions.shape)}")
     directions = directions.to(logits.dtype)
     pts, dep, val = [], [], []
+    rays = max(1, chunk // B)
     with torch.no_grad():
-        for s in range(0, directions.shape[1], chunk):
-            d = unit_directions(directions[:, s:s + chunk])
+        for s in range(0, directions.shape[1], rays):
+            d = unit_directions(directions[:, s:s + rays])
             n = d.shape[1]
             wp, depth, inside = ray_waypoints(d, grid, step)  # [B, n, M, 3], [B, n, M], [B, n, M]
             M = wp.shape[2]

@@ -41,7 +41,8 @@ class ModelConfig:
     rays_per_future: int = 4096  # GT points subsampled per supervised future
     ray_step: float = 1.0  # waypoint spacing along a ray, in voxel units (1 voxel = one cell in every axis)
     readout_min_logit: float | None = None  # read-out: rays whose max logit is below this are invalid (None: off)
-    readout_chunk: int = 4096  # rays per chunk in read_out (bounds memory at batch 64)
+    readout_chunk: int = 65536  # (batch x rays) per chunk in read_out: bounds memory at batch 64 x 16384 rays
+    inference_chunk: int = 8  # encode() without grad runs the batch in chunks of this size (memory at batch 64)
 
     def __post_init__(self):
         if isinstance(self.grid, dict):
@@ -50,7 +51,7 @@ class ModelConfig:
         self.backbone_channels = tuple(int(v) for v in self.backbone_channels)
         pos = ["num_cameras", "embed_dim", "encoder_layers", "pillar_points", "num_heads", "sca_points",
                "tsa_points", "ffn_ratio", "render_groups", "decoder_layers", "decoder_points", "rays_per_future",
-               "readout_chunk"]
+               "readout_chunk", "inference_chunk"]
         for name in pos:
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"ModelConfig.{name} must be positive, got {getattr(self, name)}")

@@ -107,6 +107,15 @@ class ViDAR(nn.Module):
         (BEVFormer's recipe: the gradient reaches the backbone through the current frame).
         """
         self._check_history(images, intrinsics, cam_to_ego, lidar_to_ego, history_actions)
+        n = self.config.inference_chunk
+        if not torch.is_grad_enabled() and images.shape[0] > n:
+            # Inference at large batch (the env at 64): chunks bound the attention temporaries.
+            parts = [self._encode(images[s:s + n], intrinsics[s:s + n], cam_to_ego[s:s + n], lidar_to_ego[s:s + n],
+                                  history_actions[s:s + n]) for s in range(0, images.shape[0], n)]
+            return BEVState.cat(parts)
+        return self._encode(images, intrinsics, cam_to_ego, lidar_to_ego, history_actions)
+
+    def _encode(self, images, intrinsics, cam_to_ego, lidar_to_ego, history_actions) -> BEVState:
         B, H = images.shape[:2]
         hw = tuple(images.shape[-2:])
         prev = None
