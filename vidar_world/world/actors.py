@@ -87,7 +87,11 @@ class MovingCars:
         return len(self.routes)
 
     def poses(self, time: float) -> np.ndarray:
-        """`[M, 3]` (x, y, yaw) of every moving car at `time` seconds."""
+        """`[M, 3]` (x, y, yaw) of every moving car at `time` seconds.
+
+        The simulation covers [0, horizon] (horizon = time_span + 60 s for a SynthTown); outside it
+        the cars stand at their first / last simulated position.
+        """
         if not len(self):
             return np.zeros((0, 3))
         # linear interpolation of the simulated arc lengths; before 0 / after the horizon: clamped

@@ -36,7 +36,7 @@ class EgoDriver:
         gap = float(rng.uniform(0.0, 12.0)) if mode < 0.6 else None
         lane_change = float(rng.uniform(0.0, 8.0)) if mode >= 0.8 else None
         # Left turns get more weight: their wider arcs turn less per clip than the tight right turns.
-        self.route: Route = random_route(town, rng, length=450.0, turn_probs=(0.55, 0.1, 0.35), lane_change_prob=0.4,
+        self.route: Route = random_route(town, rng, length=900.0, turn_probs=(0.55, 0.1, 0.35), lane_change_prob=0.4,
                                          start_frac=float(rng.uniform(0.0, 0.4)) if lane_change is not None else None,
                                          start_gap=gap, first_lane_change=lane_change)
         xy, yaw = self.route.at(0.0)
