@@ -44,12 +44,14 @@ def tiny_model(seed: int = 0):
 
 def main(argv: list[str] | None = None):
     args = build_parser().parse_args(argv)
-    from vidar_world.demo import load_model_or_explain, run_counterfactual, world_for_model
+    from vidar_world.checkpoints import DEFAULT_CHECKPOINT
+    from vidar_world.demo import load_model_or_explain, run_counterfactual, world_config_of_checkpoint, world_for_model
 
     model = tiny_model() if args.tiny else load_model_or_explain(args.checkpoint)
     if model is None:
         return None
-    world = world_for_model(model, args.seed, lidar=args.lidar or ((16, 128) if args.tiny else None))
+    trained_on = None if args.tiny else world_config_of_checkpoint(args.checkpoint or DEFAULT_CHECKPOINT)
+    world = world_for_model(model, args.seed, lidar=args.lidar or ((16, 128) if args.tiny else None), config=trained_on)
     from vidar_world.demo import pick_clip
 
     index = pick_clip(world, yaw_step=args.yaw_step, speed=args.speed) if args.index is None else args.index

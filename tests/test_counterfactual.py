@@ -110,9 +110,14 @@ def test_script_on_a_tiny_model_writes_png_rrd_and_three_branches(tmp_path, caps
 def test_demo_runs_a_checkpoint_and_explains_a_missing_one(tmp_path, capsys):
     from vidar_world import demo
     from vidar_world.checkpoints import save_checkpoint
+    from vidar_world.train import get_preset
 
     model = _example().tiny_model()
-    ckpt = save_checkpoint(tmp_path / "tiny.pt", model=model.state_dict(), model_config=model.config, step=0)
+    ckpt = save_checkpoint(tmp_path / "tiny.pt", model=model.state_dict(), model_config=model.config, step=0,
+                           train_config=get_preset("tiny"))
+    world_cfg = demo.world_config_of_checkpoint(ckpt)  # the demo's world is the one the model trained on
+    assert (world_cfg.lidar.beams, world_cfg.lidar.azimuths) == (8, 64)
+    assert (world_cfg.camera.height, world_cfg.camera.width) == tuple(model.config.image_size)
     parser = argparse.ArgumentParser()
     demo.add_arguments(parser)
     args = parser.parse_args(["--checkpoint", str(ckpt), "--out", str(tmp_path / "demo"), "--rerun", "none"])

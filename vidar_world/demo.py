@@ -330,15 +330,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="a checkpoint to use instead of the shipped default")
 
 
-def world_for_model(model, seed: int | None = None, lidar: tuple[int, int] | None = None):
-    """A SynthTown whose cameras match the model's image size (the default config otherwise);
-    `lidar = (beams, azimuths)` overrides the rig size (smaller = faster)."""
+def world_config_of_checkpoint(path) -> "WorldConfig | None":
+    """The WorldConfig a checkpoint was trained on (from its stored train config), or None if it has none."""
+    from vidar_world.checkpoints import load_checkpoint
+    from vidar_world.config_utils import from_dict
+    from vidar_world.train import TrainConfig, world_config
+
+    ckpt = load_checkpoint(path)
+    if not ckpt.get("train_config"):
+        return None
+    try:
+        return world_config(from_dict(TrainConfig, ckpt["train_config"]), ckpt["model_config"])
+    except (ValueError, TypeError):  # a train config from another version: fall back to the default world
+        return None
+
+
+def world_for_model(model, seed: int | None = None, lidar: tuple[int, int] | None = None, config=None):
+    """A SynthTown for `model`: `config` (e.g. the world it was trained on) or the default WorldConfig,
+    with the cameras at the model's image size; `lidar = (beams, azimuths)` overrides the rig size."""
     from dataclasses import replace
 
     from vidar_world.world.config import WorldConfig
     from vidar_world.world.synthtown import SynthTown
 
-    cfg = WorldConfig()
+    cfg = config or WorldConfig()
     size = getattr(getattr(model, "config", None), "image_size", None)
     if size is not None and tuple(size) != (cfg.camera.height, cfg.camera.width):
         cfg = replace(cfg, camera=replace(cfg.camera, height=int(size[0]), width=int(size[1])))
@@ -369,7 +384,9 @@ def run(args) -> int:
     model = load_model_or_explain(args.checkpoint)
     if model is None:
         return 1
-    world = world_for_model(model, args.seed)
+    from vidar_world.checkpoints import DEFAULT_CHECKPOINT
+
+    world = world_for_model(model, args.seed, config=world_config_of_checkpoint(args.checkpoint or DEFAULT_CHECKPOINT))
     index = pick_clip(world, yaw_step=args.yaw_step, speed=args.speed) if args.index is None else args.index
     clip = world.clip(index)
     name = args.checkpoint or "shipped default (vidar_world/assets/vidar_default.pt)"
