@@ -89,6 +89,13 @@ def test_counterfactual_against_synthtown_truth(tiny_setup):
     assert set(rows) == {"ViDAR, left turn", "LiDAR copy, left turn", "ViDAR, right turn", "LiDAR copy, right turn"}
     for r in rows.values():
         assert len(r["cd"]) == clip.num_future and r["frames"] == 1
-    # LiDAR copy moved by the counterfactual motion stays close to the counterfactual truth at 0.5 s
-    # (static town; only moving cars and newly seen surfaces differ), far closer than to a wrong turn.
-    assert rows["LiDAR copy, left turn"]["cd"][0] < 2.0
+    # The counterfactual truth follows the actions: the current sweep moved by the left-turn motion
+    # matches the left-turn truth far better than the same sweep moved by the right-turn motion.
+    from vidar_world import baselines
+    from vidar_world.metrics import chamfer_distance
+    from vidar_world.world.synthtown import SynthTown
+
+    pts, val = SynthTown(clip.meta["town_seed"], wcfg).true_future(clip, E.counterfactual_actions(clip, "left"))
+    right = baselines.lidar_copy(clip.history_points[-1], clip.history_valid[-1], E.counterfactual_actions(clip, "right"), clip.lidar_to_ego)
+    wrong = chamfer_distance(right[-1], pts[-1][val[-1]], mcfg.grid)
+    assert rows["LiDAR copy, left turn"]["cd"][-1] < 0.5 * wrong

@@ -49,6 +49,8 @@ def forecast_batch(model, batch: Batch, actions: torch.Tensor, gt_points: torch.
     Returns `points`: list over B of list over F of `[M, 3]` numpy clouds (rays with a
     valid GT and a valid prediction), `depth [B, F, N]`, `valid [B, F, N]` (prediction hit).
     """
+    # collate's permute leaves images channels-last in memory; the encoder's views need them contiguous (B=1)
+    batch = dataclasses.replace(batch, images=batch.images.contiguous())
     state = model.encode_batch(batch)
     B, F = actions.shape[:2]
     depths, valids, clouds = [], [], [[None] * F for _ in range(B)]

@@ -384,6 +384,7 @@ def train(
             torch.manual_seed(_step_seed(cfg.seed, step, rank))  # dropout etc.: a function of the step
             gen = torch.Generator().manual_seed(_step_seed(cfg.seed + 1, step, rank))
             batch = batch.to(dev)
+            batch.images = batch.images.contiguous()  # collate's permute leaves them channels-last in memory
             loss, stats = net(batch, gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
