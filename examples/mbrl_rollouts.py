@@ -129,6 +129,28 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-2.0, -1.0, 0.0, 
     return "\n".join(lines) + "\n"
 
 
+def world_config_for(spec: str, model):
+    """The world the checkpoint was trained on (its train_config world overrides), else the default world
+    with the cameras at the model's image size."""
+    import dataclasses
+
+    from vidar_world.envs.core import default_world_config
+
+    wc = None
+    if not spec.startswith("random"):
+        try:
+            from vidar_world.checkpoints import DEFAULT_CHECKPOINT
+            from vidar_world.demo import world_config_of_checkpoint
+
+            wc = world_config_of_checkpoint(DEFAULT_CHECKPOINT if spec == "pretrained" else spec)
+        except (ImportError, FileNotFoundError, ValueError):
+            wc = None
+    if wc is None:
+        return default_world_config(model.config.image_size)
+    h, w = model.config.image_size
+    return dataclasses.replace(wc, camera=dataclasses.replace(wc.camera, height=int(h), width=int(w)))
+
+
 def make_policies(names, model, args, world_config):
     from vidar_world import policies as P
     from vidar_world.policies.imagination import ImaginationObjective, TruthObjective
@@ -241,13 +263,12 @@ def main(argv=None) -> int:
     from tqdm import tqdm
 
     import vidar_world  # noqa: F401  (registers the envs)
-    from vidar_world.envs.core import default_world_config
     from vidar_world.envs.synthtown_env import SynthTownEnv
 
     t_start = time.perf_counter()
     names = [n.strip() for n in args.policies.split(",") if n.strip()]
     model = load_model(args.checkpoint)
-    world_config = default_world_config(model.config.image_size)
+    world_config = world_config_for(args.checkpoint, model)
     if args.small_town:
         import dataclasses
 
