@@ -10,10 +10,12 @@ second; draw many clips from one `SynthTown`. Everything is a function of
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from vidar_world.clip import Clip
-from vidar_world.geometry import KEYFRAME_DT, actions_from_poses, apply_action, check_action
+from vidar_world.geometry import EGO_MOTION_HIGH, EGO_MOTION_LOW, KEYFRAME_DT, actions_from_poses, apply_action, check_action
 from vidar_world.world.actors import MovingCars
 from vidar_world.world.config import WorldConfig
 from vidar_world.world.ego import EgoDriver, boxes_overlap, footprint
@@ -154,7 +156,13 @@ class SynthTown:
         drv = self._driver(index)
         raw = drv.run(num_frames)
         acts = actions_from_poses(raw) if num_frames > 1 else np.zeros((0, 3))
-        acts32 = acts.astype(np.float32)
+        # The kinematic limits keep actions inside the bounds by construction; should a corner case
+        # ever leave them, clamp (the poses below are re-composed from the clamped actions, so the
+        # clip stays self-consistent) and say so.
+        clamped = np.clip(acts, EGO_MOTION_LOW, EGO_MOTION_HIGH)
+        if not np.array_equal(clamped, acts):
+            warnings.warn(f"SynthTown(seed={self.seed}).clip({index}): ego motion clamped into EGO_MOTION bounds", RuntimeWarning)
+        acts32 = clamped.astype(np.float32)
         for k, a in enumerate(acts32):
             check_action(a, f"SynthTown(seed={self.seed}).clip({index}) logged action {k}")
         poses = [raw[0]]
