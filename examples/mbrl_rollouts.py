@@ -54,7 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--small-town", action="store_true", help="a 2 x 2 town with 4 moving cars (fast smoke runs)")
     p.add_argument("--calibrate", type=int, default=0, metavar="N",
                    help="first compare the imagined obstacle map with the true one on N clips (logged actions) per logit threshold")
-    p.add_argument("--logit-threshold", type=float, default=None, help="override CostConfig.logit_threshold for the imagined cost")
+    p.add_argument("--logit-threshold", default=None,
+                   help="CostConfig.logit_threshold of the imagined cost (default 0 = sigmoid 0.5); 'auto': the best F1 of --calibrate")
     p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     p.add_argument("--out", default="out/mbrl")
     return p.parse_args(argv)
@@ -79,7 +80,7 @@ def load_model(spec: str):
 
 
 @torch.no_grad()
-def calibrate(model, world_config, num_clips: int, thresholds=(-2.0, -1.0, 0.0, 1.0, 2.0, 3.0), near: float = 12.0, seed: int = 0) -> str:
+def calibrate(model, world_config, num_clips: int, thresholds=(-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0, 4.0, 5.0), near: float = 12.0, seed: int = 0) -> str:
     """Imagined vs true obstacle map on `num_clips` SynthTown clips under their logged future actions.
 
     Cells within `near` m of the ego (where the cost looks); precision / recall / F1 of
@@ -87,7 +88,7 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-2.0, -1.0, 0.0, 
     the predicted footprint collision agrees with the true one.
     """
     from vidar_world.clip import collate
-    from vidar_world.envs.core import DEFAULT_TOWN_SEEDS, get_world
+    from vidar_world.envs.core import get_world
     from vidar_world.envs.imagine import branch_rollout
     from vidar_world.policies.costs import CostConfig, OccupancyCost, occupancy_from_logits
     from vidar_world.policies.truth import synthtown_rollout
@@ -96,7 +97,7 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-2.0, -1.0, 0.0, 
     rng = np.random.default_rng(seed + 77)
     preds, trues, tcoll, allacts = [], [], [], []
     for i in range(num_clips):
-        world = get_world(DEFAULT_TOWN_SEEDS[i % len(DEFAULT_TOWN_SEEDS)], world_config)
+        world = get_world(5000 + i % 2, world_config)  # towns the scored episodes never use
         clip = world.clip(int(rng.integers(256)), num_history=world_config.num_history, num_future=6)
         batch = collate([clip])
         batch.images = batch.images.contiguous()  # collate permutes; some model versions need contiguous images
@@ -112,6 +113,7 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-2.0, -1.0, 0.0, 
     logits, true = torch.stack(preds), torch.stack(trues) > 0  # [C, T, Z, H, W], [C, T, H, W]
     c = -grid.xy_range + (torch.arange(grid.bev_size) + 0.5) * grid.cell_xy
     mask = (c[:, None] ** 2 + c[None, :] ** 2).sqrt() < near
+    best = (-1.0, 0.0)
     lines = [f"imagined vs true obstacle map, {num_clips} clips x 6 steps, cells within {near:.0f} m of the LiDAR:",
              "| logit threshold | precision | recall | F1 | predicted-collision rate | true-collision rate |", "|---|---|---|---|---|---|"]
     L = world.lidar_to_ego
@@ -123,10 +125,12 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-2.0, -1.0, 0.0, 
         fn = (~occ & true & mask).sum().item()
         prec, rec = tp / max(tp + fp, 1), tp / max(tp + fn, 1)
         f1 = 2 * prec * rec / max(prec + rec, 1e-9)
+        best = max(best, (f1, th))
         cost = OccupancyCost(grid, L, cfg)
         coll, _ = cost.step_terms(occ.float(), None, torch.stack(allacts))
         lines.append(f"| {th:+.1f} | {prec:.2f} | {rec:.2f} | {f1:.2f} | {coll.mean().item():.2f} | {torch.stack(tcoll).float().mean().item():.2f} |")
-    return "\n".join(lines) + "\n"
+    lines.append(f"best F1 at logit threshold {best[1]:+.1f}")
+    return "\n".join(lines) + "\n", best[1]
 
 
 def world_config_for(spec: str, model):
@@ -156,7 +160,7 @@ def make_policies(names, model, args, world_config):
     from vidar_world.policies.imagination import ImaginationObjective, TruthObjective
 
     grid = model.config.grid
-    cost_cfg = P.CostConfig() if args.logit_threshold is None else P.CostConfig(logit_threshold=args.logit_threshold)
+    cost_cfg = P.CostConfig() if args.logit_threshold is None else P.CostConfig(logit_threshold=float(args.logit_threshold))
     pc = P.PlannerConfig(num_samples=args.samples, horizon=args.horizon, iterations=args.iterations,
                          num_elites=args.elites, seed=args.seed)
     lidar_height = float(world_config.lidar.mount[2])
@@ -250,7 +254,7 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
                      f"| {name} | {succ}/{len(rows)} | {coll} | {prog:.1f} | {per} | - |")
     notes = (f"\n{args.episodes} episodes x {args.steps} steps (0.5 s) in SynthTown-v0, env seeds {args.seed}..{args.seed + args.episodes - 1}; "
              f"planners K={args.samples} x T={args.horizon}, {args.iterations} iterations, replan every {args.replan_every}; "
-             f"checkpoint {args.checkpoint}.")
+             f"checkpoint {args.checkpoint}; imagined cost logit threshold {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}.")
     if "ppo_seconds" in extra:
         notes += f" PPO: {args.ppo_steps} imagined steps ({args.ppo_envs} envs) in {extra['ppo_seconds']:.0f} s."
     notes += f" Total {extra['total_seconds']:.0f} s, {args.threads} torch threads."
@@ -277,8 +281,12 @@ def main(argv=None) -> int:
     env = SynthTownEnv(world_config=world_config, action_mode="ego_motion", horizon=args.steps, **town_kwargs(args))
     extra = {}
     if args.calibrate:
-        extra["calibration"] = calibrate(model, world_config, args.calibrate, seed=args.seed)
+        extra["calibration"], best = calibrate(model, world_config, args.calibrate, seed=args.seed)
         print(extra["calibration"], flush=True)
+        if args.logit_threshold == "auto":
+            args.logit_threshold = best
+    elif args.logit_threshold == "auto":
+        raise ValueError("--logit-threshold auto needs --calibrate N")
     policies = make_policies(names, model, args, world_config)
     if "ppo_imagined" in policies:
         print(f"training PPO in imagination: {args.ppo_steps} steps on {args.ppo_envs} envs ...", flush=True)
