@@ -84,3 +84,18 @@ def test_mbrl_script_smoke(tmp_path):
     md = (tmp_path / "mbrl_table.md").read_text()
     for name in ("straight", "lane_keeping", "cem_imagined", "cem_truth", "ppo_imagined"):
         assert f"| {name} |" in md
+
+
+def test_ray_cast_simulator_rollout_matches_the_world(small):
+    from vidar_world.policies.rollouts import simulator_rollout
+    from vidar_world.world.synthtown import SynthTown
+
+    _, wc = small
+    world = SynthTown(3, wc)
+    clip = world.clip(1, num_history=2, num_future=2)
+    now = clip.meta["start_time"] + 0.5
+    out = simulator_rollout(world, clip.ego_poses[1], now, substeps=1)(torch.tensor(clip.future_actions[None]))
+    assert out["points"].shape == (1, 2) + clip.future_points.shape[1:]
+    # the logged actions reproduce the logged future clouds
+    assert np.allclose(out["points"][0].numpy(), clip.future_points, atol=1e-4)
+    assert np.array_equal(out["valid"][0].numpy(), clip.future_valid)
