@@ -203,15 +203,25 @@ def test_collides(town):
     car = town.cars.poses(7.0)[0]
     on_car = se2_matrix(car[0] - 1.3 * np.cos(car[2]), car[1] - 1.3 * np.sin(car[2]), car[2])
     assert town.collides(on_car, 7.0)
-    # the car moves on; a moment later the same spot is (almost always) free of that car
-    assert not town.collides(on_car, 7.0 + 3.0) or len(town.cars) > 1
+    # curbs and sidewalks do not count: the ego standing on a sidewalk away from obstacles is fine
+    tw = town.town
+    for x in np.linspace(tw.xs[1] + 12, tw.xs[2] - 12, 25):
+        on_walk = se2_matrix(x, tw.ys[1] + tw.half_width + 1.5, 0.0)  # ego box spans y +-0.95 on the 3 m sidewalk
+        if not town.collides(on_walk, 0.0):  # the first spot clear of poles, trees and cars
+            break
+    else:
+        pytest.fail("no free sidewalk spot found: raised blocks (curbs) must not count as obstacles")
 
 
-def test_left_and_right_turns_are_common():
+def test_left_and_right_turns_and_lane_changes_are_common():
     w = SynthTown(3)
-    yaw = np.array([w.ego_trajectory(i, 8)[1][:, 2].sum() for i in range(32)])
+    trajs = [w.ego_trajectory(i, 8) for i in range(32)]
+    yaw = np.array([a[:, 2].sum() for _, a, _ in trajs])
     assert (yaw > 0.3).sum() >= 4, yaw
     assert (yaw < -0.3).sum() >= 4, yaw
+    # lane changes: a sideways shift of more than a metre over the clip at nearly constant heading
+    side = np.array([(np.linalg.inv(p[0]) @ p[-1])[1, 3] for p, _, _ in trajs])
+    assert ((np.abs(side) > 1.0) & (np.abs(yaw) < 0.15)).sum() >= 2, side
     speeds = np.concatenate([w.ego_trajectory(i, 8)[1][:, 0] for i in range(8)]) / KEYFRAME_DT
     assert speeds.max() > 6.0 and speeds.std() > 1.0
 
