@@ -187,3 +187,14 @@ def test_inference_chunking_matches_one_pass(tiny):
         finally:
             model.config.inference_chunk = 8
     assert torch.allclose(whole.bev, parts.bev, atol=1e-5)
+
+
+def test_channels_last_images_from_collate_layout(tiny):
+    model, batch = tiny
+    # collate builds images with a permute: same values, channels-last strides.
+    cl = batch.images.permute(0, 1, 2, 4, 5, 3).contiguous().permute(0, 1, 2, 5, 3, 4)
+    assert not cl.is_contiguous()
+    with torch.no_grad():
+        a = model.encode(batch.images, batch.intrinsics, batch.cam_to_ego, batch.lidar_to_ego, batch.history_actions)
+        b = model.encode(cl, batch.intrinsics, batch.cam_to_ego, batch.lidar_to_ego, batch.history_actions)
+    assert torch.allclose(a.bev, b.bev, atol=1e-5)

@@ -85,7 +85,7 @@ class SpatialCrossAttention(nn.Module):
         # Visible query indices first (stable sort keeps the order), padded with unseen ones (weight 0).
         idx = torch.argsort((~seen).to(torch.int8), dim=-1, stable=True)[..., :n]  # [B, Ncam, n]
         sel = seen.gather(-1, idx)  # [B, Ncam, n] real (not padding)
-        v = self.value(feats.flatten(0, 1)).view(B * Ncam * M, Dh, h, w)
+        v = self.value(feats.flatten(0, 1)).reshape(B * Ncam * M, Dh, h, w)
         scale = torch.tensor([2.0 / w, 2.0 / h], device=query.device)  # offsets in feature cells
         off = (self.offsets(query).view(B, Q, M * Zp * P * 2))
         off = off.gather(1, idx.reshape(B, Ncam * n, 1).expand(-1, -1, off.shape[-1])).view(B, Ncam, n, M, Zp, P, 2)

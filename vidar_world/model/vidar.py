@@ -116,6 +116,9 @@ class ViDAR(nn.Module):
         return self._encode(images, intrinsics, cam_to_ego, lidar_to_ego, history_actions)
 
     def _encode(self, images, intrinsics, cam_to_ego, lidar_to_ego, history_actions) -> BEVState:
+        # collate's permute leaves images channels-last in memory; convs would then return
+        # channels-last features, so make them plain contiguous once here.
+        images = images.contiguous()
         B, H = images.shape[:2]
         hw = tuple(images.shape[-2:])
         prev = None
@@ -123,7 +126,7 @@ class ViDAR(nn.Module):
             last = h == H - 1
             with torch.set_grad_enabled(torch.is_grad_enabled() and (last or self.config.history_grad)):
                 feats = self.backbone(images[:, h].flatten(0, 1))
-                feats = feats.view(B, self.config.num_cameras, *feats.shape[1:])
+                feats = feats.reshape(B, self.config.num_cameras, *feats.shape[1:])
                 action = history_actions[:, h - 1] if h > 0 else None
                 prev = self.encoder(feats, intrinsics, cam_to_ego, lidar_to_ego, hw, prev, action)
         if self.config.render_placement == "between":

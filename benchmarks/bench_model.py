@@ -1,0 +1,197 @@
+"""Benchmark of the ViDAR model on this CPU: parameters, FLOPs, times, peak memory.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_model.py              # default "cpu" preset, 1 thread
+    .venv/bin/python benchmarks/bench_model.py --threads 2 --config tiny
+
+Every phase runs in its own subprocess so that its peak resident memory (ru_maxrss from
+os.wait4) is its own. FLOPs are counted with the formulas of torch.utils.flop_counter (FlopCounterMode's
+registry), which cover matmuls and convolutions only (grid_sample, sparse reads and elementwise ops are
+not counted), so "achieved FLOP/s" is a lower bound on the work done. The matmul FLOP/s of
+this CPU (float32 GEMM at the same thread count) is the reference limit.
+Timings are wall-clock and CPU (process) time, best of `--repeats`; on a shared machine the
+CPU time is the steadier figure.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+
+def flop_counter():
+    """A TorchDispatchMode counting FLOPs with FlopCounterMode's formulas (torch.utils.flop_counter).
+
+    FlopCounterMode itself trips over modules run under no_grad inside a grad-enabled step
+    (its module tracker asserts), so the same registry is applied by a plain dispatch mode.
+    Sparse products (latent rendering's fixed bilinear reads) are not counted."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils.flop_counter import flop_registry
+
+    class Count(TorchDispatchMode):
+        total = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            kwargs = kwargs or {}
+            out = func(*args, **kwargs)
+            f = flop_registry.get(func._overloadpacket)
+            if f is not None and not any(getattr(a, "layout", None) not in (None, torch.strided) for a in args):
+                self.total += f(*args, **kwargs, out_val=out)
+            return out
+
+    import torch
+
+    return Count()
+
+
+def _setup(threads: int):
+    import torch
+
+    torch.set_num_threads(threads)
+    return torch
+
+
+def _timeit(fn, repeats):
+    fn()  # warm-up
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return {"wall_s": min(wall), "cpu_s": min(cpu), "wall_mean_s": sum(wall) / len(wall)}
+
+
+def phase(name: str, args) -> dict:
+    torch = _setup(args.threads)
+    from vidar_world.model import ViDAR, preset
+    from vidar_world.model.synthetic import camera_rig, synthetic_batch
+
+    if name == "matmul":
+        n = 1024
+        a, b = torch.randn(n, n), torch.randn(n, n)
+        r = _timeit(lambda: a @ b, 20)
+        return {"flops_per_s": 2 * n ** 3 / r["wall_s"]}
+    torch.manual_seed(0)
+    cfg = preset(args.config)
+    model = ViDAR(cfg)
+    if name == "params":
+        return {"params": sum(p.numel() for p in model.parameters())}
+    if name == "train":
+        batch = synthetic_batch(cfg, args.train_batch, num_future=3, num_points=max(cfg.rays_per_future * 2, 8192))
+        opt = torch.optim.AdamW(model.parameters(), 1e-4)
+        gen = torch.Generator().manual_seed(0)
+
+        def step():
+            loss, _ = model.loss(batch, 3, gen)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+
+        r = _timeit(step, args.repeats * 2)  # the supervised future varies: more samples
+        with flop_counter() as fc:
+            g2 = torch.Generator().manual_seed(seed_for(torch, 2))  # future 2 = the mean cost of 1..3
+            model.loss(batch, 3, g2)[0].backward()
+        r["flops"] = fc.total
+        return r
+    B = args.large_batch if name.endswith("_large") else 1
+    batch = synthetic_batch(cfg, B, num_future=1, num_points=16)
+    model.eval()
+    with torch.no_grad():
+        if name.startswith("encode"):
+            fn = lambda: model.encode_batch(batch)
+            reps = args.repeats if B == 1 else 1
+        elif name.startswith("step"):
+            state = model.encode_batch(batch)
+            fn = lambda: model.occupancy(model.step(state, batch.future_actions[:, 0]))
+            reps = args.repeats if B == 1 else max(1, args.repeats // 2)
+        elif name.startswith("readout"):
+            state = model.encode_batch(batch)
+            logits = model.occupancy(state)
+            dirs = torch.nn.functional.normalize(torch.randn(args.rays, 3), dim=-1)
+            fn = lambda: model.read_out(logits, dirs)
+            reps = args.repeats if B == 1 else 1
+        else:
+            raise ValueError(name)
+        r = _timeit(fn, reps)
+        with flop_counter() as fc:
+            fn()
+        r["flops"] = fc.total
+    return r
+
+
+def seed_for(torch, s, T=3):
+    for seed in range(100):
+        if int(torch.randint(T, (1,), generator=torch.Generator().manual_seed(seed))) + 1 == s:
+            return seed
+    raise RuntimeError
+
+
+def run_phase(name, argv) -> dict:
+    """Run one phase in a child process; attach its peak RSS."""
+    env = dict(os.environ, OMP_NUM_THREADS=str(_threads(argv)))
+    p = subprocess.Popen([sys.executable, __file__, "--phase", name, *argv], stdout=subprocess.PIPE, env=env)
+    out = p.stdout.read()
+    _, status, usage = os.wait4(p.pid, 0)
+    if status != 0:
+        raise RuntimeError(f"phase {name} failed with status {status}")
+    r = json.loads(out.decode().strip().splitlines()[-1])
+    r["peak_rss_mb"] = usage.ru_maxrss / 1024.0  # Linux: KiB
+    return r
+
+
+def _threads(argv):
+    return argv[argv.index("--threads") + 1] if "--threads" in argv else "1"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="cpu", help="ModelConfig preset: tiny | cpu | gpu")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--train-batch", type=int, default=1)
+    ap.add_argument("--large-batch", type=int, default=64)
+    ap.add_argument("--rays", type=int, default=16384, help="rays for the read-out (the env's LiDAR rig)")
+    ap.add_argument("--skip-large", action="store_true", help="skip the batch-64 phases")
+    ap.add_argument("--phase", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.phase:
+        print(json.dumps(phase(args.phase, args)))
+        return
+    argv = [a for a in sys.argv[1:]]
+    names = ["matmul", "params", "train", "encode", "step", "readout"]
+    if not args.skip_large:
+        names += ["encode_large", "step_large", "readout_large"]
+    res = {n: run_phase(n, argv) for n in names}
+    peak = res["matmul"]["flops_per_s"]
+    B = args.large_batch
+    print(f"ViDAR benchmark: config={args.config}, threads={args.threads}, {os.cpu_count()} CPUs visible")
+    print(f"measured float32 matmul: {peak / 1e9:.1f} GFLOP/s (the limit each figure is compared to)")
+    print(f"parameters: {res['params']['params']:,}")
+    print()
+    hdr = f"{'phase':<34}{'wall s':>9}{'cpu s':>9}{'GFLOP':>9}{'GFLOP/s':>9}{'of peak':>9}{'peak RSS MB':>13}"
+    print(hdr)
+    print("-" * len(hdr))
+    rows = [("train", f"training step (batch {args.train_batch}, 3 futures)"), ("encode", "encode (batch 1)"),
+            ("step", "decoder step + head (batch 1)"), ("readout", f"read_out (batch 1, {args.rays} rays)")]
+    if not args.skip_large:
+        rows += [("encode_large", f"encode (batch {B})"), ("step_large", f"decoder step + head (batch {B})"),
+                 ("readout_large", f"read_out (batch {B}, {args.rays} rays)")]
+    for key, label in rows:
+        r = res[key]
+        gf = r.get("flops", 0) / 1e9
+        rate = gf / r["wall_s"] if r["wall_s"] > 0 else 0
+        print(f"{label:<34}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}{gf:>9.2f}{rate:>9.2f}{rate * 1e9 / peak:>8.1%}"
+              f"{r['peak_rss_mb']:>13.0f}")
+    print()
+    print("GFLOP: matmul/conv FLOPs counted with FlopCounterMode's formulas (training step: forward + backward with future 2")
+    print("supervised, the mean of 1..3). 'of peak' = achieved matmul FLOP/s / measured matmul FLOP/s.")
+    if not args.skip_large:
+        print(f"imagined steps/s at batch {B} (decoder step + head + read_out): "
+              f"{B / (res['step_large']['wall_s'] + res['readout_large']['wall_s']):.1f}")
+
+
+if __name__ == "__main__":
+    main()
