@@ -22,6 +22,7 @@ import torch
 from vidar_world.clip import Clip, collate
 from vidar_world.geometry import EGO_MOTION_HIGH, ForecastGrid, apply_action
 
+from .readout import rig_readout
 from .core import (DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingEnv, Frame, as_world_config,
                    default_world_config)
 from .rewards import EgoFootprint, StepContext, footprint_indices, footprint_occupancy
@@ -123,6 +124,15 @@ def resample_to_rig(points: np.ndarray, valid: np.ndarray, rig) -> tuple[np.ndar
     return out_p, out_v
 
 
+def history_only(clip: Clip) -> Clip:
+    """The clip without its future frames (what the encoder reads; clips of any F then batch together)."""
+    H = clip.num_history
+    if clip.num_future == 0:
+        return clip
+    return dataclasses.replace(clip, ego_poses=clip.ego_poses[:H], future_points=clip.future_points[:0],
+                               future_valid=clip.future_valid[:0], actions=clip.actions[:H - 1])
+
+
 class ImagineSimulator:
     """B rows of imagined LiDAR: one batched model call per reset / step."""
 
@@ -142,6 +152,8 @@ class ImagineSimulator:
         self.lidar_to_ego = np.asarray(lidar_to_ego, dtype=np.float64)
         self.device = next(model.parameters()).device
         self.directions = torch.as_tensor(rig.directions(), dtype=torch.float32, device=self.device)
+        # the same rays every step: precomputed trilinear weights (envs.readout), same rule as model.read_out
+        self.readout = rig_readout(rig.directions(), self.grid, self.cfg.ray_step, self.cfg.readout_min_logit, self.device)
         self.footprint = torch.as_tensor(footprint_indices(self.grid, self.lidar_to_ego, footprint), device=self.device)
         if not 0.0 < collision_threshold < 1.0:
             raise ValueError(f"collision_threshold must lie in (0, 1), got {collision_threshold}")
@@ -173,12 +185,26 @@ class ImagineSimulator:
         idx[rows] = B + np.arange(len(rows))
         self.state = type(new).cat([self.state, new]).index_select(torch.as_tensor(idx, device=self.device))
 
+    def _encode(self, clips: list[Clip]):
+        """Encode clips in one batch per (history length, image size) group, back in the given order."""
+        groups: dict[tuple, list[int]] = {}
+        for i, c in enumerate(clips):
+            groups.setdefault((c.num_history,) + tuple(c.images.shape[2:4]), []).append(i)
+        states, order = [], []
+        for idx in groups.values():
+            batch = collate([clips[i] for i in idx]).to(self.device)
+            batch.images = batch.images.contiguous()  # collate permutes to [B, H, 6, 3, h, w]; keep the encoder's views valid
+            states.append(self.model.encode_batch(batch))
+            order += idx
+        state = states[0] if len(states) == 1 else type(states[0]).cat(states)
+        if order != sorted(order):
+            state = state.index_select(torch.as_tensor(np.argsort(order), device=self.device))
+        return state
+
     @torch.no_grad()
     def start(self, rows, clips, worlds) -> Frame:
         rows = np.asarray(rows, dtype=np.int64)
-        batch = collate(clips).to(self.device)
-        batch.images = batch.images.contiguous()  # collate permutes to [B, H, 6, 3, h, w]; keep the encoder's views valid
-        self._splice(rows, self.model.encode_batch(batch))
+        self._splice(rows, self._encode([history_only(c) for c in clips]))
         pts, val = zip(*[resample_to_rig(c.history_points[-1], c.history_valid[-1], self.rig) for c in clips])
         b = len(rows)
         return Frame(np.stack(pts), np.stack(val), np.zeros(b, bool), np.zeros(b), None)
@@ -201,7 +227,7 @@ class ImagineSimulator:
             idx[rows] = self.num_envs + np.arange(b)
             self.state = type(state).cat([self.state, state]).index_select(torch.as_tensor(idx, device=self.device))
         logits = self.model.occupancy(state)
-        points, _, valid = self.model.read_out(logits, self.directions)
+        points, _, valid = self.readout(logits)
         prob = footprint_occupancy(logits, self.footprint)
         return Frame(points.cpu().numpy().astype(np.float32), valid.cpu().numpy().astype(bool),
                      (prob > self.collision_threshold).cpu().numpy(), prob.cpu().numpy().astype(np.float64), logits)
@@ -277,7 +303,8 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
       points `[K, T, N, 3]`, valid `[K, T, N]` bool, logits `[K, T, Z, H, W]` (if return_logits),
       rewards `[K, T]`, collision `[K, T]` bool, collision_prob `[K, T]`.
     Rewards: `reward_fn(StepContext)` per (k, t) if given (ego_pose relative to "now"),
-    else the default `ProgressReward` computed in batch. Runs under the caller's grad mode.
+    else the default `ProgressReward` computed in batch. The decoder and head run under the
+    caller's grad mode; the read-out (argmax, `envs.readout`) has no gradient.
     """
     from .rewards import ProgressReward
 
@@ -300,13 +327,13 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
         from vidar_world.world.sensors import LidarRig
 
         directions = LidarRig(WorldConfig().lidar).directions()
-    d = torch.as_tensor(np.asarray(directions), dtype=torch.float32, device=device)
+    readout = rig_readout(directions, cfg.grid, cfg.ray_step, cfg.readout_min_logit, device)
     fp = torch.as_tensor(footprint_indices(cfg.grid, lidar_to_ego), device=device)
     pts, val, logs, probs = [], [], [], []
     for t in range(T):
         state = model.step(state, a[:, t])
         logits = model.occupancy(state)
-        p, _, v = model.read_out(logits, d)
+        p, _, v = readout(logits)
         pts.append(p)
         val.append(v)
         probs.append(footprint_occupancy(logits, fp))

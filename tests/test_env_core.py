@@ -381,3 +381,23 @@ def test_branch_rollout_matches_stepping_the_env(model):
         assert float(out["rewards"][1, t]) == pytest.approx(r, abs=1e-5)
     with pytest.raises(ValueError, match=r"\[K, T, 3\]"):
         branch_rollout(model, state, torch.zeros(3, 3))
+
+
+def test_rig_readout_equals_the_models_read_out(model):
+    from vidar_world.envs.readout import rig_readout
+    from vidar_world.world.config import LidarConfig
+    from vidar_world.world.sensors import LidarRig
+
+    d = LidarRig(LidarConfig(beams=16, azimuths=64)).directions()
+    torch.manual_seed(1)
+    logits = torch.randn(3, 4, 16, 16) * 3
+    p0, d0, v0 = model.read_out(logits, torch.as_tensor(d, dtype=torch.float32))
+    ro = rig_readout(d, model.config.grid, model.config.ray_step)
+    p1, d1, v1 = ro(logits)
+    assert (v0 == v1).float().mean() > 0.999 and v0.any() and not v0.all()
+    same = torch.isclose(d0, d1, atol=1e-4)
+    assert same.float().mean() > 0.999
+    torch.testing.assert_close(p1[same], p0[same], atol=1e-4, rtol=1e-5)
+    assert rig_readout(d, model.config.grid, model.config.ray_step) is ro  # cached per rig
+    with pytest.raises(ValueError, match="logits"):
+        ro(torch.zeros(1, 4, 8, 8))

@@ -165,3 +165,20 @@ def test_vector_render_and_shared_attributes(model):
     assert len(sb3.get_images()) == 2
     with pytest.raises(ValueError, match="DrivingVectorEnv"):
         SB3VecEnv(gym.make("SynthTown-v0", **kw()))
+
+
+def test_vector_reset_with_mixed_history_clips(model):
+    """Rows may get caller clips of another history length or with futures: encoded per group, in row order."""
+    venv = gym.make_vec("ViDAR-Imagine-v0", num_envs=3, model=model, **kw())
+    world = vidar_world.envs.core.get_world(TOWN[0], venv.unwrapped.core.world_config)
+    long_clip = world.clip(2, num_history=3, num_future=2)
+    obs, infos = venv.reset(seed=0, options={"history": [None, long_clip, None]})
+    single = gym.make("ViDAR-Imagine-v0", model=model, **kw())
+    o1, _ = single.reset(options={"history": long_clip})
+    np.testing.assert_array_equal(obs["points"][1], o1["points"])
+    a = np.tile(np.array([0.2, 0.0, 0.0], np.float32), (3, 1))
+    obs, *_ = venv.step(a)
+    o1, *_ = single.step(a[1])
+    np.testing.assert_allclose(obs["points"][1], o1["points"], atol=1e-4)
+    o0, _ = single.reset(seed=0)
+    assert infos["scene_index"][0] == single.unwrapped.core.last_info[0]["scene_index"]

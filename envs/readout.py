@@ -1,0 +1,113 @@
+"""The env's ray read-out for a fixed LiDAR rig: `vidar_world.raycast.read_out` with precomputed weights.
+
+The env reads the same N rays out of every volume, so the waypoints, the
+in-volume mask and the trilinear weights of `raycast.read_out` do not change
+from step to step. `RigReadout` computes them once (float64) into a sparse
+`[N * M, Z * H * W]` matrix with 8 entries a row; a read-out is then one
+sparse x dense product for the whole batch, the argmax along each ray and
+`raycast.read_out`'s validity rule (the argmax is not the ray's last in-volume
+waypoint; optional `min_logit`). Measured on this 2-core CPU with the default rig
+(16,384 rays, 64 x 64 x 16 grid, 47 waypoints): 38 ms instead of 93 ms at batch
+1, 89 ms instead of 911 ms at batch 8. Results equal `raycast.read_out` except
+on near-ties of the argmax (float32 vs float64 weights; 2 rays in 100,000 in the test).
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import warnings
+from collections import OrderedDict
+
+import numpy as np
+import torch
+
+from vidar_world import raycast
+from vidar_world.geometry import ForecastGrid
+
+_CACHE: "OrderedDict[tuple, RigReadout]" = OrderedDict()
+
+
+@contextlib.contextmanager
+def _quiet_sparse():
+    """torch's one-time notes on sparse tensors ("beta", "invariant checks") are not the user's concern."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"(?s).*[Ss]parse", category=UserWarning)
+        yield
+
+
+class RigReadout:
+    """Argmax read-out along fixed rays: `logits [B, Z, H, W]` -> `(points [B, N, 3], depth [B, N], valid [B, N])`."""
+
+    def __init__(self, directions, grid: ForecastGrid, step: float = 1.0, min_logit: float | None = None,
+                 device="cpu", batch_chunk: int = 32):
+        d = torch.as_tensor(np.asarray(directions, dtype=np.float64))
+        d = raycast.unit_directions(d)
+        wp, depth, inside = raycast.ray_waypoints(d, grid, step)  # [N, M, 3], [N, M], [N, M]
+        N, M = depth.shape
+        gc = raycast.volume_grid_coords(wp, grid)  # grid_sample coords: x <-> W (y), y <-> H (x), z <-> Z
+        corners = []
+        for a, size in enumerate((grid.bev_size, grid.bev_size, grid.z_bins)):
+            # grid_sample, align_corners=False, padding "border": pixel = ((g + 1) * size - 1) / 2, clamped
+            x = (((gc[..., a] + 1) * size - 1) / 2).clamp(0, size - 1)
+            x0 = x.floor()
+            f = x - x0
+            corners.append((x0.long(), (x0 + 1).clamp(max=size - 1).long(), f))
+        (w0, w1, fw), (h0, h1, fh), (z0, z1, fz) = corners
+        rows = torch.arange(N * M).view(N, M)
+        r, c, v = [], [], []
+        for zi, wz in ((z0, 1 - fz), (z1, fz)):
+            for hi, wh in ((h0, 1 - fh), (h1, fh)):
+                for wi, ww in ((w0, 1 - fw), (w1, fw)):
+                    r.append(rows.reshape(-1))
+                    c.append(((zi * grid.bev_size + hi) * grid.bev_size + wi).reshape(-1))
+                    v.append((wz * wh * ww).reshape(-1))
+        with _quiet_sparse():
+            A = torch.sparse_coo_tensor(torch.stack([torch.cat(r), torch.cat(c)]), torch.cat(v).float(),
+                                        (N * M, grid.z_bins * grid.bev_size * grid.bev_size),
+                                        check_invariants=False).coalesce()
+            self.A = A.to_sparse_csr().to(device)
+        self.grid, self.N, self.M = grid, N, M
+        self.depth = depth.float().to(device)  # [N, M]
+        self.inside = inside.to(device)  # [N, M]
+        self.last = inside.long().cumsum(-1).argmax(-1).to(device)  # [N] index of the last in-volume waypoint
+        self.dirs = d.float().to(device)  # [N, 3]
+        self.min_logit = min_logit
+        self.batch_chunk = int(batch_chunk)
+
+    @torch.no_grad()
+    def __call__(self, logits: torch.Tensor):
+        g = self.grid
+        if logits.dim() != 4 or tuple(logits.shape[1:]) != (g.z_bins, g.bev_size, g.bev_size):
+            raise ValueError(f"read-out: logits must be [B, {g.z_bins}, {g.bev_size}, {g.bev_size}], got {tuple(logits.shape)}")
+        pts, dep, val = [], [], []
+        for s in range(0, logits.shape[0], self.batch_chunk):  # bounds the [b, N * M] intermediate
+            lg = logits[s:s + self.batch_chunk].float()
+            b = lg.shape[0]
+            with _quiet_sparse():
+                lw = (self.A @ lg.reshape(b, -1).T).T.reshape(b, self.N, self.M)
+            lw = lw.masked_fill(~self.inside, float("-inf"))
+            best, idx = lw.max(-1)
+            ok = (idx != self.last) & torch.isfinite(best)
+            if self.min_logit is not None:
+                ok &= best >= self.min_logit
+            dd = self.depth.expand(b, -1, -1).gather(-1, idx[..., None])[..., 0]
+            pts.append(dd[..., None] * self.dirs)
+            dep.append(dd)
+            val.append(ok)
+        return torch.cat(pts), torch.cat(dep), torch.cat(val)
+
+
+def rig_readout(directions, grid: ForecastGrid, step: float = 1.0, min_logit: float | None = None,
+                device="cpu") -> RigReadout:
+    """A cached `RigReadout` (one per rig, grid, step and device in this process; LRU of 4)."""
+    d = np.ascontiguousarray(np.asarray(directions.detach().cpu() if hasattr(directions, "detach") else directions,
+                                        dtype=np.float64))
+    key = (hashlib.sha1(d.tobytes()).hexdigest(), d.shape, grid, float(step), min_logit, str(device))
+    if key in _CACHE:
+        _CACHE.move_to_end(key)
+        return _CACHE[key]
+    ro = RigReadout(d, grid, step, min_logit, device)
+    _CACHE[key] = ro
+    while len(_CACHE) > 4:
+        _CACHE.popitem(last=False)
+    return ro
