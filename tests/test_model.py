@@ -179,14 +179,16 @@ def test_config_round_trip_and_validation():
 def test_inference_chunking_matches_one_pass(tiny):
     model, _ = tiny
     batch = synthetic_batch(model.config, batch_size=5, seed=9)
+    a = torch.tensor([[3.0, 0.2, 0.1]]).repeat(5, 1)
     with torch.no_grad():
+        model.config.inference_chunk = 8
         whole = model.encode_batch(batch)
+        whole_next = model.step(whole, a)
         model.config.inference_chunk = 2
-        try:
-            parts = model.encode_batch(batch)
-        finally:
-            model.config.inference_chunk = 8
+        parts = model.encode_batch(batch)
+        parts_next = model.step(whole, a)
     assert torch.allclose(whole.bev, parts.bev, atol=1e-5)
+    assert torch.allclose(whole_next.bev, parts_next.bev, atol=1e-5)
 
 
 def test_channels_last_images_from_collate_layout(tiny):

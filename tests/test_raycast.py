@@ -102,3 +102,16 @@ def test_read_out_bad_input():
         read_out(torch.zeros(1, 3, 8, 8), torch.ones(2, 3), GRID)
     with pytest.raises(ValueError, match="directions"):
         read_out(torch.zeros(2, 4, 8, 8), torch.ones(3, 2, 3), GRID)
+
+
+def test_shared_directions_fast_path_equals_per_batch_path():
+    g = torch.Generator().manual_seed(2)
+    vol = torch.randn(3, 4, 8, 8, generator=g)
+    vol[1, 2, 5, 3] = 20.0
+    dirs = torch.randn(50, 3, generator=g)
+    fast = read_out(vol, dirs, GRID)  # [N, 3]: cached sparse plan
+    slow = read_out(vol, dirs[None].expand(3, -1, -1), GRID)  # [B, N, 3]: grid_sample path
+    assert torch.allclose(fast[0], slow[0], atol=1e-5) and torch.allclose(fast[1], slow[1], atol=1e-5)
+    assert torch.equal(fast[2], slow[2])
+    again = read_out(vol, dirs, GRID)  # from the cache
+    assert torch.equal(again[1], fast[1])

@@ -10,7 +10,10 @@ are flagged (`inside = False`).
 """
 from __future__ import annotations
 
+import hashlib
 import math
+import warnings
+from collections import OrderedDict
 
 import torch
 import torch.nn.functional as F
@@ -73,6 +76,79 @@ def trilinear(volume: torch.Tensor, points: torch.Tensor, grid: ForecastGrid) ->
     return out.view(B, P)
 
 
+def trilinear_matrix(points: torch.Tensor, grid: ForecastGrid) -> torch.Tensor:
+    """`trilinear` as a sparse CSR matrix: `[P, Z*H*W]` with 8 entries per row, so that reads of a
+    flattened volume `[Z*H*W, B]` are one sparse product (same border clamp as `trilinear`)."""
+    S, Zb = grid.bev_size, grid.z_bins
+    u = ((points[:, 0].double() + grid.xy_range) / grid.cell_xy - 0.5).clamp(0, S - 1)  # row (x)
+    v = ((points[:, 1].double() + grid.xy_range) / grid.cell_xy - 0.5).clamp(0, S - 1)  # col (y)
+    w = ((points[:, 2].double() - grid.z_min) / grid.cell_z - 0.5).clamp(0, Zb - 1)  # bin (z)
+    i0, j0, k0 = u.floor(), v.floor(), w.floor()
+    fu, fv, fw = u - i0, v - j0, w - k0
+    rows, cols, vals = [], [], []
+    r = torch.arange(points.shape[0])
+    for di in (0, 1):
+        for dj in (0, 1):
+            for dk in (0, 1):
+                i = (i0 + di).clamp(max=S - 1).long()
+                j = (j0 + dj).clamp(max=S - 1).long()
+                k = (k0 + dk).clamp(max=Zb - 1).long()
+                wt = (fu if di else 1 - fu) * (fv if dj else 1 - fv) * (fw if dk else 1 - fw)
+                rows.append(r)
+                cols.append((k * S + i) * S + j)
+                vals.append(wt)
+    A = torch.sparse_coo_tensor(torch.stack([torch.cat(rows), torch.cat(cols)]), torch.cat(vals).float(),
+                                (points.shape[0], Zb * S * S), check_invariants=False).coalesce()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "sparse CSR support is in beta"
+        return A.to_sparse_csr()
+
+
+_PLANS: "OrderedDict[tuple, list]" = OrderedDict()
+PLAN_RAYS = 2048  # rays per cached block: [2048 * M, B] reads at a time
+
+
+def _readout_plan(directions: torch.Tensor, grid: ForecastGrid, step: float):
+    """Cached per fixed ray set (the env's LiDAR rig): blocks of (sparse reads, depth, inside, last)."""
+    d = unit_directions(directions.detach().to("cpu", torch.float32))
+    key = (hashlib.sha1(d.numpy().tobytes()).hexdigest(), tuple(d.shape), grid, float(step))
+    if key in _PLANS:
+        _PLANS.move_to_end(key)
+        return d, _PLANS[key]
+    blocks = []
+    for s in range(0, d.shape[0], PLAN_RAYS):
+        wp, depth, inside = ray_waypoints(d[s:s + PLAN_RAYS], grid, step)
+        blocks.append((s, trilinear_matrix(wp.reshape(-1, 3), grid), depth, inside,
+                       inside.long().cumsum(-1).argmax(-1)))
+    _PLANS[key] = blocks
+    while len(_PLANS) > 4:
+        _PLANS.popitem(last=False)
+    return d, blocks
+
+
+def _read_out_shared(logits, directions, grid, step, min_logit):
+    """Shared directions `[N, 3]`: all batch elements read the same waypoints, so the reads are one
+    sparse product per block of rays with the batch as columns (~7x faster than grid_sample here)."""
+    B = logits.shape[0]
+    d, blocks = _readout_plan(directions, grid, step)
+    vol = logits.detach().float().reshape(B, -1).T.contiguous().cpu()  # [Z*H*W, B]
+    pts, dep, val = [], [], []
+    for s, A, depth, inside, last in blocks:
+        n, M = depth.shape
+        lw = (A @ vol).view(n, M, B).permute(2, 0, 1)  # [B, n, M]
+        lw = lw.masked_fill(~inside, float("-inf"))
+        best, idx = lw.max(-1)
+        ok = (idx != last) & torch.isfinite(best)
+        if min_logit is not None:
+            ok &= best >= min_logit
+        dd = depth[None].expand(B, -1, -1).gather(-1, idx[..., None])[..., 0]
+        pts.append(dd[..., None] * d[None, s:s + n])
+        dep.append(dd)
+        val.append(ok)
+    dev = logits.device
+    return torch.cat(pts, 1).to(dev, logits.dtype), torch.cat(dep, 1).to(dev, logits.dtype), torch.cat(val, 1).to(dev)
+
+
 def read_out(logits: torch.Tensor, directions: torch.Tensor, grid: ForecastGrid, step: float = 1.0,
              min_logit: float | None = None, chunk: int = 65536):
     """Argmax read-out of a logits volume along rays from the LiDAR at the origin.
@@ -87,10 +163,15 @@ def read_out(logits: torch.Tensor, directions: torch.Tensor, grid: ForecastGrid,
     but should be ignored. Rays are processed `chunk` at a time, so memory stays at
     about `chunk * M` floats (M waypoints, 47 for the default grid): `chunk` counts
     (batch x ray) pairs, so a batch of B reads `max(1, chunk // B)` rays at a time.
+    Directions `[N, 3]` shared by the batch (the env's fixed rig) take a faster path: their
+    waypoints' trilinear weights are built once as sparse matrices (cached for the last 4
+    ray sets) and every call is a sparse product, in blocks of `PLAN_RAYS` rays.
     """
     if logits.dim() != 4 or logits.shape[1] != grid.z_bins or logits.shape[2] != grid.bev_size or logits.shape[3] != grid.bev_size:
         raise ValueError(f"read_out: logits must be [B, {grid.z_bins}, {grid.bev_size}, {grid.bev_size}], got {tuple(logits.shape)}")
     B = logits.shape[0]
+    if directions.dim() == 2 and directions.shape[-1] == 3 and logits.device.type == "cpu":
+        return _read_out_shared(logits, directions, grid, step, min_logit)
     if directions.dim() == 2:
         directions = directions[None].expand(B, -1, -1)
     if directions.dim() != 3 or directions.shape[0] != B or directions.shape[-1] != 3:

@@ -144,7 +144,12 @@ class ViDAR(nn.Module):
         if tuple(action.shape) != (state.batch_size, 3):
             raise ValueError(f"step: action must be [B={state.batch_size}, 3], got {tuple(action.shape)}")
         _check_finite("step: action", action)
-        bev = self.decoder(state.bev, action, state.lidar_to_ego)
+        n = self.config.inference_chunk
+        if not torch.is_grad_enabled() and state.batch_size > n:
+            bev = torch.cat([self.decoder(state.bev[s:s + n], action[s:s + n], state.lidar_to_ego[s:s + n])
+                             for s in range(0, state.batch_size, n)], 0)
+        else:
+            bev = self.decoder(state.bev, action, state.lidar_to_ego)
         return BEVState(bev, state.lidar_to_ego)
 
     def occupancy(self, state: BEVState) -> torch.Tensor:
