@@ -332,3 +332,13 @@ def test_plot_bev_axes_and_errors():
     with pytest.raises(ValueError, match="2 points"):
         plot_bev(ax, pts, color_by=np.zeros(3))
     plt.close(fig)
+
+
+def test_logged_ego_never_collides():
+    """Scripted cars ignore the ego, so spawns whose first 16 keyframes collide are re-drawn."""
+    from vidar_world.world.synthtown import COLLISION_FREE_FRAMES
+
+    w = SynthTown(1)
+    for i in range(12):
+        poses, _, t0 = w.ego_trajectory(i, COLLISION_FREE_FRAMES)
+        assert not any(w.collides(poses[k], w.frame_time(t0, k)) for k in range(len(poses))), i

@@ -26,7 +26,7 @@ from vidar_world.clip import Clip
 from vidar_world.config_utils import from_dict, to_dict
 from vidar_world.world.config import WorldConfig
 
-CACHE_VERSION = 5  # 2: sun shadows; 3: cars follow each other; 4: L-shaped buildings; 5: longer ego routes
+CACHE_VERSION = 6  # 2: shadows; 3: cars follow; 4: L-shapes; 5: longer routes; 6: collision-free ego clips
 _ARRAYS = ("images", "intrinsics", "cam_to_ego", "lidar_to_ego", "ego_poses", "history_points", "history_valid",
            "future_points", "future_valid", "actions")
 

@@ -19,6 +19,7 @@ from vidar_world.world.town import Town
 WHEELBASE = 2.8
 SIM_DT = 0.05  # integration step; 10 steps per keyframe
 STEPS_PER_KEYFRAME = int(round(KEYFRAME_DT / SIM_DT))
+SPEED_UPDATE_STEPS = 5  # target speed (curvature, car following) re-planned every 0.25 s
 MAX_SPEED = 14.0
 MAX_YAW_RATE = 1.2
 FOOTPRINT_HALF = np.array([2.25, 0.95])  # ego box 4.5 x 1.9 m
@@ -30,11 +31,11 @@ class EgoDriver:
 
     def __init__(self, town: Town, cars: MovingCars, rng: np.random.Generator, t0: float):
         self.town, self.cars, self.rng, self.t0 = town, cars, rng, float(t0)
-        # Clip starts are biased so that clips often contain a turn (60 %: start 0-12 m before an
+        # Clip starts are biased so that clips often contain a turn (70 %: start 0-10 m before an
         # intersection) or a lane change (half of the rest): a model that never sees them cannot imagine them.
         mode = rng.random()
-        gap = float(rng.uniform(0.0, 12.0)) if mode < 0.6 else None
-        lane_change = float(rng.uniform(0.0, 8.0)) if mode >= 0.8 else None
+        gap = float(rng.uniform(0.0, 10.0)) if mode < 0.7 else None
+        lane_change = float(rng.uniform(0.0, 8.0)) if mode >= 0.85 else None
         # Left turns get more weight: their wider arcs turn less per clip than the tight right turns.
         self.route: Route = random_route(town, rng, length=900.0, turn_probs=(0.55, 0.1, 0.35), lane_change_prob=0.4,
                                          start_frac=float(rng.uniform(0.0, 0.4)) if lane_change is not None else None,
@@ -50,6 +51,8 @@ class EgoDriver:
         self.v = float(rng.uniform(2.0, 11.0))
         self.s_near = 0.0
         self.steer_noise = 0.0
+        self.n_steps = 0
+        self.v_target = self.v
 
     def start_pose(self) -> np.ndarray:
         return se2_matrix(*self.state)
@@ -87,7 +90,10 @@ class EgoDriver:
         delta = np.arctan2(2.0 * WHEELBASE * np.sin(alpha), ld) + self.steer_noise
         max_delta = min(0.6, np.arctan(MAX_YAW_RATE * WHEELBASE / max(self.v, 1e-3)))
         delta = float(np.clip(delta, -max_delta, max_delta))
-        a = float(np.clip(1.2 * (self._target_speed(t_rel) - self.v), -4.0, 2.0))
+        if self.n_steps % SPEED_UPDATE_STEPS == 0:  # the driver re-plans its speed at 4 Hz
+            self.v_target = self._target_speed(t_rel)
+        self.n_steps += 1
+        a = float(np.clip(1.2 * (self.v_target - self.v), -4.0, 2.0))
         self.state = np.array([x + self.v * np.cos(yaw) * SIM_DT, y + self.v * np.sin(yaw) * SIM_DT,
                                yaw + self.v * np.tan(delta) / WHEELBASE * SIM_DT])
         self.v = float(np.clip(self.v + a * SIM_DT, 0.0, MAX_SPEED))

@@ -14,6 +14,7 @@ import numpy as np
 from vidar_world.world.town import Town
 
 LEFT, STRAIGHT, RIGHT = "left", "straight", "right"
+ROUTE_TABLE_STEP = 0.25  # metres
 
 
 @dataclass
@@ -22,20 +23,30 @@ class Route:
     s: np.ndarray  # [K] cumulative arc length, s[0] = 0
     turns: list  # [(s_at_intersection_entry, "left"|"straight"|"right")]
 
+    def __post_init__(self):
+        # Uniform 0.25 m tables of position and unit tangent (from a +-0.75 m chord): `at` becomes a
+        # gather + lerp, cheap enough for the 20 Hz ego controller.
+        ss = np.arange(0.0, self.s[-1] + 1e-9, ROUTE_TABLE_STEP)
+        xy = np.stack([np.interp(ss, self.s, self.points[:, 0]), np.interp(ss, self.s, self.points[:, 1])], -1)
+        a = np.stack([np.interp(ss + 0.75, self.s, self.points[:, 0]), np.interp(ss + 0.75, self.s, self.points[:, 1])], -1)
+        b = np.stack([np.interp(ss - 0.75, self.s, self.points[:, 0]), np.interp(ss - 0.75, self.s, self.points[:, 1])], -1)
+        tan = a - b
+        self._xy = xy
+        self._tan = tan / np.maximum(np.linalg.norm(tan, axis=1, keepdims=True), 1e-12)
+
     @property
     def length(self) -> float:
         return float(self.s[-1])
 
     def at(self, s) -> tuple[np.ndarray, np.ndarray]:
         """Arc length `[...]` -> (xy `[..., 2]`, yaw `[...]`); clamped to the route's ends."""
-        s = np.clip(np.asarray(s, np.float64), 0.0, self.s[-1])
-        x = np.interp(s, self.s, self.points[:, 0])
-        y = np.interp(s, self.s, self.points[:, 1])
-        # tangent from a small central difference: smooth through the Bezier samples
-        ds = 0.75
-        xa, ya = np.interp(s + ds, self.s, self.points[:, 0]), np.interp(s + ds, self.s, self.points[:, 1])
-        xb, yb = np.interp(s - ds, self.s, self.points[:, 0]), np.interp(s - ds, self.s, self.points[:, 1])
-        return np.stack([x, y], -1), np.arctan2(ya - yb, xa - xb)
+        u = np.clip(np.asarray(s, np.float64) / ROUTE_TABLE_STEP, 0.0, len(self._xy) - 1.0)
+        i0 = np.minimum(u.astype(np.int64), len(self._xy) - 2) if len(self._xy) > 1 else np.zeros_like(u, np.int64)
+        f = (u - i0)[..., None]
+        i1 = np.minimum(i0 + 1, len(self._xy) - 1)
+        xy = self._xy[i0] * (1 - f) + self._xy[i1] * f
+        tg = self._tan[i0] * (1 - f) + self._tan[i1] * f
+        return xy, np.arctan2(tg[..., 1], tg[..., 0])
 
     def curvature(self, s0: float, s1: float) -> float:
         """Largest |curvature| (1/m) on [s0, s1], from heading changes over 2 m."""

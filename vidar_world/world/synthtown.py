@@ -24,6 +24,8 @@ from vidar_world.world.shading import SUN, face_forward, shade
 from vidar_world.world.town import CAR, build_town
 
 CAMERA_FAR = 2000.0  # metres; beyond this a camera ray shows sky
+COLLISION_FREE_FRAMES = 16  # logged ego keyframes guaranteed collision-free (8 s)
+SPAWN_ATTEMPTS = 40
 SHADOWS = True
 SHADOW_REACH = 120.0  # metres: occluders further along the sun ray are ignored
 DYNAMIC_RADIUS = 150.0  # only moving cars this close to the ego are put into the per-time scene
@@ -127,24 +129,36 @@ class SynthTown:
 
     # ------------------------------------------------------------------ ego trajectories and clips
 
-    def _driver(self, index: int) -> EgoDriver:
-        rng = np.random.default_rng([self.seed, 7003, int(index)])
-        t0 = float(rng.uniform(0.0, self.config.town.time_span))
-        # re-draw the spawn until the ego starts clear of every obstacle and moving car (2 m margin)
-        for _ in range(30):
-            drv = EgoDriver(self.town, self.cars, rng, t0)
+    def _raw_trajectory(self, index: int, num_frames: int) -> tuple[np.ndarray, float]:
+        """Simulated keyframe poses `[num_frames, 4, 4]` of clip `index` and its start time.
+
+        The spawn is re-drawn (attempt k uses its own generator, so the choice never depends on
+        `num_frames`) until the ego starts clear of everything (2 m margin to moving cars) and its
+        first `COLLISION_FREE_FRAMES` keyframes are collision-free: the scripted cars ignore the ego,
+        so without this a few clips in a hundred would log the ego inside a car.
+        """
+        t0 = float(np.random.default_rng([self.seed, 7003, int(index)]).uniform(0.0, self.config.town.time_span))
+        n_check = COLLISION_FREE_FRAMES
+        raw = None
+        for attempt in range(SPAWN_ATTEMPTS):
+            drv = EgoDriver(self.town, self.cars, np.random.default_rng([self.seed, 7003, int(index), attempt]), t0)
             pose = drv.start_pose()
             c0, h0, yaw0 = footprint(pose)
             cc, ch, cy = self.cars.footprints(t0)
-            if not self.collides(pose, t0) and not boxes_overlap(c0, h0 + 2.0, yaw0, cc, ch, cy).any():
-                return drv
-        return drv
+            if self.collides(pose, t0) or boxes_overlap(c0, h0 + 2.0, yaw0, cc, ch, cy).any():
+                continue
+            raw = drv.run(max(num_frames, n_check))
+            if not any(self.collides(raw[k], self.frame_time(t0, k)) for k in range(1, n_check)):
+                break
+        if raw is None:  # pathological town: accept the last draw rather than fail
+            raw = drv.run(max(num_frames, n_check))
+        return raw[:num_frames], t0
 
     def ego_start(self, index: int) -> tuple[np.ndarray, float]:
         """(world-from-ego pose [4, 4], time s) of the first frame of clip `index`."""
         index = self._check_index(index)
-        drv = self._driver(index)
-        return drv.start_pose(), drv.t0
+        raw, t0 = self._raw_trajectory(index, 1)
+        return raw[0], t0
 
     def ego_trajectory(self, index: int, num_frames: int) -> tuple[np.ndarray, np.ndarray, float]:
         """Logged keyframes of clip `index` -> (poses [T, 4, 4] float64, actions [T-1, 3] float32, start time).
@@ -153,8 +167,7 @@ class SynthTown:
         recomputed from consecutive poses equal the logged ones and `true_future` with the logged actions
         reproduces the logged future bit for bit.
         """
-        drv = self._driver(index)
-        raw = drv.run(num_frames)
+        raw, t0 = self._raw_trajectory(index, num_frames)
         acts = actions_from_poses(raw) if num_frames > 1 else np.zeros((0, 3))
         # The kinematic limits keep actions inside the bounds by construction; should a corner case
         # ever leave them, clamp (the poses below are re-composed from the clamped actions, so the
@@ -168,7 +181,7 @@ class SynthTown:
         poses = [raw[0]]
         for a in acts32:
             poses.append(apply_action(poses[-1], a))
-        return np.stack(poses), acts32.reshape(-1, 3), drv.t0
+        return np.stack(poses), acts32.reshape(-1, 3), t0
 
     @staticmethod
     def frame_time(start_time: float, k: int) -> float:
