@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 ALL = ("straight", "left", "right", "lane_keeping", "cem_imagined", "mppi_imagined", "cem_truth", "ppo_imagined")
-DEFAULT = ("straight", "left", "right", "lane_keeping", "cem_imagined", "cem_truth", "ppo_imagined")
+DEFAULT = ALL
 
 
 def parse_args(argv=None):
