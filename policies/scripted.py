@@ -76,10 +76,10 @@ class LaneKeepingPolicy(Policy):
 
     def __init__(self, lidar_height: float = 1.8, speed: float = 4.0, width: float = 2.0, side_margin: float = 0.6,
                  headings=np.linspace(-0.6, 0.6, 13), gain: float = 0.5, slack: float = 3.0, lookahead: float = 12.0,
-                 stop_distance: float = 6.0, max_range: float = 50.0, lidar_x: float = 0.0):
+                 stop_distance: float = 6.0, max_range: float = 50.0):
         self.lidar_height, self.speed, self.width, self.side_margin = lidar_height, speed, width, side_margin
         self.headings, self.gain, self.slack, self.lookahead = np.asarray(headings, float), gain, slack, lookahead
-        self.stop_distance, self.max_range, self.lidar_x = stop_distance, max_range, lidar_x
+        self.stop_distance, self.max_range = stop_distance, max_range
 
     def free_lengths(self, xy: np.ndarray) -> np.ndarray:
         """Obstacle points `[M, 2]` (LiDAR frame) -> free corridor length `[len(headings)]`, metres."""
