@@ -84,3 +84,11 @@ def test_batch_sampler_shards_are_disjoint_and_deterministic():
     assert list(resumed)[0] == ranks[1].batch(7)
     with pytest.raises(ValueError, match="fewer than one batch"):
         T.StepBatchSampler(3, 2, 10, world=2)
+
+
+def test_validation_cd_is_logged(tmp_path):
+    T.train(tiny(steps=2, val_every=2, val_clips=3), tmp_path, progress=False)
+    recs = [json.loads(l) for l in (tmp_path / "log.jsonl").read_text().splitlines()]
+    val = [r["val"] for r in recs if "val" in r]
+    assert len(val) == 1 and len(val[0]["cd"]) == T.world_config(tiny()).num_future
+    assert np.isfinite(val[0]["cd_mean"]) and val[0]["cd_mean"] > 0

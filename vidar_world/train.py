@@ -81,12 +81,15 @@ PRESETS: dict[str, TrainConfig] = {
         warmup_steps=1, val_every=0, ckpt_every=2, log_every=1,
         world_overrides={"lidar": {"beams": 8, "azimuths": 64}},
     ),
-    # The shipped checkpoint: 2 CPU cores, about 80 minutes (steps set from a measured step time).
-    "cpu": TrainConfig(name="cpu", model="cpu", train_clips=1536, val_clips=16, batch_size=2, steps=3000,
-                       warmup_steps=100, val_every=500, ckpt_every=100),
-    # The DVR ablation (4D-Occ loss), same model and data.
+    # The shipped checkpoint: 2 shared CPU cores, about 80 minutes. Steps come from the measured step time
+    # (~6 s at batch 2 on one thread while the machine was shared, ~1.5-2.5 s when free), so the cosine
+    # schedule completes inside the budget. One DataLoader worker renders/caches clips beside the step.
+    "cpu": TrainConfig(name="cpu", model="cpu", train_clips=1536, val_clips=8, batch_size=2, steps=1000,
+                       warmup_steps=50, val_every=250, ckpt_every=50, num_workers=1),
+    # The DVR ablation (4D-Occ loss), same model and data; half the main run's steps (run beside it).
     "cpu-dvr": TrainConfig(name="cpu-dvr", model="cpu", model_overrides={"loss": "dvr"}, train_clips=1536,
-                           val_clips=16, batch_size=2, steps=1000, warmup_steps=50, val_every=500, ckpt_every=100),
+                           val_clips=8, batch_size=2, steps=500, warmup_steps=25, val_every=250, ckpt_every=50,
+                           num_workers=1),
     # One GPU (or torchrun over several): larger model, more data, paper-like schedule.
     "gpu": TrainConfig(name="gpu", model="gpu", cache_dir="cache/synthtown-gpu", train_clips=24000, val_clips=64,
                        batch_size=8, steps=60000, warmup_steps=500, val_every=2000, ckpt_every=500, log_every=50,
