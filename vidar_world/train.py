@@ -373,7 +373,7 @@ def train(
             save_checkpoint(ckpt_path, model=model, model_config=mcfg, step=step, optimizer=opt, scheduler=sched,
                             train_config=cfg, extra={"wall_s": time.time() - t_start})
 
-    deadline = t_start + 60.0 * max_minutes if max_minutes else None
+    deadline = t_start + 60.0 * max_minutes if max_minutes is not None else None
     stop_at = min(cfg.steps, max_steps) if max_steps else cfg.steps
     losses, step, t_last = [], start, time.time()
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress or rank != 0, desc=f"train {cfg.name}",
