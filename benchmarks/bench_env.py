@@ -8,8 +8,8 @@ weights). Rig: the default `WorldConfig` LiDAR (32 x 512 = 16,384 rays) unless
 `--beams/--azimuths`. Each row steps a vector env `--steps` times after a warm-up
 step, with no resets inside the timed loop (horizon and termination off), and
 reports env steps/s (N x vector steps / s), ms per vector step, the share of
-step time spent inside the model (decoder step + occupancy head + ray read-out)
-and outside it (action checks, pose bookkeeping, footprint collision, rewards,
+step time spent inside the model (decoder step + occupancy head + ray read-out,
+the latter through the env's `RigReadout`) and outside it (action checks, pose bookkeeping, footprint collision, rewards,
 observation dicts, BEV, torch <-> numpy), and the reset (history encode) cost.
 """
 from __future__ import annotations
@@ -49,6 +49,20 @@ def bench_vector(env_id, n, steps, seed=0, **kwargs):
     venv = gym.make_vec(env_id, num_envs=n, horizon=10**6, termination_fn=never_terminate, **kwargs)
     model = venv.unwrapped.model
     clock = getattr(model, "_bench_clock", {"model": 0.0})
+    sim = venv.unwrapped.core.sim
+    if model is not None and hasattr(sim, "readout"):
+        # the env reads its rig's rays with envs.readout.RigReadout instead of model.read_out: count it as model work
+        ro = sim.readout
+
+        def timed_readout(logits, _ro=ro):
+            t = time.perf_counter()
+            out = _ro(logits)
+            dt = time.perf_counter() - t
+            clock["model"] += dt
+            clock["read_out"] = clock.get("read_out", 0.0) + dt
+            return out
+
+        sim.readout = timed_readout
     t = time.perf_counter()
     venv.reset(seed=seed)
     t_reset = time.perf_counter() - t

@@ -6,6 +6,8 @@
 - `sb3.SB3VecEnv`: a stable-baselines3 ``VecEnv`` over it.
 - `wrappers`: kinematic (speed, steering) and discrete left / straight / right actions.
 - `imagine.branch_rollout`: K action sequences from one encoded state, for planners.
+- `spaces` (action mapping, out-of-bounds policy, observation), `rewards` (pluggable
+  reward / termination), `readout` (the rig's batched ray read-out), `render`.
 
 Registration lives in `vidar_world/__init__.py` (``import vidar_world``).
 """

@@ -56,6 +56,17 @@ def test_registered_ids_and_module_form(model):
     assert env.unwrapped.spec.id == "SynthTown-v0"
 
 
+def test_module_form_registers_in_a_fresh_process():
+    import subprocess
+    import sys
+
+    code = ("import gymnasium as gym; env = gym.make('vidar_world:SynthTown-v0', world_config=%r, town_seeds=%r); "
+            "obs, _ = env.reset(seed=0); print(sorted(obs))" % (WC, TOWN))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "range_image" in out.stdout
+
+
 def test_default_model_is_the_shipped_checkpoint_or_a_clear_error():
     from vidar_world.checkpoints import DEFAULT_CHECKPOINT
 
