@@ -9,7 +9,8 @@ sparse x dense product for the whole batch, the argmax along each ray and
 waypoint; optional `min_logit`). Measured on this 2-core CPU with the default rig
 (16,384 rays, 64 x 64 x 16 grid, 47 waypoints): 38 ms instead of 93 ms at batch
 1, 89 ms instead of 911 ms at batch 8. Results equal `raycast.read_out` except
-on near-ties of the argmax (float32 vs float64 weights; 2 rays in 100,000 in the test).
+on near-ties of the argmax (float32 vs float64 weights; 2 rays in 100,000 in the test). Building the matrix
+takes about 0.35 s for that rig, once per process (`rig_readout` caches it).
 """
 from __future__ import annotations
 
@@ -53,19 +54,21 @@ class RigReadout:
             f = x - x0
             corners.append((x0.long(), (x0 + 1).clamp(max=size - 1).long(), f))
         (w0, w1, fw), (h0, h1, fh), (z0, z1, fz) = corners
-        rows = torch.arange(N * M).view(N, M)
-        r, c, v = [], [], []
+        cols, vals = [], []
         for zi, wz in ((z0, 1 - fz), (z1, fz)):
             for hi, wh in ((h0, 1 - fh), (h1, fh)):
                 for wi, ww in ((w0, 1 - fw), (w1, fw)):
-                    r.append(rows.reshape(-1))
-                    c.append(((zi * grid.bev_size + hi) * grid.bev_size + wi).reshape(-1))
-                    v.append((wz * wh * ww).reshape(-1))
+                    cols.append(((zi * grid.bev_size + hi) * grid.bev_size + wi).reshape(-1))
+                    vals.append((wz * wh * ww).reshape(-1))
+        # CSR straight away: 8 entries a row, columns sorted within the row (a clamped border corner may
+        # repeat a column; the product sums repeats, which is what the trilinear weights mean)
+        cols, order = torch.stack(cols, 1).sort(dim=1)
+        vals = torch.stack(vals, 1).gather(1, order)
+        crow = torch.arange(0, 8 * N * M + 1, 8)
         with _quiet_sparse():
-            A = torch.sparse_coo_tensor(torch.stack([torch.cat(r), torch.cat(c)]), torch.cat(v).float(),
-                                        (N * M, grid.z_bins * grid.bev_size * grid.bev_size),
-                                        check_invariants=False).coalesce()
-            self.A = A.to_sparse_csr().to(device)
+            self.A = torch.sparse_csr_tensor(crow, cols.reshape(-1), vals.reshape(-1).float(),
+                                             (N * M, grid.z_bins * grid.bev_size * grid.bev_size),
+                                             check_invariants=False).to(device)
         self.grid, self.N, self.M = grid, N, M
         self.depth = depth.float().to(device)  # [N, M]
         self.inside = inside.to(device)  # [N, M]
