@@ -82,12 +82,13 @@ def never_terminate(ctx: StepContext) -> bool:
 class EgoFootprint:
     """The ego's box in its own frame (x forward from the rear axle, z up from the ground), metres.
 
-    Matches a nuScenes-size car (4.8 m x 1.9 m); `z_low` skips the ground and
-    curbs so that only obstacles count.
+    SynthTown's ego box (`world/ego.py`: 4.5 m x 1.9 m, centre 1.3 m ahead of
+    the rear axle), so imagined and true collisions test the same box; `z_low`
+    skips the ground and curbs so that only obstacles count.
     """
 
-    x_min: float = -1.0
-    x_max: float = 3.8
+    x_min: float = -0.95
+    x_max: float = 3.55
     half_width: float = 0.95
     z_low: float = 0.3
     z_high: float = 1.8
