@@ -247,11 +247,14 @@ class DrivingCore:
             occ = None if frame.occupancy is None else frame.occupancy[k]
             ctx = StepContext(
                 step=int(self.t[r]), horizon=self.horizon, ego_motion=motion[k].copy(), ego_pose=self.poses[r].copy(),
-                points=obs[k]["points"].reshape(-1, 3), valid=obs[k]["valid"].astype(bool), collision=bool(frame.collision[k]),
+                points=obs[k]["points"].reshape(-1, 3).copy(), valid=obs[k]["valid"].astype(bool), collision=bool(frame.collision[k]),
                 collision_prob=float(frame.collision_prob[k]), occupancy=occ, grid=self.sim.grid,
                 lidar_to_ego=self.sim.lidar_to_ego, imagined=self.sim.imagined,
             )
-            reward, terms = self.reward_fn(ctx)
+            out = self.reward_fn(ctx)
+            if not (isinstance(out, tuple) and len(out) == 2 and isinstance(out[1], dict)):
+                raise ValueError(f"reward_fn must return (reward, terms dict), got {type(out).__name__}: {out!r:.80}")
+            reward, terms = out
             rewards[k] = float(reward)
             terminated[k] = bool(self.termination_fn(ctx))
             truncated[k] = (not terminated[k]) and self.t[r] >= self.horizon

@@ -304,6 +304,10 @@ def test_custom_reward_and_termination(model):
     assert not seen[-1].imagined and seen[-1].occupancy is None
     with pytest.raises(ValueError, match="callable"):
         make_truth(reward_fn=3)
+    bad = make_truth(reward_fn=lambda ctx: 1.0)
+    bad.reset(seed=0)
+    with pytest.raises(ValueError, match=r"reward_fn must return \(reward, terms dict\)"):
+        bad.step(np.zeros(3, np.float32))
 
 
 def test_horizon_truncates(model):
