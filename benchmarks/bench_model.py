@@ -61,7 +61,7 @@ def _timeit(fn, repeats):
         fn()
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
-    return {"wall_s": min(wall), "cpu_s": min(cpu), "wall_mean_s": sum(wall) / len(wall)}
+    return {"wall_s": min(wall), "cpu_s": min(cpu), "wall_mean_s": sum(wall) / len(wall), "cpu_mean_s": sum(cpu) / len(cpu)}
 
 
 def phase(name: str, args) -> dict:
@@ -73,7 +73,7 @@ def phase(name: str, args) -> dict:
         n = 1024
         a, b = torch.randn(n, n), torch.randn(n, n)
         r = _timeit(lambda: a @ b, 20)
-        return {"flops_per_s": 2 * n ** 3 / r["wall_s"]}
+        return {"flops_per_s": 2 * n ** 3 / r["cpu_s"]}
     torch.manual_seed(0)
     cfg = preset(args.config)
     model = ViDAR(cfg)
@@ -90,7 +90,9 @@ def phase(name: str, args) -> dict:
             loss.backward()
             opt.step()
 
-        r = _timeit(step, args.repeats * 2)  # the supervised future varies: more samples
+        r = _timeit(step, args.repeats * 3)
+        # The supervised future (1..3) changes the cost of a step: report the mean, not the best.
+        r["wall_s"], r["cpu_s"] = r["wall_mean_s"], r["cpu_mean_s"]
         with flop_counter() as fc:
             g2 = torch.Generator().manual_seed(seed_for(torch, 2))  # future 2 = the mean cost of 1..3
             model.loss(batch, 3, g2)[0].backward()
@@ -168,13 +170,13 @@ def main():
     peak = res["matmul"]["flops_per_s"]
     B = args.large_batch
     print(f"ViDAR benchmark: config={args.config}, threads={args.threads}, {os.cpu_count()} CPUs visible")
-    print(f"measured float32 matmul: {peak / 1e9:.1f} GFLOP/s (the limit each figure is compared to)")
+    print(f"measured float32 matmul (1024^3, per CPU second): {peak / 1e9:.1f} GFLOP/s, the limit each figure is compared to")
     print(f"parameters: {res['params']['params']:,}")
     print()
-    hdr = f"{'phase':<34}{'wall s':>9}{'cpu s':>9}{'GFLOP':>9}{'GFLOP/s':>9}{'of peak':>9}{'peak RSS MB':>13}"
+    hdr = f"{'phase':<36}{'wall s':>9}{'cpu s':>9}{'GFLOP':>9}{'GFLOP/s':>9}{'of peak':>9}{'peak RSS MB':>13}"
     print(hdr)
     print("-" * len(hdr))
-    rows = [("train", f"training step (batch {args.train_batch}, 3 futures)"), ("encode", "encode (batch 1)"),
+    rows = [("train", f"train step (batch {args.train_batch}, mean of {3 * args.repeats})"), ("encode", "encode (batch 1)"),
             ("step", "decoder step + head (batch 1)"), ("readout", f"read_out (batch 1, {args.rays} rays)")]
     if not args.skip_large:
         rows += [("encode_large", f"encode (batch {B})"), ("step_large", f"decoder step + head (batch {B})"),
@@ -182,15 +184,16 @@ def main():
     for key, label in rows:
         r = res[key]
         gf = r.get("flops", 0) / 1e9
-        rate = gf / r["wall_s"] if r["wall_s"] > 0 else 0
-        print(f"{label:<34}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}{gf:>9.2f}{rate:>9.2f}{rate * 1e9 / peak:>8.1%}"
+        rate = gf / r["cpu_s"] if r["cpu_s"] > 0 else 0
+        print(f"{label:<36}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}{gf:>9.2f}{rate:>9.2f}{rate * 1e9 / peak:>8.1%}"
               f"{r['peak_rss_mb']:>13.0f}")
     print()
     print("GFLOP: matmul/conv FLOPs counted with FlopCounterMode's formulas (training step: forward + backward with future 2")
-    print("supervised, the mean of 1..3). 'of peak' = achieved matmul FLOP/s / measured matmul FLOP/s.")
+    print("supervised, the mean of 1..3). GFLOP/s = GFLOP / cpu s; 'of peak' = that / the measured matmul FLOP/s")
+    print("(both per CPU second, so other processes on a shared machine do not distort the ratio).")
     if not args.skip_large:
-        print(f"imagined steps/s at batch {B} (decoder step + head + read_out): "
-              f"{B / (res['step_large']['wall_s'] + res['readout_large']['wall_s']):.1f}")
+        cpu = res['step_large']['cpu_s'] + res['readout_large']['cpu_s']
+        print(f"imagined env steps per CPU second at batch {B} (decoder step + head + read_out): {B / cpu:.1f}")
 
 
 if __name__ == "__main__":

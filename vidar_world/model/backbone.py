@@ -38,13 +38,13 @@ class BasicBlock(nn.Module):
 
 
 class Backbone(nn.Module):
-    """`[N, 3, h, w]` in [0, 1] -> features `[N, C, h/4, w/4]` (neck output, C = embed_dim).
+    """`[N, 3, h, w]` in [0, 1] -> features `[N, C, h / stride, w / stride]` (C = embed_dim).
 
-    Stem (3x3, stride 2) then one basic block per entry of `channels`, each after the
-    first with stride 2. The neck is FPN-lite: lateral 1x1 convs on the last two
-    stages, the coarser upsampled and added, a 3x3 conv; the output has stride 4
-    when there are >= 2 stages after the stem... precisely: stride 2**len(channels)
-    for the finest fused level, see `stride`.
+    Stem (3x3 conv, stride 2), then one basic block per entry of `channels`, every block
+    after the first with stride 2. Neck (FPN-lite): 1x1 laterals on the last two stages, the
+    coarser upsampled and added, then a 3x3 conv; output at the finer of the two, so
+    `stride = 2 * 2 ** (len(channels) - 2)`: 4 for the default (16, 32, 64), i.e. 16 x 28
+    features from 64 x 112 images.
     """
 
     def __init__(self, channels: tuple, embed_dim: int):
