@@ -67,7 +67,7 @@ def _timeit(fn, repeats):
 def phase(name: str, args) -> dict:
     torch = _setup(args.threads)
     from vidar_world.model import ViDAR, preset
-    from vidar_world.model.synthetic import camera_rig, synthetic_batch
+    from vidar_world.model.synthetic import synthetic_batch
 
     if name == "matmul":
         n = 1024

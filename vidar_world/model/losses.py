@@ -21,6 +21,8 @@ def sample_gt_rays(points: torch.Tensor, valid: torch.Tensor, grid: ForecastGrid
     R = min(num, max usable count). Usable: valid, inside the volume, not at the sensor.
     The draw uses `generator` (torch's default generator when None).
     """
+    device = points.device
+    points, valid = points.detach().cpu(), valid.cpu()  # index bookkeeping on CPU (the draw uses a CPU generator)
     B = points.shape[0]
     lo = torch.tensor(grid.lower, dtype=points.dtype)
     hi = torch.tensor(grid.upper, dtype=points.dtype)
@@ -36,7 +38,7 @@ def sample_gt_rays(points: torch.Tensor, valid: torch.Tensor, grid: ForecastGrid
     for b, p in enumerate(picks):
         rays[b, : p.numel()] = points[b, p]
         mask[b, : p.numel()] = True
-    return rays, mask
+    return rays.to(device), mask.to(device)
 
 
 def _ray_reads(logits: torch.Tensor, rays: torch.Tensor, grid: ForecastGrid, step: float):
