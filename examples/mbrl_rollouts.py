@@ -54,6 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--small-town", action="store_true", help="a 2 x 2 town with 4 moving cars (fast smoke runs)")
     p.add_argument("--calibrate", type=int, default=0, metavar="N",
                    help="first compare the imagined obstacle map with the true one on N clips (logged actions) per logit threshold")
+    p.add_argument("--imagined-source", choices=("points", "logits"), default="points",
+                   help="imagined obstacle map from the model's argmax read-out (points) or thresholded logits")
     p.add_argument("--logit-threshold", default=None,
                    help="CostConfig.logit_threshold of the imagined cost (default 0 = sigmoid 0.5); 'auto': the best F1 of --calibrate")
     p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
@@ -90,12 +92,13 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-3.0, -2.0, -1.0,
     from vidar_world.clip import collate
     from vidar_world.envs.core import get_world
     from vidar_world.envs.imagine import branch_rollout
-    from vidar_world.policies.costs import CostConfig, OccupancyCost, occupancy_from_logits
+    from vidar_world.policies.costs import CostConfig, OccupancyCost, occupancy_from_logits, occupancy_from_points
+    from vidar_world.policies.rollouts import planning_fan
     from vidar_world.policies.truth import synthtown_rollout
 
     grid = model.config.grid
     rng = np.random.default_rng(seed + 77)
-    preds, trues, tcoll, allacts = [], [], [], []
+    preds, trues, tcoll, allacts, fan = [], [], [], [], []
     for i in range(num_clips):
         world = get_world(5000 + i % 2, world_config)  # towns the scored episodes never use
         clip = world.clip(int(rng.integers(256)), num_history=world_config.num_history, num_future=6)
@@ -103,7 +106,8 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-3.0, -2.0, -1.0,
         batch.images = batch.images.contiguous()  # collate permutes; some model versions need contiguous images
         state = model.encode_batch(batch)
         acts = torch.as_tensor(clip.future_actions[None], dtype=torch.float32)
-        out = branch_rollout(model, state, acts, directions=np.array([[1.0, 0.0, 0.0]]))
+        out = branch_rollout(model, state, acts, directions=planning_fan())
+        fan.append(occupancy_from_points(out["points"], out["valid"], grid, world.lidar_to_ego, CostConfig())[0])
         now = float(clip.meta.get("start_time", 0.0)) + 0.5 * (clip.num_history - 1)
         truth = synthtown_rollout(world, clip.ego_poses[clip.num_history - 1], now, grid, world.lidar_to_ego)(acts)
         preds.append(out["logits"][0])
@@ -115,20 +119,22 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-3.0, -2.0, -1.0,
     mask = (c[:, None] ** 2 + c[None, :] ** 2).sqrt() < near
     best = (-1.0, 0.0)
     lines = [f"imagined vs true obstacle map, {num_clips} clips x 6 steps, cells within {near:.0f} m of the LiDAR:",
-             "| logit threshold | precision | recall | F1 | predicted-collision rate | true-collision rate |", "|---|---|---|---|---|---|"]
+             "| imagined map | precision | recall | F1 | predicted-collision rate | true-collision rate |", "|---|---|---|---|---|---|"]
     L = world.lidar_to_ego
-    for th in thresholds:
-        cfg = CostConfig(logit_threshold=th)
-        occ = occupancy_from_logits(logits, grid, L, cfg) > 0
+    for th in ("points",) + tuple(thresholds):
+        cfg = CostConfig(logit_threshold=0.0 if th == "points" else th)
+        occ = (torch.stack(fan) if th == "points" else occupancy_from_logits(logits, grid, L, cfg)) > 0
         tp = (occ & true & mask).sum().item()
         fp = (occ & ~true & mask).sum().item()
         fn = (~occ & true & mask).sum().item()
         prec, rec = tp / max(tp + fp, 1), tp / max(tp + fn, 1)
         f1 = 2 * prec * rec / max(prec + rec, 1e-9)
-        best = max(best, (f1, th))
+        if th != "points":
+            best = max(best, (f1, th))
         cost = OccupancyCost(grid, L, cfg)
         coll, _ = cost.step_terms(occ.float(), None, torch.stack(allacts))
-        lines.append(f"| {th:+.1f} | {prec:.2f} | {rec:.2f} | {f1:.2f} | {coll.mean().item():.2f} | {torch.stack(tcoll).float().mean().item():.2f} |")
+        name = "read-out (points)" if th == "points" else f"logit > {th:+.1f}"
+        lines.append(f"| {name} | {prec:.2f} | {rec:.2f} | {f1:.2f} | {coll.mean().item():.2f} | {torch.stack(tcoll).float().mean().item():.2f} |")
     lines.append(f"best F1 at logit threshold {best[1]:+.1f}")
     return "\n".join(lines) + "\n", best[1]
 
@@ -175,9 +181,9 @@ def make_policies(names, model, args, world_config):
         elif n == "lane_keeping":
             out[n] = P.LaneKeepingPolicy(lidar_height=lidar_height)
         elif n == "cem_imagined":
-            out[n] = P.RecedingHorizon(P.CEMPlanner(pc), ImaginationObjective(model, cost_cfg), n, args.replan_every)
+            out[n] = P.RecedingHorizon(P.CEMPlanner(pc), ImaginationObjective(model, cost_cfg, source=args.imagined_source), n, args.replan_every)
         elif n == "mppi_imagined":
-            out[n] = P.RecedingHorizon(P.MPPIPlanner(pc), ImaginationObjective(model, cost_cfg), n, args.replan_every)
+            out[n] = P.RecedingHorizon(P.MPPIPlanner(pc), ImaginationObjective(model, cost_cfg, source=args.imagined_source), n, args.replan_every)
         elif n == "cem_truth":
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), TruthObjective(grid), n, args.replan_every)
         elif n == "ppo_imagined":
@@ -254,7 +260,9 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
                      f"| {name} | {succ}/{len(rows)} | {coll} | {prog:.1f} | {per} | - |")
     notes = (f"\n{args.episodes} episodes x {args.steps} steps (0.5 s) in SynthTown-v0, env seeds {args.seed}..{args.seed + args.episodes - 1}; "
              f"planners K={args.samples} x T={args.horizon}, {args.iterations} iterations, replan every {args.replan_every}; "
-             f"checkpoint {args.checkpoint}; imagined cost logit threshold {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}.")
+             f"checkpoint {args.checkpoint}; imagined map from "
+             + ("the read-out (points)" if args.imagined_source == "points" else
+                f"logits > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}") + ".")
     if "ppo_seconds" in extra:
         notes += f" PPO: {args.ppo_steps} imagined steps ({args.ppo_envs} envs) in {extra['ppo_seconds']:.0f} s."
     notes += f" Total {extra['total_seconds']:.0f} s, {args.threads} torch threads."

@@ -72,9 +72,10 @@ class CameraHistory:
 class ImaginationObjective:
     """`make_objective(obs, env)` for `RecedingHorizon`: plan in the ViDAR model's imagination."""
 
-    def __init__(self, model, cost_cfg: CostConfig | None = None, footprint: Footprint | None = None, num_history: int = 2):
+    def __init__(self, model, cost_cfg: CostConfig | None = None, footprint: Footprint | None = None, num_history: int = 2,
+                 source: str = "points"):
         cfg = getattr(model, "config", None) or getattr(model, "cfg")
-        self.model, self.grid = model, cfg.grid
+        self.model, self.grid, self.source = model, cfg.grid, source
         self.cost_cfg, self.footprint = cost_cfg or CostConfig(), footprint or Footprint()
         self.history = CameraHistory(model, num_history)
         self.cost = None
@@ -89,7 +90,7 @@ class ImaginationObjective:
     def __call__(self, obs, env):
         self.history.observe(env)
         state = self.history.encode(env)
-        return make_objective(imagination_rollout(self.model, state), self.cost)
+        return make_objective(imagination_rollout(self.model, state, self.source), self.cost)
 
 
 class TruthObjective:

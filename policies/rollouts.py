@@ -73,26 +73,41 @@ def chain_poses(pose: np.ndarray, actions: np.ndarray) -> np.ndarray:
     return out
 
 
-def imagination_rollout(model, state, with_points: bool = False, directions=None) -> RolloutFn:
+def planning_fan(elevations_deg=(0.0, -3.0, -6.0), azimuths: int = 256) -> np.ndarray:
+    """Unit rays `[len(elevations) * azimuths, 3]` near the horizontal: they hit obstacles at the
+    ego's height within about 20 m of a 1.8 m high LiDAR (a -6 deg ray reaches the ground at 17 m)."""
+    el = np.radians(np.asarray(elevations_deg, dtype=np.float64))[:, None]
+    az = (np.arange(azimuths) * 2 * np.pi / azimuths)[None, :]
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) * np.ones_like(az)], -1)
+    return d.reshape(-1, 3).astype(np.float32)
+
+
+def imagination_rollout(model, state, source: str = "points", directions=None) -> RolloutFn:
     """Plan inside the ViDAR model: one batched `branch_rollout` per call.
 
-    `state` is the encoded BEVState of the current history (batch 1). Returns
-    the logits (cheap; the cost reads them) and, with `with_points`, the
-    read-out clouds too (along `directions [N, 3]`, default the default rig).
+    `state` is the encoded BEVState of the current history (batch 1).
+    `source="points"` (default): the model's own argmax read-out along `directions`
+    (default `planning_fan()`, 768 rays), binned into the obstacle map: the ray-wise
+    cross-entropy only makes the *argmax along a ray* meaningful, not the logits' level.
+    `source="logits"`: the logits, thresholded by the cost (`CostConfig.logit_threshold`);
+    the read-out is then skipped (one ray).
     """
     from vidar_world.envs.imagine import branch_rollout
 
-    # the cost reads the logits only: without points, read out a single ray (the argmax
-    # read-out of the full rig at K x T would cost more than the decoder)
-    directions = directions if with_points else np.array([[1.0, 0.0, 0.0]])
+    if source not in ("points", "logits"):
+        raise ValueError(f"imagination_rollout: source must be 'points' or 'logits', got {source!r}")
+    if source == "points":
+        directions = planning_fan() if directions is None else directions
+    else:
+        directions = np.array([[1.0, 0.0, 0.0]])
 
     def rollout(actions: torch.Tensor) -> dict:
         with torch.no_grad():
-            out = branch_rollout(model, state, torch.as_tensor(actions, dtype=torch.float32), directions=directions)
-        res = {"logits": out["logits"]}
-        if with_points:
-            res["points"], res["valid"] = out["points"], out["valid"]
-        return res
+            out = branch_rollout(model, state, torch.as_tensor(actions, dtype=torch.float32), directions=directions,
+                                 return_logits=source == "logits")
+        if source == "logits":
+            return {"logits": out["logits"]}
+        return {"points": out["points"], "valid": out["valid"]}
 
     return rollout
 
@@ -240,6 +255,6 @@ def straight_ahead_scene(distance: float = 16.0, grid: ForecastGrid | None = Non
 
 
 __all__ = [
-    "RolloutFn", "Objective", "make_objective", "chain_poses", "imagination_rollout", "simulator_rollout",
+    "RolloutFn", "Objective", "make_objective", "chain_poses", "imagination_rollout", "planning_fan", "simulator_rollout",
     "Box", "BoxWorld", "straight_ahead_scene", "CostConfig", "OccupancyCost",
 ]

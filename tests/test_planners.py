@@ -174,3 +174,12 @@ def test_planner_avoids_obstacle_through_logits_and_points(source):
                           lambda obs, env: make_objective(_as_source(world.rollout(obs["pose"], obs["time"]), source, grid), cost))
     hit, end = _drive(world, pose, mpc, steps=6)
     assert not hit and end[0, 3] > 20.0
+
+
+def test_planning_fan():
+    from vidar_world.policies.rollouts import planning_fan
+
+    d = planning_fan((0.0, -6.0), azimuths=8)
+    assert d.shape == (16, 3) and np.allclose(np.linalg.norm(d, axis=1), 1, atol=1e-6)
+    assert np.allclose(d[:8, 2], 0) and np.allclose(d[8:, 2], -np.sin(np.radians(6.0)), atol=1e-6)
+    assert np.allclose(d[0], [1, 0, 0]) and np.allclose(d[2], [0, 1, 0], atol=1e-6)  # azimuth counter-clockwise

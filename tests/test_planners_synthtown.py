@@ -47,8 +47,8 @@ def test_imagination_and_truth_planners_drive_synthtown(small):
     model, wc = small
     env = SynthTownEnv(world_config=wc, town_seeds=(3,), num_scenes=4, action_mode="ego_motion", horizon=4)
     pc = PlannerConfig(num_samples=8, horizon=3, iterations=2, num_elites=3, seed=5)
-    imag = ImaginationObjective(model)
-    for objective in (imag, TruthObjective(model.config.grid)):
+    imag = ImaginationObjective(model)  # read-out points
+    for objective in (imag, ImaginationObjective(model, source="logits"), TruthObjective(model.config.grid)):
         plans = []
         for _ in range(2):  # same seed, same scene -> same plan
             mpc = RecedingHorizon(CEMPlanner(pc), objective)
