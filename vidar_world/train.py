@@ -24,6 +24,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -82,13 +83,13 @@ PRESETS: dict[str, TrainConfig] = {
         world_overrides={"lidar": {"beams": 8, "azimuths": 64}},
     ),
     # The shipped checkpoint: 2 shared CPU cores, about 80 minutes. Steps come from the measured step time
-    # (~6 s at batch 2 on one thread while the machine was shared, ~1.5-2.5 s when free), so the cosine
+    # (~2.5 s at batch 2 on one thread while the machine was shared), so the cosine
     # schedule completes inside the budget. One DataLoader worker renders/caches clips beside the step.
-    "cpu": TrainConfig(name="cpu", model="cpu", train_clips=1536, val_clips=8, batch_size=2, steps=1000,
-                       warmup_steps=50, val_every=250, ckpt_every=50, num_workers=1),
-    # The DVR ablation (4D-Occ loss), same model and data; half the main run's steps (run beside it).
+    "cpu": TrainConfig(name="cpu", model="cpu", train_clips=1536, val_clips=8, batch_size=2, steps=2000,
+                       warmup_steps=100, val_every=500, ckpt_every=50, num_workers=1),
+    # The DVR ablation (4D-Occ loss), same model and data, a shorter schedule (it ran beside the main run).
     "cpu-dvr": TrainConfig(name="cpu-dvr", model="cpu", model_overrides={"loss": "dvr"}, train_clips=1536,
-                           val_clips=8, batch_size=2, steps=500, warmup_steps=25, val_every=250, ckpt_every=50,
+                           val_clips=8, batch_size=2, steps=300, warmup_steps=15, val_every=0, ckpt_every=25,
                            num_workers=1),
     # One GPU (or torchrun over several): larger model, more data, paper-like schedule.
     "gpu": TrainConfig(name="gpu", model="gpu", cache_dir="cache/synthtown-gpu", train_clips=24000, val_clips=64,
@@ -296,12 +297,14 @@ def train(
     device: str | None = None,
     progress: bool = True,
     fixed_batch: bool = False,
+    snapshot_at: tuple = (),
 ) -> RunResult:
     """Run (or resume) training into folder `out`: `last.pt`, `log.jsonl`, `config.json`.
 
     `max_minutes`: wall-time budget; on expiry the run checkpoints and returns cleanly.
     `max_steps`: stop after this global step (the schedule still spans `cfg.steps`).
     `fixed_batch`: every step trains on the first batch (overfitting test).
+    `snapshot_at`: steps at which a copy `step<N>.pt` is kept (e.g. an equal-steps comparison).
     """
     from tqdm import tqdm
 
@@ -427,8 +430,10 @@ def train(
                 f = torch.tensor([float(out_of_time)], device=dev)
                 torch.distributed.all_reduce(f, op=torch.distributed.ReduceOp.MAX)
                 out_of_time = bool(f.item())
-            if step % cfg.ckpt_every == 0 or step >= stop_at or out_of_time:
+            if step % cfg.ckpt_every == 0 or step >= stop_at or out_of_time or step in snapshot_at:
                 save(step)
+            if step in snapshot_at and rank == 0:
+                shutil.copyfile(ckpt_path, out / f"step{step}.pt")
             if out_of_time:
                 if rank == 0:
                     bar.write(f"time budget of {max_minutes} min reached at step {step}/{cfg.steps}; "
@@ -511,6 +516,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue from <out>/last.pt if it exists")
     parser.add_argument("--max-minutes", type=float, default=None, help="wall-time budget: checkpoint and exit cleanly")
     parser.add_argument("--max-steps", type=int, default=None, help="stop after this step (schedule unchanged)")
+    parser.add_argument("--snapshot-at", type=int, nargs="*", default=[], help="keep a copy step<N>.pt at these steps")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
     parser.add_argument("--device", default=None, help="cpu or cuda[:i] (default: cuda:LOCAL_RANK if available)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -530,7 +536,7 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     out = Path(args.out or f"runs/{cfg.name}")
     res = train(cfg, out, resume=args.resume, max_minutes=args.max_minutes, max_steps=args.max_steps,
-                device=args.device, progress=not args.no_progress)
+                device=args.device, progress=not args.no_progress, snapshot_at=tuple(args.snapshot_at))
     if int(os.environ.get("RANK", "0")) == 0:
         state = "finished" if res.finished else "stopped (resume with --resume)"
         last = f", last loss {res.losses[-1][1]:.4f}" if res.losses else ""
