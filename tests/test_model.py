@@ -200,3 +200,21 @@ def test_channels_last_images_from_collate_layout(tiny):
         a = model.encode(batch.images, batch.intrinsics, batch.cam_to_ego, batch.lidar_to_ego, batch.history_actions)
         b = model.encode(cl, batch.intrinsics, batch.cam_to_ego, batch.lidar_to_ego, batch.history_actions)
     assert torch.allclose(a.bev, b.bev, atol=1e-5)
+
+
+def test_overfits_one_batch():
+    """The learning signal is right: a few AdamW steps on one clip lower the ray CE clearly."""
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    model = ViDAR(cfg)
+    batch = synthetic_batch(cfg, 1, num_future=2, num_points=400, seed=1)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for i in range(40):
+        loss, _ = model.loss(batch, 2, torch.Generator().manual_seed(i % 2))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    first, last = sum(losses[:4]) / 4, sum(losses[-4:]) / 4
+    assert last < 0.8 * first, (first, last)
