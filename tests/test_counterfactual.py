@@ -91,6 +91,9 @@ def test_script_on_a_tiny_model_writes_png_rrd_and_three_branches(tmp_path, caps
         assert f"{name} CD" in header
     assert sum(line.startswith("| ") and line[2].isdigit() for line in out.splitlines()) == 6  # 0.5 .. 3.0 s
     assert result.cd.shape == (3, 6) and np.isfinite(result.cd).all() and (result.cd > 0).all()
+    assert result.cross_cd.shape == (3, 3, 6)
+    np.testing.assert_array_equal(result.cross_cd[[0, 1, 2], [0, 1, 2]], result.cd)
+    assert "| imagined \\ true | left | straight | right |" in out
     assert result.pred_points.shape[:3] == (3, 6, 8 * 64) and result.true_points.shape[:3] == (3, 6, 8 * 64)
     # the actions reach the model: the three imagined branches differ (one batched call, not one state copied)
     assert not np.allclose(result.pred_points[0], result.pred_points[2])

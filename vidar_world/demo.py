@@ -79,6 +79,7 @@ class CounterfactualResult:
     clip: object = None
     logits: np.ndarray | None = None  # [K, T, Z, H, W]
     timings: dict = field(default_factory=dict)
+    cross_cd: np.ndarray | None = None  # [K, K, T]: imagined branch k vs the truth of branch j
     true_collision: np.ndarray | None = None  # [K, T] bool: the ego box hits something in SynthTown
     imagined_collision_prob: np.ndarray | None = None  # [K, T]: predicted occupancy in the ego footprint
 
@@ -125,11 +126,15 @@ def imagine_and_compare(model, world, clip, actions: np.ndarray, names=BRANCHES,
     tp = np.stack([np.asarray(p, np.float32) for p, _ in truth])
     tv = np.stack([np.asarray(v, bool) for _, v in truth])
     K, T = actions.shape[:2]
-    cd = np.array([[chamfer_distance(pred[k, t][pvalid[k, t]], tp[k, t][tv[k, t]]) for t in range(T)] for k in range(K)])
+    # cross[k, j, t]: imagined branch k against the truth of branch j. The diagonal is the CD
+    # of each branch; a model that ignored the actions would score every row the same.
+    cross = np.array([[[chamfer_distance(pred[k, t][pvalid[k, t]], tp[j, t][tv[j, t]]) for t in range(T)]
+                       for j in range(K)] for k in range(K)])
+    cd = cross[np.arange(K), np.arange(K)]
     logits = _numpy(out.get("logits")) if keep_logits else None
     return CounterfactualResult(
         names=tuple(names), actions=actions, poses=np.stack([poses_from_actions(a) for a in actions]),
-        pred_points=pred, pred_valid=pvalid, true_points=tp, true_valid=tv, rewards=rewards, cd=cd,
+        pred_points=pred, pred_valid=pvalid, true_points=tp, true_valid=tv, rewards=rewards, cd=cd, cross_cd=cross,
         lidar_to_ego=np.asarray(clip.lidar_to_ego, np.float64), clip=clip, logits=logits,
         timings={"imagine_s": t1 - t0, "true_future_s": t2 - t1},
         true_collision=branch_collisions(world, clip, actions),
@@ -176,6 +181,15 @@ def cd_table(result: CounterfactualResult) -> str:
     if result.imagined_collision_prob is not None:
         rows.append("| max imagined collision prob | "
                     + " | ".join(f"{result.imagined_collision_prob[k].max():.2f}" for k in range(len(result.names))) + " |")
+    if result.cross_cd is not None:
+        names = result.names
+        rows += ["", "Mean CD (m^2) over the steps of each imagined branch (rows) against each branch's true future "
+                 "(columns); the diagonal should be the smallest entry of its row if the model follows the actions.", "",
+                 "| imagined \\ true | " + " | ".join(names) + " |", "|" + "---|" * (len(names) + 1)]
+        m = np.nanmean(result.cross_cd, axis=2)
+        for k, n in enumerate(names):
+            rows.append(f"| {n} | " + " | ".join((f"**{m[k, j]:.3f}**" if j == np.nanargmin(m[k]) else f"{m[k, j]:.3f}")
+                                                 for j in range(len(names))) + " |")
     return "\n".join(rows)
 
 
