@@ -315,6 +315,8 @@ def run_counterfactual(model, world, clip, out_dir, *, yaw_step: float = 0.12, s
               f"branch against SynthTown's true future under the same actions.\n\nClip: town seed "
               f"{meta.get('town_seed', '?')}, index {meta.get('index', '?')}; {T} steps of {KEYFRAME_DT} s at "
               f"{v:.1f} m/step, turning {yaw_step:+.2f} rad/step (left), 0, {-yaw_step:+.2f} (right).\n\n")
+    if title:
+        header = f"{title.split(';')[0]}\n\n" + header
     (out_dir / "cd.md").write_text(header + table + "\n")
     if verbose:
         print(table)
