@@ -145,8 +145,11 @@ def evaluate_models(models: dict, clips: list, grid, batch_size: int = 4, progre
     return {name: (r.summary() if (name not in models or models[name] is not None) else None) for name, r in rows.items()}
 
 
-def evaluate_counterfactual(model, clips: list, world_cfg, grid, progress=None) -> dict:
-    """CD of the model (and LiDAR copy) under left/right turns against SynthTown.true_future."""
+def evaluate_counterfactual(model, clips: list, world_cfg, grid, progress=None, town_fn=None) -> dict:
+    """CD of the model (and LiDAR copy) under left/right turns against SynthTown.true_future.
+
+    `town_fn(seed) -> SynthTown` reuses already-built towns (e.g. `SynthTownDataset.town`).
+    """
     from vidar_world.world.synthtown import SynthTown
 
     F = clips[0].num_future
@@ -154,9 +157,12 @@ def evaluate_counterfactual(model, clips: list, world_cfg, grid, progress=None) 
     towns = {}
     for c in clips:
         seed = int(c.meta["town_seed"])
-        if seed not in towns:
-            towns = {seed: SynthTown(seed, world_cfg)}  # one town alive at a time bounds memory
-        town = towns[seed]
+        if town_fn is not None:
+            town = town_fn(seed)
+        else:
+            if seed not in towns:
+                towns = {seed: SynthTown(seed, world_cfg)}  # one town alive at a time bounds memory
+            town = towns[seed]
         for turn in ("left", "right"):
             acts = counterfactual_actions(c, turn)
             pts, val = town.true_future(c, acts)
@@ -301,7 +307,7 @@ def run(args) -> int:
         if H == args.histories[0] and args.data == "synthtown" and n_cf > 0:
             cf_clips = clips[:n_cf]
             logged = rows["ViDAR (ours)"] if n_cf == len(clips) else evaluate_models({"ViDAR (ours)": model}, cf_clips, grid, args.batch_size)["ViDAR (ours)"]
-            cf = evaluate_counterfactual(model, cf_clips, wcfg, grid, bar)
+            cf = evaluate_counterfactual(model, cf_clips, wcfg, grid, bar, town_fn=getattr(ds, "town", None))
             results["counterfactual"] = {"history": label, "num_clips": len(cf_clips), "rows": {"ViDAR, logged actions": logged, **cf}}
     bar.close()
     results["wall_s"] = time.time() - t0
