@@ -97,5 +97,5 @@ def test_counterfactual_against_synthtown_truth(tiny_setup):
 
     pts, val = SynthTown(clip.meta["town_seed"], wcfg).true_future(clip, E.counterfactual_actions(clip, "left"))
     right = baselines.lidar_copy(clip.history_points[-1], clip.history_valid[-1], E.counterfactual_actions(clip, "right"), clip.lidar_to_ego)
-    wrong = chamfer_distance(right[-1], pts[-1][val[-1]], mcfg.grid)
-    assert rows["LiDAR copy, left turn"]["cd"][-1] < 0.5 * wrong
+    wrong = np.mean([chamfer_distance(right[t], pts[t][val[t]], mcfg.grid) for t in range(4)])
+    assert np.mean(rows["LiDAR copy, left turn"]["cd"][:4]) < 0.5 * wrong  # first 2 s
