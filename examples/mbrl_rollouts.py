@@ -98,7 +98,7 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-3.0, -2.0, -1.0,
 
     grid = model.config.grid
     rng = np.random.default_rng(seed + 77)
-    preds, trues, tcoll, allacts, fan = [], [], [], [], []
+    preds, trues, tcoll, allacts, fan, lidar = [], [], [], [], [], []
     for i in range(num_clips):
         world = get_world(5000 + i % 2, world_config)  # towns the scored episodes never use
         clip = world.clip(int(rng.integers(256)), num_history=world_config.num_history, num_future=6)
@@ -108,6 +108,8 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-3.0, -2.0, -1.0,
         acts = torch.as_tensor(clip.future_actions[None], dtype=torch.float32)
         out = branch_rollout(model, state, acts, directions=planning_fan())
         fan.append(occupancy_from_points(out["points"], out["valid"], grid, world.lidar_to_ego, CostConfig())[0])
+        lidar.append(occupancy_from_points(torch.from_numpy(clip.future_points[None]), torch.from_numpy(clip.future_valid[None]),
+                                           grid, world.lidar_to_ego, CostConfig())[0])
         now = float(clip.meta.get("start_time", 0.0)) + 0.5 * (clip.num_history - 1)
         truth = synthtown_rollout(world, clip.ego_poses[clip.num_history - 1], now, grid, world.lidar_to_ego)(acts)
         preds.append(out["logits"][0])
@@ -121,19 +123,20 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-3.0, -2.0, -1.0,
     lines = [f"imagined vs true obstacle map, {num_clips} clips x 6 steps, cells within {near:.0f} m of the LiDAR:",
              "| imagined map | precision | recall | F1 | predicted-collision rate | true-collision rate |", "|---|---|---|---|---|---|"]
     L = world.lidar_to_ego
-    for th in ("points",) + tuple(thresholds):
-        cfg = CostConfig(logit_threshold=0.0 if th == "points" else th)
-        occ = (torch.stack(fan) if th == "points" else occupancy_from_logits(logits, grid, L, cfg)) > 0
+    for th in ("lidar", "points") + tuple(thresholds):
+        cfg = CostConfig(logit_threshold=th if isinstance(th, float) else 0.0)
+        occ = {"lidar": lambda: torch.stack(lidar), "points": lambda: torch.stack(fan)}.get(
+            th, lambda: occupancy_from_logits(logits, grid, L, cfg))() > 0
         tp = (occ & true & mask).sum().item()
         fp = (occ & ~true & mask).sum().item()
         fn = (~occ & true & mask).sum().item()
         prec, rec = tp / max(tp + fp, 1), tp / max(tp + fn, 1)
         f1 = 2 * prec * rec / max(prec + rec, 1e-9)
-        if th != "points":
+        if isinstance(th, float):
             best = max(best, (f1, th))
         cost = OccupancyCost(grid, L, cfg)
         coll, _ = cost.step_terms(occ.float(), None, torch.stack(allacts))
-        name = "read-out (points)" if th == "points" else f"logit > {th:+.1f}"
+        name = {"lidar": "true LiDAR (reference)", "points": "read-out (points)"}.get(th) or f"logit > {th:+.1f}"
         lines.append(f"| {name} | {prec:.2f} | {rec:.2f} | {f1:.2f} | {coll.mean().item():.2f} | {torch.stack(tcoll).float().mean().item():.2f} |")
     lines.append(f"best F1 at logit threshold {best[1]:+.1f}")
     return "\n".join(lines) + "\n", best[1]
