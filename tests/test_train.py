@@ -92,3 +92,13 @@ def test_validation_cd_is_logged(tmp_path):
     val = [r["val"] for r in recs if "val" in r]
     assert len(val) == 1 and len(val[0]["cd"]) == T.world_config(tiny()).num_future
     assert np.isfinite(val[0]["cd_mean"]) and val[0]["cd_mean"] > 0
+
+
+def test_extend_schedule_on_resume(tmp_path):
+    T.train(tiny(steps=4), tmp_path, max_steps=2, progress=False)
+    with pytest.raises(ValueError, match="steps"):
+        T.train(tiny(steps=6), tmp_path, resume=True, progress=False)
+    res = T.train(tiny(steps=6), tmp_path, resume=True, extend_schedule=True, progress=False)
+    assert res.finished and res.step == 6
+    ck = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert ck["extra"]["schedule_changes"] == [[2, 4, 6]]

@@ -83,13 +83,13 @@ PRESETS: dict[str, TrainConfig] = {
         world_overrides={"lidar": {"beams": 8, "azimuths": 64}},
     ),
     # The shipped checkpoint: 2 shared CPU cores, about 80 minutes. Steps come from the measured step time
-    # (~2.5 s at batch 2 on one thread while the machine was shared), so the cosine
+    # (1.3-2.5 s at batch 2 on one thread while the machine was shared), so the cosine
     # schedule completes inside the budget. One DataLoader worker renders/caches clips beside the step.
-    "cpu": TrainConfig(name="cpu", model="cpu", train_clips=1536, val_clips=8, batch_size=2, steps=2000,
+    "cpu": TrainConfig(name="cpu", model="cpu", train_clips=1536, val_clips=8, batch_size=2, steps=3000,
                        warmup_steps=100, val_every=500, ckpt_every=50, num_workers=1),
-    # The DVR ablation (4D-Occ loss), same model and data, a shorter schedule (it ran beside the main run).
+    # The DVR ablation (4D-Occ loss), same model, data and steps (it ran beside the main run, at lower priority).
     "cpu-dvr": TrainConfig(name="cpu-dvr", model="cpu", model_overrides={"loss": "dvr"}, train_clips=1536,
-                           val_clips=8, batch_size=2, steps=300, warmup_steps=15, val_every=0, ckpt_every=25,
+                           val_clips=8, batch_size=2, steps=3000, warmup_steps=15, val_every=0, ckpt_every=25,
                            num_workers=1),
     # One GPU (or torchrun over several): larger model, more data, paper-like schedule.
     "gpu": TrainConfig(name="gpu", model="gpu", cache_dir="cache/synthtown-gpu", train_clips=24000, val_clips=64,
@@ -298,6 +298,7 @@ def train(
     progress: bool = True,
     fixed_batch: bool = False,
     snapshot_at: tuple = (),
+    extend_schedule: bool = False,
 ) -> RunResult:
     """Run (or resume) training into folder `out`: `last.pt`, `log.jsonl`, `config.json`.
 
@@ -305,6 +306,8 @@ def train(
     `max_steps`: stop after this global step (the schedule still spans `cfg.steps`).
     `fixed_batch`: every step trains on the first batch (overfitting test).
     `snapshot_at`: steps at which a copy `step<N>.pt` is kept (e.g. an equal-steps comparison).
+    `extend_schedule`: on resume, accept a larger `steps` than the checkpoint's (the cosine is
+    stretched from the current step on; recorded in the checkpoint's `extra["schedule_changes"]`).
     """
     from tqdm import tqdm
 
@@ -332,12 +335,13 @@ def train(
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg))
 
-    start = 0
+    start, schedule_changes = 0, []
     ckpt_path = out / "last.pt"
     if resume and ckpt_path.is_file():
         ck = load_checkpoint(ckpt_path, map_location=dev)
         old = ck.get("train_config") or {}
-        diff = sorted(k for k, v in to_dict(cfg).items() if k not in _RESUME_FREE and old.get(k) != v)
+        free = _RESUME_FREE | ({"steps"} if extend_schedule and cfg.steps >= max(int(old.get("steps", 0)), int(ck["step"])) else set())
+        diff = sorted(k for k, v in to_dict(cfg).items() if k not in free and old.get(k) != v)
         if diff:
             raise ValueError(
                 f"--resume: {ckpt_path} was trained with a different config in {diff}: "
@@ -349,6 +353,9 @@ def train(
         if ck.get("rng"):
             set_rng_state(ck["rng"])
         start = int(ck["step"])
+        schedule_changes = list((ck.get("extra") or {}).get("schedule_changes", []))
+        if old.get("steps") != cfg.steps:
+            schedule_changes.append([start, int(old.get("steps")), int(cfg.steps)])
     elif resume and rank == 0:
         print(f"--resume: no checkpoint at {ckpt_path}, starting from step 0", file=sys.stderr)
 
@@ -374,7 +381,8 @@ def train(
     def save(step):
         if rank == 0:
             save_checkpoint(ckpt_path, model=model, model_config=mcfg, step=step, optimizer=opt, scheduler=sched,
-                            train_config=cfg, extra={"wall_s": time.time() - t_start})
+                            train_config=cfg, extra={"wall_s": time.time() - t_start,
+                                                                "schedule_changes": schedule_changes})
 
     deadline = t_start + 60.0 * max_minutes if max_minutes is not None else None
     stop_at = min(cfg.steps, max_steps) if max_steps else cfg.steps
@@ -517,6 +525,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-minutes", type=float, default=None, help="wall-time budget: checkpoint and exit cleanly")
     parser.add_argument("--max-steps", type=int, default=None, help="stop after this step (schedule unchanged)")
     parser.add_argument("--snapshot-at", type=int, nargs="*", default=[], help="keep a copy step<N>.pt at these steps")
+    parser.add_argument("--extend-schedule", action="store_true",
+                        help="with --resume: accept a larger steps than the checkpoint's (stretches the cosine)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
     parser.add_argument("--device", default=None, help="cpu or cuda[:i] (default: cuda:LOCAL_RANK if available)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -536,7 +546,7 @@ def run(args) -> int:
         torch.set_num_threads(args.threads)
     out = Path(args.out or f"runs/{cfg.name}")
     res = train(cfg, out, resume=args.resume, max_minutes=args.max_minutes, max_steps=args.max_steps,
-                device=args.device, progress=not args.no_progress, snapshot_at=tuple(args.snapshot_at))
+                device=args.device, progress=not args.no_progress, snapshot_at=tuple(args.snapshot_at), extend_schedule=args.extend_schedule)
     if int(os.environ.get("RANK", "0")) == 0:
         state = "finished" if res.finished else "stopped (resume with --resume)"
         last = f", last loss {res.losses[-1][1]:.4f}" if res.losses else ""
