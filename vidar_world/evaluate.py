@@ -261,6 +261,23 @@ def _json_safe(x):
 # ---------------------------------------------------------------------------- CLI
 
 
+def _world_of_checkpoint(path, model):
+    """The WorldConfig the checkpoint was trained on (its train config's world overrides), cameras at the model's size."""
+    from vidar_world.checkpoints import load_checkpoint
+    from vidar_world.config_utils import from_dict
+    from vidar_world.train import TrainConfig, world_config
+    from vidar_world.world.config import WorldConfig
+
+    tc = load_checkpoint(path).get("train_config")
+    if tc:
+        try:
+            return world_config(from_dict(TrainConfig, tc), model.config)
+        except (ValueError, TypeError):
+            pass
+    h, w = model.config.image_size
+    return from_dict(WorldConfig, {"camera": {"height": h, "width": w}})
+
+
 def add_arguments(parser) -> None:
     parser.add_argument("--checkpoint", default=None, help="model checkpoint (default: the shipped vidar_world/assets/vidar_default.pt)")
     parser.add_argument("--dvr-checkpoint", default=None, help="DVR-ablation checkpoint (row marked 'not trained' without it)")
@@ -287,16 +304,13 @@ def run(args) -> int:
     model = load_model(ckpt)
     dvr = load_model(args.dvr_checkpoint) if args.dvr_checkpoint else None
     grid = model.config.grid
-    from vidar_world.config_utils import from_dict
-    from vidar_world.world.config import WorldConfig
-
     results = {"checkpoint": str(ckpt), "dvr_checkpoint": args.dvr_checkpoint, "num_clips": args.num_clips, "data": args.data, "tables": {}}
     n_cf = args.num_clips if args.counterfactual_clips is None else args.counterfactual_clips
     total = args.num_clips * len(args.histories) + (n_cf if args.data == "synthtown" else 0)
     bar = tqdm(total=total, desc="evaluate", unit="clip", file=sys.stderr, dynamic_ncols=True)
+    base_world = _world_of_checkpoint(ckpt, model)
     for H in args.histories:
-        h, w = model.config.image_size
-        wcfg = from_dict(WorldConfig, {"camera": {"height": h, "width": w}, "num_history": H})
+        wcfg = dataclasses.replace(base_world, num_history=H)
         ds = make_dataset(args.data, "test", args.num_clips, wcfg, args.cache_dir)
         clips = [ds[i] for i in range(len(ds))]
         rows = evaluate_models({"ViDAR (ours)": model, "DVR ablation": dvr}, clips, grid, args.batch_size, bar)
