@@ -222,6 +222,7 @@ def write_png(result: CounterfactualResult, path: str | Path, title: str = "", e
 
     t = result.num_steps - 1 if step is None else int(step)
     K = len(result.names)
+    ground_z = -float(result.lidar_to_ego[2, 3])  # the road in the LiDAR frame (flat world)
     fig = plt.figure(figsize=(4.4 * K + 4.4, 9.4))
     gs = fig.add_gridspec(2, K + 1, width_ratios=[1] * K + [1.05])
     for k, name in enumerate(result.names):
@@ -235,7 +236,12 @@ def write_png(result: CounterfactualResult, path: str | Path, title: str = "", e
             label = f"{name}: {what} at {(t + 1) * KEYFRAME_DT:.1f} s" + (f", CD {result.cd[k, t]:.2f} m²" if row == 0 else "")
             if row == 1 and result.true_collision is not None and result.true_collision[k].any():
                 label += f", collides at {(np.argmax(result.true_collision[k]) + 1) * KEYFRAME_DT:.1f} s"
-            plot_bev(ax, cloud, color_by="height", extent=extent, ego=True, title=label, s=1.0)
+            # Road returns (rings) in light grey, everything 0.4 m above the road coloured by height:
+            # walls, cars and poles are what tells whether imagination and truth agree.
+            ground = cloud[:, 2] < ground_z + 0.4
+            plot_bev(ax, cloud[ground], color_by=np.zeros(int(ground.sum())), cmap="Greys", vmin=-1.0, vmax=3.0,
+                     extent=extent, ego=False, s=0.4)
+            plot_bev(ax, cloud[~ground], color_by="height", extent=extent, ego=True, title=label, s=1.5)
             # plot_bev puts y on the horizontal axis (inverted, +y to the left) and x up: plot (y, x).
             ax.plot(track[:, 1], track[:, 0], "-", color=color, lw=2.5, zorder=5)
             ax.plot(track[1:, 1], track[1:, 0], "o", color=color, ms=4, zorder=6)
