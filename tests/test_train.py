@@ -102,3 +102,5 @@ def test_extend_schedule_on_resume(tmp_path):
     assert res.finished and res.step == 6
     ck = torch.load(tmp_path / "last.pt", weights_only=True)
     assert ck["extra"]["schedule_changes"] == [[2, 4, 6]]
+    with pytest.raises(ValueError, match="steps"):  # never shorter than the step already reached
+        T.train(tiny(steps=5), tmp_path, resume=True, extend_schedule=True, progress=False)

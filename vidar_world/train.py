@@ -87,9 +87,10 @@ PRESETS: dict[str, TrainConfig] = {
     # schedule completes inside the budget. One DataLoader worker renders/caches clips beside the step.
     "cpu": TrainConfig(name="cpu", model="cpu", train_clips=1536, val_clips=8, batch_size=2, steps=3000,
                        warmup_steps=100, val_every=500, ckpt_every=50, num_workers=1),
-    # The DVR ablation (4D-Occ loss), same model, data and steps (it ran beside the main run, at lower priority).
+    # The DVR ablation (4D-Occ loss), same model and data, a third of the steps (it ran beside the main run,
+    # at lower priority, and got a fraction of a core while the machine was shared).
     "cpu-dvr": TrainConfig(name="cpu-dvr", model="cpu", model_overrides={"loss": "dvr"}, train_clips=1536,
-                           val_clips=8, batch_size=2, steps=3000, warmup_steps=15, val_every=0, ckpt_every=25,
+                           val_clips=8, batch_size=2, steps=1000, warmup_steps=15, val_every=0, ckpt_every=25,
                            num_workers=1),
     # One GPU (or torchrun over several): larger model, more data, paper-like schedule.
     "gpu": TrainConfig(name="gpu", model="gpu", cache_dir="cache/synthtown-gpu", train_clips=24000, val_clips=64,
@@ -306,8 +307,8 @@ def train(
     `max_steps`: stop after this global step (the schedule still spans `cfg.steps`).
     `fixed_batch`: every step trains on the first batch (overfitting test).
     `snapshot_at`: steps at which a copy `step<N>.pt` is kept (e.g. an equal-steps comparison).
-    `extend_schedule`: on resume, accept a larger `steps` than the checkpoint's (the cosine is
-    stretched from the current step on; recorded in the checkpoint's `extra["schedule_changes"]`).
+    `extend_schedule`: on resume, accept another `steps` (>= the checkpoint's step) than the checkpoint's;
+    the cosine is stretched or shortened from the current step on; recorded in `extra["schedule_changes"]`.
     """
     from tqdm import tqdm
 
@@ -340,7 +341,7 @@ def train(
     if resume and ckpt_path.is_file():
         ck = load_checkpoint(ckpt_path, map_location=dev)
         old = ck.get("train_config") or {}
-        free = _RESUME_FREE | ({"steps"} if extend_schedule and cfg.steps >= max(int(old.get("steps", 0)), int(ck["step"])) else set())
+        free = _RESUME_FREE | ({"steps"} if extend_schedule and cfg.steps >= int(ck["step"]) else set())
         diff = sorted(k for k, v in to_dict(cfg).items() if k not in free and old.get(k) != v)
         if diff:
             raise ValueError(
@@ -526,7 +527,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--max-steps", type=int, default=None, help="stop after this step (schedule unchanged)")
     parser.add_argument("--snapshot-at", type=int, nargs="*", default=[], help="keep a copy step<N>.pt at these steps")
     parser.add_argument("--extend-schedule", action="store_true",
-                        help="with --resume: accept a larger steps than the checkpoint's (stretches the cosine)")
+                        help="with --resume: accept another steps (>= the step reached) than the checkpoint's; re-times the cosine")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
     parser.add_argument("--device", default=None, help="cpu or cuda[:i] (default: cuda:LOCAL_RANK if available)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
