@@ -27,6 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--tiny", action="store_true", help="a random tiny model and a small LiDAR rig (seconds; for tests)")
     p.add_argument("--lidar", type=int, nargs=2, default=None, metavar=("BEAMS", "AZIMUTHS"),
                    help="override the LiDAR rig size, e.g. --lidar 16 256")
+    p.add_argument("--clips", type=int, default=0, metavar="N",
+                   help="also score clips 0..N-1: is each imagined branch closest to its own true future?")
     p.set_defaults(out="out/counterfactual")
     return p
 
@@ -57,11 +59,18 @@ def main(argv: list[str] | None = None):
     index = pick_clip(world, yaw_step=args.yaw_step, speed=args.speed) if args.index is None else args.index
     clip = world.clip(index)
     name = "random tiny model" if args.tiny else (args.checkpoint or "shipped default")
-    return run_counterfactual(
+    result = run_counterfactual(
         model, world, clip, args.out, yaw_step=args.yaw_step, speed=args.speed, rerun_sink=args.rerun,
         rerun_url=args.rerun_url, color_by=args.color_by, log_occupancy=args.occupancy,
         title=f"{name}: town {world.seed} clip {index}; imagined (top) vs SynthTown truth (bottom); x forward = up, y left = left",
     )
+    if args.clips > 0:
+        from vidar_world.demo import action_following
+
+        table, wins, total = action_following(model, world, range(args.clips), yaw_step=args.yaw_step, speed=args.speed)
+        print(f"\nDoes each imagined branch match its own true future best? (town {world.seed}, mean CD over 6 steps)\n")
+        print(table)
+    return result
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import re
 from pathlib import Path
 
 import numpy as np
@@ -84,12 +85,13 @@ def test_script_on_a_tiny_model_writes_png_rrd_and_three_branches(tmp_path, caps
 
     from vidar_world.viz.rerun_log import read_rrd_summary
 
-    result = _example().main(["--tiny", "--lidar", "8", "64", "--out", str(tmp_path)])
+    result = _example().main(["--tiny", "--lidar", "8", "64", "--out", str(tmp_path), "--clips", "1"])
     out = capsys.readouterr().out
     header = out.splitlines()[0]
     for name in BRANCHES:
         assert f"{name} CD" in header
-    assert sum(line.startswith("| ") and line[2].isdigit() for line in out.splitlines()) == 6  # 0.5 .. 3.0 s
+    assert len(re.findall(r"^\| \d\.\d \|", out, flags=re.M)) == 6  # one row per step, 0.5 .. 3.0 s
+    assert re.search(r"^\| all \| \| \| \d/3 \|$", out, flags=re.M)  # --clips 1: the action-following summary
     assert result.cd.shape == (3, 6) and np.isfinite(result.cd).all() and (result.cd > 0).all()
     assert result.cross_cd.shape == (3, 3, 6)
     np.testing.assert_array_equal(result.cross_cd[[0, 1, 2], [0, 1, 2]], result.cd)

@@ -332,6 +332,28 @@ def run_counterfactual(model, world, clip, out_dir, *, yaw_step: float = 0.12, s
     return result
 
 
+def action_following(model, world, indices, yaw_step: float = 0.12, speed: float | None = None) -> tuple[str, int, int]:
+    """Over several clips: does each imagined branch sit closest to its own true future?
+
+    Returns (markdown table with one row per clip: the mean CD of the matched pairs, the mean
+    of the mismatched ones, how many of the 3 rows have their minimum on the diagonal),
+    diagonal wins, total rows.
+    """
+    rows = ["| clip | matched CD (m^2) | mismatched CD (m^2) | rows won |", "|---|---|---|---|"]
+    wins = total = 0
+    for i in indices:
+        clip = world.clip(int(i))
+        v = speed_from_clip(clip) if speed is None else float(speed)
+        r = imagine_and_compare(model, world, clip, branch_actions(v, steps=clip.num_future, yaw_step=yaw_step))
+        m = np.nanmean(r.cross_cd, axis=2)
+        K = len(m)
+        won = int((np.argmin(m, axis=1) == np.arange(K)).sum())
+        wins, total = wins + won, total + K
+        rows.append(f"| {i} | {np.trace(m) / K:.3f} | {(m.sum() - np.trace(m)) / (K * K - K):.3f} | {won}/{K} |")
+    rows.append(f"| all | | | {wins}/{total} |")
+    return "\n".join(rows), wins, total
+
+
 # -- command ------------------------------------------------------------------------------
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
