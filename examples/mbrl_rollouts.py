@@ -54,8 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--small-town", action="store_true", help="a 2 x 2 town with 4 moving cars (fast smoke runs)")
     p.add_argument("--calibrate", type=int, default=0, metavar="N",
                    help="first compare the imagined obstacle map with the true one on N clips (logged actions) per logit threshold")
-    p.add_argument("--imagined-source", choices=("points", "logits"), default="points",
-                   help="imagined obstacle map from the model's argmax read-out (points) or thresholded logits")
+    p.add_argument("--imagined-source", choices=("points", "logits", "both"), default="points",
+                   help="imagined obstacle map from the model's argmax read-out (points), thresholded logits, or their union")
     p.add_argument("--logit-threshold", default=None,
                    help="CostConfig.logit_threshold of the imagined cost (default 0 = sigmoid 0.5); 'auto': the best F1 of --calibrate")
     p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
@@ -264,8 +264,9 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
     notes = (f"\n{args.episodes} episodes x {args.steps} steps (0.5 s) in SynthTown-v0, env seeds {args.seed}..{args.seed + args.episodes - 1}; "
              f"planners K={args.samples} x T={args.horizon}, {args.iterations} iterations, replan every {args.replan_every}; "
              f"checkpoint {args.checkpoint}; imagined map from "
-             + ("the read-out (points)" if args.imagined_source == "points" else
-                f"logits > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}") + ".")
+             + {"points": "the read-out (points)", "logits": "logits", "both": "read-out or logits"}[args.imagined_source]
+             + ("" if args.imagined_source == "points" else
+                f" > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}") + ".")
     if "ppo_seconds" in extra:
         notes += f" PPO: {args.ppo_steps} imagined steps ({args.ppo_envs} envs) in {extra['ppo_seconds']:.0f} s."
     notes += f" Total {extra['total_seconds']:.0f} s, {args.threads} torch threads."

@@ -35,19 +35,22 @@ Objective = Callable[[torch.Tensor], tuple]
 def make_objective(rollout: RolloutFn, cost: OccupancyCost) -> Objective:
     """`actions [K, T, 3] -> (costs [K], terms)` from a rollout function and a cost.
 
-    Uses `occupancy` if the rollout gives it, else `logits`, else `points`/`valid`.
+    Builds the obstacle map from whatever the rollout gives (`occupancy`, `logits`,
+    `points`/`valid`); several of them are combined by their union (cell-wise max).
     """
 
     def objective(actions: torch.Tensor):
         out = rollout(actions)
+        maps = []
         if out.get("occupancy") is not None:
-            occ = out["occupancy"]
-        elif out.get("logits") is not None:
-            occ = occupancy_from_logits(out["logits"], cost.grid, cost.lidar_to_ego, cost.cfg)
-        elif out.get("points") is not None:
-            occ = occupancy_from_points(out["points"], out["valid"], cost.grid, cost.lidar_to_ego, cost.cfg)
-        else:
+            maps.append(out["occupancy"].float())
+        if out.get("logits") is not None:
+            maps.append(occupancy_from_logits(out["logits"], cost.grid, cost.lidar_to_ego, cost.cfg))
+        if out.get("points") is not None:
+            maps.append(occupancy_from_points(out["points"], out["valid"], cost.grid, cost.lidar_to_ego, cost.cfg))
+        if not maps:
             raise ValueError(f"rollout returned none of occupancy/logits/points (keys: {sorted(out)})")
+        occ = maps[0] if len(maps) == 1 else torch.stack(maps).amax(0)  # several sources: their union
         return cost(actions, occ, out.get("collision"))
 
     return objective
@@ -90,13 +93,13 @@ def imagination_rollout(model, state, source: str = "points", directions=None) -
     (default `planning_fan()`, 768 rays), binned into the obstacle map: the ray-wise
     cross-entropy only makes the *argmax along a ray* meaningful, not the logits' level.
     `source="logits"`: the logits, thresholded by the cost (`CostConfig.logit_threshold`);
-    the read-out is then skipped (one ray).
+    the read-out is then skipped (one ray). `source="both"`: the union of the two maps.
     """
     from vidar_world.envs.imagine import branch_rollout
 
-    if source not in ("points", "logits"):
-        raise ValueError(f"imagination_rollout: source must be 'points' or 'logits', got {source!r}")
-    if source == "points":
+    if source not in ("points", "logits", "both"):
+        raise ValueError(f"imagination_rollout: source must be 'points', 'logits' or 'both', got {source!r}")
+    if source in ("points", "both"):
         directions = planning_fan() if directions is None else directions
     else:
         directions = np.array([[1.0, 0.0, 0.0]])
@@ -104,10 +107,11 @@ def imagination_rollout(model, state, source: str = "points", directions=None) -
     def rollout(actions: torch.Tensor) -> dict:
         with torch.no_grad():
             out = branch_rollout(model, state, torch.as_tensor(actions, dtype=torch.float32), directions=directions,
-                                 return_logits=source == "logits")
-        if source == "logits":
-            return {"logits": out["logits"]}
-        return {"points": out["points"], "valid": out["valid"]}
+                                 return_logits=source != "points")
+        res = {"logits": out["logits"]} if source != "points" else {}
+        if source != "logits":
+            res["points"], res["valid"] = out["points"], out["valid"]
+        return res
 
     return rollout
 

@@ -168,3 +168,16 @@ def test_sector_features_by_hand():
     assert np.allclose(f[0], [0.5, 0.25, 1.0, 1.0])  # ahead, left, behind (invalid return), right
     flat = sector_features(pts.reshape(1, -1), valid[None], lidar_height=1.8, sectors=4, max_range=20.0)
     assert np.array_equal(flat, f)
+
+
+def test_objective_unions_several_maps():
+    from vidar_world.policies.rollouts import make_objective
+
+    cost = OccupancyCost(GRID, np.eye(4), CostConfig(margin=2.0, obstacle_z=(0.4, 2.5)), FOOT)
+    occ = torch.zeros(1, 1, 4, 4)
+    logits = torch.full((1, 1, 4, 4, 4), -5.0)
+    logits[0, 0, 3, 2, 1] = 5.0  # z bin 3 (centre 1.5 m): inside the footprint -> collision
+    a = torch.tensor([[[0.0, 0.0, 0.0]]])
+    only_occ = make_objective(lambda x: {"occupancy": occ}, cost)(a)[1]["collision"]
+    both = make_objective(lambda x: {"occupancy": occ, "logits": logits}, cost)(a)[1]["collision"]
+    assert float(only_occ[0]) == 0 and float(both[0]) == 1
