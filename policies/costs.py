@@ -65,8 +65,8 @@ class CostConfig:
     clearance: float = 4.0  # per step, times the closeness of the nearest obstacle inside the margin
     margin: float = 2.5  # metres around the footprint where clearance is charged
     progress: float = 1.0  # per metre of forward motion (dx) before the first collision
-    lateral: float = 0.2  # per metre of |dy|
-    yaw: float = 2.0  # per radian of |dyaw|
+    lateral: float = 1.0  # per metre of |dy| (weaving costs: the cloud shows no lanes, so keep to the heading)
+    yaw: float = 4.0  # per radian of |dyaw|
     discount: float = 0.95
     obstacle_z: tuple[float, float] = (0.4, 2.5)  # ego-frame heights that block the ego
     min_overlap: float = 0.25  # share of a cell's area inside the footprint for it to count as footprint
