@@ -120,7 +120,7 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-3.0, -2.0, -1.0,
     c = -grid.xy_range + (torch.arange(grid.bev_size) + 0.5) * grid.cell_xy
     mask = (c[:, None] ** 2 + c[None, :] ** 2).sqrt() < near
     best = (-1.0, 0.0)
-    lines = [f"imagined vs true obstacle map, {num_clips} clips x 6 steps, cells within {near:.0f} m of the LiDAR:",
+    lines = [f"imagined vs true obstacle map, {num_clips} clips x 6 steps, cells within {near:.0f} m of the LiDAR:", "",
              "| imagined map | precision | recall | F1 | predicted-collision rate | true-collision rate |", "|---|---|---|---|---|---|"]
     L = world.lidar_to_ego
     for th in ("lidar", "points") + tuple(thresholds):
@@ -138,7 +138,7 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-3.0, -2.0, -1.0,
         coll, _ = cost.step_terms(occ.float(), None, torch.stack(allacts))
         name = {"lidar": "true LiDAR (reference)", "points": "read-out (points)"}.get(th) or f"logit > {th:+.1f}"
         lines.append(f"| {name} | {prec:.2f} | {rec:.2f} | {f1:.2f} | {coll.mean().item():.2f} | {torch.stack(tcoll).float().mean().item():.2f} |")
-    lines.append(f"best F1 at logit threshold {best[1]:+.1f}")
+    lines.append(f"\nbest F1 at logit threshold {best[1]:+.1f}")
     return "\n".join(lines) + "\n", best[1]
 
 
@@ -269,7 +269,7 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
                 f" > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}") + ".")
     if "ppo_seconds" in extra:
         notes += f" PPO: {args.ppo_steps} imagined steps ({args.ppo_envs} envs) in {extra['ppo_seconds']:.0f} s."
-    notes += f" Total {extra['total_seconds']:.0f} s, {args.threads} torch threads."
+    notes += f" Total {extra['total_seconds']:.0f} s, {args.threads} torch thread(s)."
     return "\n".join(lines) + "\n" + notes + "\n"
 
 

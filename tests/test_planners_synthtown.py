@@ -78,12 +78,13 @@ def test_mbrl_script_smoke(tmp_path):
     spec.loader.exec_module(mod)
     rc = mod.main(["--checkpoint", "random-tiny", "--episodes", "1", "--steps", "2", "--samples", "8", "--horizon", "2",
                    "--elites", "2", "--ppo-steps", "16", "--ppo-envs", "2", "--ppo-azimuths", "32", "--small-town",
-                   "--town-seeds", "3", "--threads", "1", "--out", str(tmp_path),
+                   "--town-seeds", "3", "--threads", "1", "--out", str(tmp_path), "--calibrate", "1",
                    "--policies", "straight,lane_keeping,cem_imagined,cem_truth,ppo_imagined"])
     assert rc == 0
     md = (tmp_path / "mbrl_table.md").read_text()
     for name in ("straight", "lane_keeping", "cem_imagined", "cem_truth", "ppo_imagined"):
         assert f"| {name} |" in md
+    assert "| read-out (points) |" in md and "| true LiDAR (reference) |" in md
 
 
 def test_ray_cast_simulator_rollout_matches_the_world(small):
