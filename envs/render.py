@@ -81,9 +81,10 @@ class RerunHook:
         self._offset = self._last + 1
 
     def log(self, env, row: int = 0) -> None:
-        if self.logger is None:
-            self.logger = self._rerun_log.RerunLogger.open(**self._opts)
         core = env.core
+        if self.logger is None:
+            # Clouds are in the LiDAR frame: give the logger the mount so they sit on the sensor, not the axle.
+            self.logger = self._rerun_log.RerunLogger.open(lidar_to_ego=core.sim.lidar_to_ego, **self._opts)
         obs, info = core.last_obs[row], core.last_info[row]
         step = self._offset + int(core.t[row])
         # imagined steps are "pred"; the observed sweep of a reset and SynthTown's ray casts are "true"
