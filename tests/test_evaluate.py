@@ -99,3 +99,18 @@ def test_counterfactual_against_synthtown_truth(tiny_setup):
     right = baselines.lidar_copy(clip.history_points[-1], clip.history_valid[-1], E.counterfactual_actions(clip, "right"), clip.lidar_to_ego)
     wrong = np.mean([chamfer_distance(right[t], pts[t][val[t]], mcfg.grid) for t in range(4)])
     assert np.mean(rows["LiDAR copy, left turn"]["cd"][:4]) < 0.5 * wrong  # first 2 s
+
+
+def test_dvr_read_out_finds_a_wall():
+    from vidar_world.geometry import ForecastGrid
+
+    grid = ForecastGrid(bev_size=64, z_bins=16)
+    logits = torch.full((1, 16, 64, 64), -10.0)
+    i = int((20.0 + grid.xy_range) / grid.cell_xy)  # the row of cells at x in [19.2, 20.8), centre 20.0
+    logits[:, :, i, :] = 50.0
+    dirs = torch.tensor([[[1.0, 0.0, 0.0], [1.0, 0.3, -0.05], [-1.0, 0.0, 0.0]]])
+    pts, depth, valid = E.dvr_read_out(logits, dirs, grid)
+    x_hit = pts[0, :2, 0]
+    assert valid[0].tolist() == [True, True, False]  # the backward ray sees no wall
+    # trilinear reads ramp up from half a cell before the centre: the hit lies in [19.2, 20.8]
+    assert torch.all((x_hit >= 19.2 - 1e-3) & (x_hit <= 20.8 + 1e-3)), x_hit
