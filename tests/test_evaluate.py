@@ -114,3 +114,18 @@ def test_dvr_read_out_finds_a_wall():
     assert valid[0].tolist() == [True, True, False]  # the backward ray sees no wall
     # trilinear reads ramp up from half a cell before the centre: the hit lies in [19.2, 20.8]
     assert torch.all((x_hit >= 19.2 - 1e-3) & (x_hit <= 20.8 + 1e-3)), x_hit
+
+
+def test_clips_of_different_sizes_score_as_alone(tiny_setup):
+    # nuScenes sweeps differ in size, so collate pads them: batched scores must equal per-clip scores.
+    import dataclasses
+
+    _, mcfg, model, clips = tiny_setup
+    small = dataclasses.replace(clips[1], future_points=clips[1].future_points[:, :120],
+                                future_valid=clips[1].future_valid[:, :120])
+    mixed = [clips[0], small]
+    together = E.evaluate_models({"m": model}, mixed, mcfg.grid, batch_size=2)["m"]
+    alone = [E.evaluate_models({"m": model}, [c], mcfg.grid, batch_size=1)["m"] for c in mixed]
+    for t in range(clips[0].num_future):
+        want = np.nanmean([a["cd"][t] for a in alone])
+        assert together["cd"][t] == pytest.approx(want, rel=1e-5, nan_ok=True)

@@ -156,8 +156,12 @@ def evaluate_models(models: dict, clips: list, grid, batch_size: int = 4, progre
             for i, c in enumerate(chunk):
                 for t in range(F):
                     gv = c.future_valid[t]
-                    rows[name].add(t, pred["points"][i][t], c.future_points[t][gv], grid, pred["depth"][i, t].numpy()[gv],
-                                   _gt_depth(c.future_points[t], gv)[gv], pred["valid"][i, t].numpy()[gv])
+                    # Predictions are over the batch's padded rays (clips with fewer points, e.g. nuScenes
+                    # sweeps, are padded by `collate`): index them with the padded mask, whose valid
+                    # entries are this clip's valid points in the same order.
+                    pv = batch.future_valid[i, t].numpy()
+                    rows[name].add(t, pred["points"][i][t], c.future_points[t][gv], grid, pred["depth"][i, t].numpy()[pv],
+                                   _gt_depth(c.future_points[t], gv)[gv], pred["valid"][i, t].numpy()[pv])
         for c in chunk:
             copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], c.future_actions, c.lidar_to_ego)
             for t in range(F):
