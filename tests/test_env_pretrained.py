@@ -3,7 +3,8 @@
 Skipped only when the asset file is absent. The bound is loose on purpose:
 measured on this 2-core CPU, a randomly initialised "cpu" preset model scores a
 mean squared Chamfer distance of 12-17 m^2 over 0.5-3 s on these scenes and the
-learning-free ground-plane prior 3-5 m^2; the paper's model on nuScenes 1.1-2.0 m^2.
+learning-free ground-plane prior 3-5 m^2, the shipped checkpoint 1.78 m^2 (per step
+1.3-3.6); the paper's model on nuScenes 1.1-2.0 m^2. The bound asks for better than the prior.
 """
 import gymnasium as gym
 import numpy as np
@@ -16,7 +17,7 @@ from vidar_world.metrics import chamfer_distance
 
 pytestmark = pytest.mark.skipif(not DEFAULT_CHECKPOINT.is_file(), reason=f"shipped checkpoint {DEFAULT_CHECKPOINT} absent")
 
-MEAN_CD_BOUND = 8.0  # m^2, mean over 2 scenes x 6 steps
+MEAN_CD_BOUND = 3.0  # m^2, mean over 2 scenes x 6 steps: below the ground-plane prior's 3-5
 
 
 def test_imagined_clouds_close_to_synthtown_on_logged_actions():
