@@ -56,6 +56,18 @@ def share_model_in_spec(spec):
     return spec
 
 
+class SharesModelInSpec:
+    """Mixin for envs that take `model=`: the spec gym.make stores shares the model (see `SharedModel`)."""
+
+    @property
+    def spec(self):
+        return getattr(self, "_spec", None)
+
+    @spec.setter
+    def spec(self, value):
+        self._spec = share_model_in_spec(value)
+
+
 def resolve_model(model):
     """`None` -> `vidar_world.load_pretrained()` (cached per process); a path -> `checkpoints.load_model`;
     a `ViDAR` -> itself. Always returned in eval mode."""
@@ -252,7 +264,7 @@ def build_imagine(model, world_config, num_envs: int, collision_threshold: float
     return sim, world_config
 
 
-class ImagineEnv(DrivingEnv, gym.Env):
+class ImagineEnv(SharesModelInSpec, DrivingEnv, gym.Env):
     """``ViDAR-Imagine-v0``. Keywords (all optional, all valid in `gym.make`):
 
     model: a `ViDAR`, a checkpoint path, or None for `vidar_world.load_pretrained()`.
@@ -277,14 +289,6 @@ class ImagineEnv(DrivingEnv, gym.Env):
         self._setup(sim, world_config=world_config, town_seeds=town_seeds, num_scenes=num_scenes,
                     action_mode=action_mode, horizon=horizon, reward_fn=reward_fn, termination_fn=termination_fn,
                     bev=bev, flat=flat, render_mode=render_mode, rerun=rerun)
-
-    @property
-    def spec(self):
-        return getattr(self, "_spec", None)
-
-    @spec.setter
-    def spec(self, value):
-        self._spec = share_model_in_spec(value)
 
     @property
     def state(self):

@@ -21,10 +21,11 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from .imagine import SharesModelInSpec
 from .core import DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingCore, parse_options, stack_obs
 
 
-class DrivingVectorEnv(VectorEnv):
+class DrivingVectorEnv(SharesModelInSpec, VectorEnv):
     """N rows of one simulator (an `ImagineSimulator` or a `TruthSimulator`)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2, "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -55,16 +56,6 @@ class DrivingVectorEnv(VectorEnv):
         self.grid = simulator.grid
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         self._autoreset = np.zeros(self.num_envs, bool)
-
-    @property
-    def spec(self):
-        return getattr(self, "_spec", None)
-
-    @spec.setter
-    def spec(self, value):
-        from .imagine import share_model_in_spec
-
-        self._spec = share_model_in_spec(value)
 
     @property
     def model(self):
