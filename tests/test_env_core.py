@@ -18,16 +18,11 @@ from vidar_world.envs import spaces as S
 from vidar_world.envs.imagine import branch_rollout, resample_to_rig
 from vidar_world.envs.wrappers import DiscreteAction, KinematicAction, arc_motion
 from vidar_world.geometry import EGO_MOTION_HIGH, EGO_MOTION_LOW, ForecastGrid
-from vidar_world.model import ViDAR, preset
 
 TOWN = (1_000_000,)
 WC = {"camera": {"height": 32, "width": 48}, "lidar": {"beams": 8, "azimuths": 32}}
 
 
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return ViDAR(preset("tiny")).eval()
 
 
 def make_imagine(model, **kw):

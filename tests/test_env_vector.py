@@ -10,16 +10,11 @@ from gymnasium.vector import AutoresetMode
 import vidar_world  # noqa: F401
 from vidar_world.envs.sb3 import SB3VecEnv, make_sb3_vec_env
 from vidar_world.envs.vector import DrivingVectorEnv
-from vidar_world.model import ViDAR, preset
 
 TOWN = (1_000_000,)
 WC = {"camera": {"height": 32, "width": 48}, "lidar": {"beams": 8, "azimuths": 32}}
 
 
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return ViDAR(preset("tiny")).eval()
 
 
 def kw(**extra):

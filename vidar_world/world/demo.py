@@ -51,12 +51,7 @@ def contact_sheet(clip: Clip, path: str | Path, title: str = "") -> Path:
         ax.plot(fut[:, 1], fut[:, 0], "o-", color="magenta", ms=3, lw=1.2)
     a = clip.actions
     fig.suptitle(title + f"  actions (dx, dy, dyaw) sum: {np.round(a.sum(0), 2).tolist()}", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi=110)
 
 
 def town_map(world, time: float = 0.0, resolution: float = 0.5, margin: float = 30.0):
@@ -107,10 +102,18 @@ def map_sheet(world, clips: list, path: str | Path) -> Path:
     ax.set_xlabel("world x [m]")
     ax.set_ylabel("world y [m]")
     ax.set_title(f"SynthTown seed {world.seed}: town at t = {clips[0].meta['start_time'] if clips else 0:.1f} s, ego paths of the clips")
+    return _save(fig, path, dpi=100)
+
+
+
+def _save(fig, path, dpi: int) -> Path:
+    """Write `fig` to `path` (creating its folder) and free it."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path
 
