@@ -1,4 +1,4 @@
-"""Deformable attention in plain PyTorch (`grid_sample`, no custom kernels) and BEV grid helpers.
+"""Deformable attention (sampling fused on the CPU, `grid_sample` elsewhere: `model.fused`) and BEV grid helpers.
 
 BEV maps are `[B, C, H, W]` in the current LiDAR frame: row i <-> x, column j <-> y
 (see `geometry.ForecastGrid`). `grid_sample` takes (gx, gy) = (column, row) in [-1, 1]
@@ -14,6 +14,7 @@ from torch import nn
 import torch.nn.functional as F
 
 from vidar_world.geometry import ForecastGrid
+from vidar_world.model.fused import deform_sample, point_softmax
 
 
 def bev_cell_centres(grid: ForecastGrid) -> torch.Tensor:
@@ -105,30 +106,18 @@ class DeformableAttention(nn.Module):
         nn.init.xavier_uniform_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, query: torch.Tensor, values: list, refs: list) -> torch.Tensor:
-        """`query [B, N, C]`; `values`: `maps` maps `[B, C, H_l, W_l]`; `refs`: `maps` reference
-        points `[B, N, 2]` in `grid_sample` coords. Returns `[B, N, C]`."""
+    def forward(self, query: torch.Tensor, values: list, refs: list, shapes: list) -> torch.Tensor:
+        """`query [B, N, C]`; `values`: `maps` token maps `[B, H_l*W_l, C]` (row-major, the layout
+        of the queries themselves, so no transposes); `refs`: `maps` reference points `[B, N, 2]` in
+        `grid_sample` coords; `shapes`: `maps` pairs (H_l, W_l). Returns `[B, N, C]`."""
         B, N, C = query.shape
-        M, P, Dh = self.heads, self.points, C // self.heads
-        off = self.offsets(query).view(B, N, M, self.maps, P, 2)
-        # Softmax over a non-innermost axis of [B, M, maps*P, N]: ~20x faster on CPU than over a
-        # tiny last axis, and already the layout of the weighted sum below.
-        w = self.weights(query).view(B, N, M, self.maps * P).permute(0, 2, 3, 1).softmax(2)
-        # Layout [B*M, Dh, P, N]: the point axis P (small) is not innermost, so the weighting and the
-        # sum over points run over contiguous rows of N (3x faster on CPU than [..., N, P]).
-        out = 0
-        for l, (v, ref) in enumerate(zip(values, refs)):
-            Hl, Wl = v.shape[-2:]
-            v = self.value(v.flatten(2).transpose(1, 2))  # [B, HlWl, C]
-            v = v.transpose(1, 2).reshape(B * M, Dh, Hl, Wl)
-            scale = torch.tensor([2.0 / Wl, 2.0 / Hl], device=query.device)  # cells -> normalised units
-            loc = ref[:, :, None, None, :] + off[:, :, :, l] * scale  # [B, N, M, P, 2]
-            loc = loc.permute(0, 2, 3, 1, 4).reshape(B * M, P, N, 2)
-            s = F.grid_sample(v, loc, mode="bilinear", padding_mode="zeros", align_corners=False)  # [B*M, Dh, P, N]
-            wl = w[:, :, l * P:(l + 1) * P].reshape(B * M, 1, P, N)
-            out = out + (s * wl).sum(2)  # [B*M, Dh, N]
-        out = out.view(B, M * Dh, N).transpose(1, 2)
-        return self.out(out)
+        M, P, L, Dh = self.heads, self.points, self.maps, C // self.heads
+        off = self.offsets(query).view(B, N, M, L, P, 2)  # in cells of each map
+        w = point_softmax(self.weights(query), B, N, M, L * P).view(B, N, M, L, P)
+        value = torch.cat([self.value(v) for v in values], 1) if L > 1 else self.value(values[0])
+        ref = torch.stack(refs, 2)[:, :, :, None]  # [B, N, L, 1, 2]
+        out = deform_sample(value.view(B, -1, M, Dh), shapes, ref, off, w)  # [B, N, M, Dh]
+        return self.out(out.reshape(B, N, C))
 
 
 class FFN(nn.Module):

@@ -40,10 +40,9 @@ class DecoderLayer(nn.Module):
         self.n1, self.n2, self.n3 = nn.LayerNorm(C), nn.LayerNorm(C), nn.LayerNorm(C)
 
     def forward(self, q, pos, prev, self_ref, warp_ref, S):
-        B, Q, C = q.shape
-        qmap = q.transpose(1, 2).reshape(B, C, S, S)
-        q = self.n1(q + self.self_attn(q + pos, [qmap], [self_ref]))
-        q = self.n2(q + self.cross_attn(q + pos, [prev], [warp_ref]))
+        """`q, pos [B, Q, C]`, `prev [B, Q, C]` tokens of F_{t-1} -> `[B, Q, C]`."""
+        q = self.n1(q + self.self_attn(q + pos, [q], [self_ref], [(S, S)]))
+        q = self.n2(q + self.cross_attn(q + pos, [prev], [warp_ref], [(S, S)]))
         return self.n3(q + self.ffn(q))
 
 
@@ -66,6 +65,7 @@ class FutureDecoder(nn.Module):
         q = self.queries[None] + self.action_embed(action)[:, None, :]  # [B, Q, C]
         self_ref = metric_to_bev_grid(self.centres, self.cfg.grid)[None].expand(B, -1, -1)
         warp_ref = warp_reference_points(self.centres, action, lidar_to_ego, self.cfg.grid)
+        prev_tokens = prev.flatten(2).transpose(1, 2)  # [B, Q, C] view
         for layer in self.layers:
-            q = layer(q, pos, prev, self_ref, warp_ref, S)
+            q = layer(q, pos, prev_tokens, self_ref, warp_ref, S)
         return q.transpose(1, 2).reshape(B, C, S, S)

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import torch
 from torch import nn
-import torch.nn.functional as F
 
 from vidar_world.model.attention import (FFN, BEVPositionalEmbedding, DeformableAttention, bev_cell_centres,
                                          metric_to_bev_grid, warp_reference_points)
 from vidar_world.model.config import ModelConfig
+from vidar_world.model.fused import deform_sample, point_softmax
 from vidar_world.model.latent_rendering import LatentRendering
 
 
@@ -74,37 +74,21 @@ class SpatialCrossAttention(nn.Module):
         """`query [B, Q, C]`, `feats [B, Ncam, C, h, w]`, `grid [B, Ncam, Q, Zp, 2]`,
         `visible [B, Ncam, Q, Zp]` -> `[B, Q, C]`.
 
-        As BEVFormer, each camera only processes the queries it sees (a pillar is seen by
-        ~1-2 of 6 cameras): their indices are gathered, padded to the longest list, sampled
-        and scattered back, which cuts the sampling cost several times."""
+        The cameras are the maps of one multi-map deformable sampling: point (camera, pillar
+        point) weighs softmax(pillar point) * visible / (cameras that see the pillar). A pillar is
+        seen by ~1-2 of 6 cameras; the fused kernel skips the zero weights of the others, which is
+        what BEVFormer's per-camera gather of visible queries buys, without the gather."""
         B, Q, C = query.shape
         Ncam, h, w = feats.shape[1], feats.shape[-2], feats.shape[-1]
         M, Zp, P, Dh = self.heads, self.pillar, self.points, C // self.heads
-        seen = visible.any(-1)  # [B, Ncam, Q]
-        n = int(seen.sum(-1).max().clamp_min(1))
-        # Visible query indices first (stable sort keeps the order), padded with unseen ones (weight 0).
-        idx = torch.argsort((~seen).to(torch.int8), dim=-1, stable=True)[..., :n]  # [B, Ncam, n]
-        sel = seen.gather(-1, idx)  # [B, Ncam, n] real (not padding)
-        v = self.value(feats.flatten(0, 1)).reshape(B * Ncam * M, Dh, h, w)
-        scale = torch.tensor([2.0 / w, 2.0 / h], device=query.device)  # offsets in feature cells
-        off = (self.offsets(query).view(B, Q, M * Zp * P * 2))
-        off = off.gather(1, idx.reshape(B, Ncam * n, 1).expand(-1, -1, off.shape[-1])).view(B, Ncam, n, M, Zp, P, 2)
-        g = grid.gather(2, idx[..., None, None].expand(-1, -1, -1, Zp, 2))  # [B, Ncam, n, Zp, 2]
-        loc = g[:, :, :, None, :, None, :] + off * scale  # [B, Ncam, n, M, Zp, P, 2]
-        # [B*Ncam*M, Zp*P, n, 2]: points before queries (contiguous rows of n for the weighted sum).
-        loc = loc.permute(0, 1, 3, 4, 5, 2, 6).reshape(B * Ncam * M, Zp * P, n, 2)
-        s = F.grid_sample(v, loc, mode="bilinear", padding_mode="zeros", align_corners=False)  # [B*Ncam*M, Dh, Zp*P, n]
-        # Softmax over the points axis of [B, M, Zp*P, Q] (not innermost: much faster on CPU).
-        wgt = self.weights(query).view(B, Q, M, Zp * P).permute(0, 2, 3, 1).softmax(2)
-        wgt = wgt[:, None].expand(B, Ncam, M, Zp * P, Q).gather(4, idx[:, :, None, None, :].expand(-1, -1, M, Zp * P, -1))
-        vis = visible.gather(2, idx[..., None].expand(-1, -1, -1, Zp)) & sel[..., None]  # [B, Ncam, n, Zp]
-        vis = vis.permute(0, 1, 3, 2)[:, :, None, :, None, :].expand(B, Ncam, 1, Zp, P, n).reshape(B, Ncam, 1, Zp * P, n)
-        wgt = (wgt * vis.to(wgt.dtype)).reshape(B * Ncam * M, 1, Zp * P, n)  # points a camera cannot see count 0
-        part = (s * wgt).sum(2).view(B, Ncam, C, n).permute(0, 2, 1, 3).reshape(B, C, Ncam * n)
-        out = torch.zeros(B, C, Q, dtype=part.dtype, device=part.device)
-        out = out.scatter_add(2, idx.reshape(B, 1, Ncam * n).expand(-1, C, -1), part)  # sum over cameras
-        count = seen.sum(1).clamp_min(1).to(out.dtype)  # [B, Q] cameras that see the pillar
-        return self.out(out.transpose(1, 2) / count[..., None])
+        v = self.value(feats.flatten(0, 1)).view(B, Ncam, C, h * w)
+        value = v.permute(0, 1, 3, 2).reshape(B, Ncam * h * w, M, Dh)  # cameras stacked, channels last
+        off = self.offsets(query).view(B, Q, M, 1, Zp * P, 2)  # in feature cells, shared by the cameras
+        wgt = point_softmax(self.weights(query), B, Q, M, Zp * P).view(B, Q, M, 1, Zp * P)
+        count = visible.any(-1).sum(1).clamp_min(1)  # [B, Q] cameras that see the pillar
+        vis = visible.permute(0, 2, 1, 3).float() / count[:, :, None, None]  # [B, Q, Ncam, Zp]; 0: not seen
+        out = deform_sample(value, [(h, w)] * Ncam, grid.permute(0, 2, 1, 3, 4), off, wgt, vis)
+        return self.out(out.reshape(B, Q, C))
 
 
 class EncoderLayer(nn.Module):
@@ -117,10 +101,8 @@ class EncoderLayer(nn.Module):
         self.n1, self.n2, self.n3 = nn.LayerNorm(C), nn.LayerNorm(C), nn.LayerNorm(C)
 
     def forward(self, q, pos, prev_map, prev_ref, self_ref, feats, grid, visible, S):
-        """`q, pos [B, Q, C]`; `prev_map [B, C, S, S]` (previous BEV, or q itself for the first frame)."""
-        B, Q, C = q.shape
-        qmap = q.transpose(1, 2).reshape(B, C, S, S)
-        q = self.n1(q + self.tsa(q + pos, [prev_map, qmap], [prev_ref, self_ref]))
+        """`q, pos [B, Q, C]`; `prev_map [B, Q, C]` tokens of the previous BEV (or q itself for the first frame)."""
+        q = self.n1(q + self.tsa(q + pos, [prev_map, q], [prev_ref, self_ref], [(S, S), (S, S)]))
         q = self.n2(q + self.sca(q + pos, feats, grid, visible))
         return self.n3(q + self.ffn(q))
 
@@ -154,10 +136,11 @@ class HistoryEncoder(nn.Module):
             prev_ref = self_ref
         else:
             prev_ref = warp_reference_points(self.centres, action, lidar_to_ego, self.cfg.grid)
+        prev_tokens = None if prev_bev is None else prev_bev.flatten(2).transpose(1, 2)  # [B, Q, C] view
         grid, visible = project_to_cameras(self.pillars, intrinsics, cam_to_ego, lidar_to_ego, image_hw)
         for i, layer in enumerate(self.layers):
             # Without a previous frame BEVFormer attends to the queries themselves.
-            prev_map = prev_bev if prev_bev is not None else q.transpose(1, 2).reshape(B, C, S, S)
+            prev_map = prev_tokens if prev_bev is not None else q
             q = layer(q, pos, prev_map, prev_ref, self_ref, feats, grid, visible, S)
             if i + 1 == self.render_after:
                 q = self.render(q.transpose(1, 2).reshape(B, C, S, S)).flatten(2).transpose(1, 2)

@@ -23,6 +23,7 @@ import warnings
 import torch
 from torch import nn
 
+from vidar_world.model.fused import full_precision, kernel
 from vidar_world.model.numerics import flush_denormals
 
 EPS = 1e-6
@@ -60,25 +61,32 @@ def bev_rays(size: int, step: float = 1.0):
     return waypoints.contiguous(), inside, num_nearer
 
 
-def bilinear_matrix(waypoints: torch.Tensor, size: int) -> torch.Tensor:
-    """The fixed bilinear reads at `waypoints [K, Q, 2]` as a sparse COO matrix `[K*Q, size*size]`,
-    row k*Q + q (`grid_sample` semantics: `align_corners=False`, zero padding). Reading the map
-    through precomputed sparse matrices costs ~3x less than `grid_sample` forward + backward on CPU."""
-    K, Q = waypoints.shape[:2]
+def bilinear_taps(waypoints: torch.Tensor, size: int):
+    """The fixed bilinear reads at `waypoints [K, Q, 2]` as 4 taps each (`grid_sample` semantics:
+    `align_corners=False`, zero padding): `idx [K, Q, 4]` long flat cell index (-1: no tap),
+    `weight [K, Q, 4]` float32 (0 where no tap)."""
     ix = ((waypoints[..., 0].double() + 1) * size - 1) / 2  # column
     iy = ((waypoints[..., 1].double() + 1) * size - 1) / 2  # row
     x0, y0 = ix.floor(), iy.floor()
     fx, fy = ix - x0, iy - y0
-    r = torch.arange(K * Q).view(K, Q)
-    rows, cols, vals = [], [], []
+    idx, wts = [], []
     for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
         xx, yy = x0 + dx, y0 + dy
         ok = (xx >= 0) & (xx < size) & (yy >= 0) & (yy < size) & (w > 0)
-        rows.append(r[ok])
-        cols.append((yy * size + xx)[ok].long())
-        vals.append(w[ok].float())
-    A = torch.sparse_coo_tensor(torch.stack([torch.cat(rows), torch.cat(cols)]), torch.cat(vals), (K * Q, size * size),
-                                check_invariants=False)
+        idx.append(torch.where(ok, yy * size + xx, -1).long())
+        wts.append(torch.where(ok, w, 0.0).float())
+    return torch.stack(idx, -1), torch.stack(wts, -1)
+
+
+def bilinear_matrix(waypoints: torch.Tensor, size: int) -> torch.Tensor:
+    """The fixed bilinear reads at `waypoints [K, Q, 2]` as a sparse COO matrix `[K*Q, size*size]`,
+    row k*Q + q (`bilinear_taps`). Reading the map through precomputed sparse matrices costs ~3x
+    less than `grid_sample` forward + backward on CPU."""
+    K, Q = waypoints.shape[:2]
+    idx, wts = bilinear_taps(waypoints, size)
+    rows = torch.arange(K * Q).view(K, Q, 1).expand(K, Q, 4)
+    ok = idx >= 0
+    A = torch.sparse_coo_tensor(torch.stack([rows[ok], idx[ok]]), wts[ok], (K * Q, size * size), check_invariants=False)
     return A.coalesce()
 
 
@@ -183,19 +191,48 @@ class _LatentRender(torch.autograd.Function):
             return gx, None, None, None, None
 
 
-def render_terms(p: torch.Tensor, f: torch.Tensor, blocks, num_nearer: torch.Tensor, K: int, eps: float = EPS):
+class _LatentRenderKernel(torch.autograd.Function):
+    """`_LatentRender`'s maths in the C++ kernel (`csrc/latent_render.cpp`): one pass per cell's ray."""
+
+    @staticmethod
+    def forward(ctx, x, idx, wt, num_nearer, eps):
+        with flush_denormals():
+            P, R = kernel().latent_render_forward(x, idx, wt, num_nearer, eps)
+        ctx.save_for_backward(x, idx, wt, num_nearer, P, R)
+        ctx.eps = eps
+        return P, R
+
+    @staticmethod
+    def backward(ctx, gP, gR):
+        x, idx, wt, num_nearer, P, R = ctx.saved_tensors
+        gP = torch.zeros_like(P) if gP is None else gP
+        gR = torch.zeros_like(R) if gR is None else gR
+        with flush_denormals():
+            gx = kernel().latent_render_backward(gP, gR, x, idx, wt, num_nearer, P, R, ctx.eps)
+        return gx, None, None, None, None
+
+
+def render_terms(p: torch.Tensor, f: torch.Tensor, blocks, num_nearer: torch.Tensor, K: int, eps: float = EPS,
+                 taps=None):
     """Conditional probability and ray feature of every cell.
 
     `p [B, G, H, W]` independent probabilities in (0, 1), `f [B, G, H, W]` per-group
     features; `blocks = block_matrices(bilinear_matrix(waypoints), K, H*W, block)`,
-    `num_nearer [H*W]` from `bev_rays`, K waypoints per ray. Returns `(P [B, G, H, W], R [B, G, H, W])`.
+    `num_nearer [H*W]` from `bev_rays`, K waypoints per ray; `taps = (idx, weight)` `[H*W, K, 4]`
+    (`bilinear_taps`, cell first) selects the C++ kernel where it is built (CPU, float32).
+    Computed in float32 (or float64) whatever the autocast dtype (products of transmittances and the
+    normalised expectation need it). Returns `(P [B, G, H, W], R [B, G, H, W])`.
     """
     B, G, H, W = p.shape
     # Clamp once, before the reads, so that every conditional probability uses the same p:
     # then they telescope and sum to <= 1 along a ray exactly (1 - p >= 1e-6 keeps log finite).
-    p = p.clamp(max=1.0 - 1e-6)
-    x = torch.stack([p, f], 1).permute(3, 4, 1, 2, 0).reshape(H * W, 2, G * B)  # [HW, 2, G x B]
-    P, R = _LatentRender.apply(x, blocks, num_nearer, K, eps)  # [HW, G*B]
+    p = full_precision(p).clamp(max=1.0 - 1e-6)
+    x = torch.stack([p, full_precision(f)], 1).permute(3, 4, 1, 2, 0).reshape(H * W, 2, G * B)  # [HW, 2, G x B]
+    with torch.autocast(x.device.type, enabled=False):
+        if taps is not None and x.device.type == "cpu" and x.dtype == torch.float32 and kernel() is not None:
+            P, R = _LatentRenderKernel.apply(x.contiguous(), taps[0], taps[1], num_nearer, eps)
+        else:
+            P, R = _LatentRender.apply(x, blocks, num_nearer, K, eps)  # [HW, G*B]
     back = lambda t: t.view(H, W, G, B).permute(3, 2, 0, 1)
     return back(P), back(R)
 
@@ -214,20 +251,24 @@ class LatentRendering(nn.Module):
         self.K = wp.shape[0]
         self.register_buffer("waypoints", wp, persistent=False)
         self.register_buffer("num_nearer", num_nearer, persistent=False)
-        # Sparse matrices are plain attributes, not buffers (state_dict would choke on them);
-        # moved to the input's device/dtype on first use.
+        # Sparse matrices (float32) are plain attributes, not buffers (state_dict would choke on
+        # them); moved to the input's device on first use.
         self._blocks = block_matrices(bilinear_matrix(wp, size), self.K, size * size, self.BLOCK)
+        idx, wts = bilinear_taps(wp, size)  # [K, HW, 4] -> cell first for the kernel
+        self.register_buffer("tap_index", idx.transpose(0, 1).contiguous(), persistent=False)
+        self.register_buffer("tap_weight", wts.transpose(0, 1).contiguous(), persistent=False)
         self.batch_chunk = batch_chunk  # bounds the per-call working set at large batch (env at 64)
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
         p = torch.sigmoid(self.density(bev))
         f = self.feature(bev)
-        A0 = self._blocks[0][2]
-        if A0.device != bev.device or A0.dtype != bev.dtype:
-            self._blocks = [(s, e, A.to(bev.device, bev.dtype), At.to(bev.device, bev.dtype)) for s, e, A, At in self._blocks]
+        if self._blocks[0][2].device != bev.device:
+            self._blocks = [(s, e, A.to(bev.device), At.to(bev.device)) for s, e, A, At in self._blocks]
+        # The kernel stores nothing ray-sized: the whole batch in one call fills its SIMD lanes.
+        chunk = bev.shape[0] if bev.device.type == "cpu" and kernel() is not None else self.batch_chunk
         outs = []
-        for s in range(0, bev.shape[0], self.batch_chunk):
-            P, R = render_terms(p[s:s + self.batch_chunk], f[s:s + self.batch_chunk], self._blocks,
-                                self.num_nearer, self.K)
+        for s in range(0, bev.shape[0], chunk):
+            P, R = render_terms(p[s:s + chunk], f[s:s + chunk], self._blocks, self.num_nearer, self.K,
+                                taps=(self.tap_index, self.tap_weight))
             outs.append(P * R)
         return self.back(torch.cat(outs, 0))

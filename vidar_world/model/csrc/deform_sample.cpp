@@ -1,0 +1,211 @@
+// Fused multi-map deformable sampling (Deformable DETR's MSDeformAttn core) for the CPU.
+//
+//   loc[b,n,m,l,p]  = ref[b,n,l,r(p)] + off[b,n,m,l',p] * scale[l]          r(p) = p / (P / R)
+//   a[b,n,m,l,p]    = w[b,n,m,l'',p] * mask[b,n,l,r(p)]                    (mask optional)
+//   out[b,n,m,:]    = sum_{l,p} a * bilinear(value_l[b,:,m,:], loc)
+//
+// value [B, S, M, D]   the L maps stacked along S (map l starts at row starts[l], H_l x W_l
+//                      row-major), head m's D channels contiguous (a Linear's output layout)
+// ref   [B, N, L, R, 2] reference points, grid_sample coords (gx, gy), align_corners=False
+// off   [B, N, M, Lo, P, 2] offsets in cells of map l (Lo = L, or 1: shared by all maps, l' = 0)
+// scale [L, 2]          cells -> grid_sample units, (2 / W_l, 2 / H_l)
+// w     [B, N, M, Lw, P] weights (Lw = L, or 1: shared, l'' = 0)
+// mask  [B, N, L, R]    or empty; a point whose weight a is exactly 0 is skipped: it adds nothing
+//                       and has zero gradient (how a camera that cannot see a pillar costs nothing)
+// Zero padding outside a map. Building loc and a here saves the memory-bound elementwise
+// passes over [B, N, M, L, P] tensors that dominate this op in plain PyTorch.
+// Backward threads over (b, m): grad_value[b, :, m, :] is written by one thread (no atomics);
+// grad_ref is kept per head and summed over heads by the caller.
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <cmath>
+#include <vector>
+
+namespace {
+
+struct Tap {
+  int64_t idx[4];  // row in the stacked map, -1 outside
+  float w[4];      // bilinear weights
+  float fx, fy;    // fractional position (for the location gradient)
+};
+
+inline Tap make_tap(float gx, float gy, int64_t H, int64_t W, int64_t start) {
+  Tap t;
+  const float x = (gx + 1.f) * 0.5f * W - 0.5f;
+  const float y = (gy + 1.f) * 0.5f * H - 0.5f;
+  const float x0f = std::floor(x), y0f = std::floor(y);
+  t.fx = x - x0f;
+  t.fy = y - y0f;
+  // Far outside (or NaN): no tap is inside; avoids overflow in the int conversion.
+  if (!(x0f > -2.f && x0f < W + 1.f && y0f > -2.f && y0f < H + 1.f)) {
+    for (int c = 0; c < 4; ++c) { t.idx[c] = -1; t.w[c] = 0.f; }
+    return t;
+  }
+  const int64_t x0 = static_cast<int64_t>(x0f), y0 = static_cast<int64_t>(y0f);
+  const int64_t xs[4] = {x0, x0 + 1, x0, x0 + 1};
+  const int64_t ys[4] = {y0, y0, y0 + 1, y0 + 1};
+  const float ws[4] = {(1 - t.fx) * (1 - t.fy), t.fx * (1 - t.fy), (1 - t.fx) * t.fy, t.fx * t.fy};
+  for (int c = 0; c < 4; ++c) {
+    const bool in = xs[c] >= 0 && xs[c] < W && ys[c] >= 0 && ys[c] < H;
+    t.idx[c] = in ? start + ys[c] * W + xs[c] : -1;
+    t.w[c] = ws[c];
+  }
+  return t;
+}
+
+struct Dims {
+  int64_t B, S, M, D, N, L, R, Lo, P, Lw;
+  bool has_mask;
+};
+
+Dims check(const torch::Tensor& value, const torch::Tensor& shapes, const torch::Tensor& starts,
+           const torch::Tensor& ref, const torch::Tensor& off, const torch::Tensor& scale, const torch::Tensor& w,
+           const torch::Tensor& mask) {
+  auto f32 = [](const torch::Tensor& t) { return t.scalar_type() == torch::kFloat && t.is_contiguous(); };
+  TORCH_CHECK(value.dim() == 4 && f32(value), "deform_sample: value must be a contiguous float32 [B, S, M, D]");
+  TORCH_CHECK(ref.dim() == 5 && ref.size(4) == 2 && f32(ref), "deform_sample: ref must be a contiguous float32 [B, N, L, R, 2]");
+  TORCH_CHECK(off.dim() == 6 && off.size(5) == 2 && f32(off), "deform_sample: off must be a contiguous float32 [B, N, M, Lo, P, 2]");
+  TORCH_CHECK(w.dim() == 5 && f32(w), "deform_sample: w must be a contiguous float32 [B, N, M, Lw, P]");
+  TORCH_CHECK(scale.dim() == 2 && scale.size(1) == 2 && f32(scale), "deform_sample: scale must be float32 [L, 2]");
+  TORCH_CHECK(shapes.scalar_type() == torch::kLong && starts.scalar_type() == torch::kLong, "deform_sample: shapes/starts int64");
+  Dims d{value.size(0), value.size(1), value.size(2), value.size(3), ref.size(1), ref.size(2), ref.size(3),
+         off.size(3), off.size(4), w.size(3), mask.numel() > 0};
+  TORCH_CHECK(ref.size(0) == d.B && off.size(0) == d.B && w.size(0) == d.B, "deform_sample: batch sizes differ");
+  TORCH_CHECK(off.size(1) == d.N && w.size(1) == d.N, "deform_sample: query counts differ");
+  TORCH_CHECK(off.size(2) == d.M && w.size(2) == d.M, "deform_sample: head counts differ");
+  TORCH_CHECK(w.size(4) == d.P, "deform_sample: w and off have different point counts");
+  TORCH_CHECK(d.Lo == 1 || d.Lo == d.L, "deform_sample: off must have 1 or L maps");
+  TORCH_CHECK(d.Lw == 1 || d.Lw == d.L, "deform_sample: w must have 1 or L maps");
+  TORCH_CHECK(d.P % d.R == 0, "deform_sample: P must be a multiple of R");
+  TORCH_CHECK(shapes.size(0) == d.L && starts.size(0) == d.L && scale.size(0) == d.L, "deform_sample: L mismatch");
+  if (d.has_mask) {
+    TORCH_CHECK(f32(mask) && mask.dim() == 4 && mask.size(0) == d.B && mask.size(1) == d.N && mask.size(2) == d.L &&
+                    mask.size(3) == d.R,
+                "deform_sample: mask must be a contiguous float32 [B, N, L, R]");
+  }
+  return d;
+}
+
+// Location and weight of point (b, n, m, l, p); k_off / k_w are the flat indices into off / w.
+struct Point {
+  float gx, gy, a, wt, mk;
+  int64_t k_off, k_w, k_ref;
+};
+
+inline Point point(const Dims& d, const float* REF, const float* OFF, const float* SC, const float* W,
+                   const float* MK, int64_t b, int64_t n, int64_t m, int64_t l, int64_t p) {
+  Point q;
+  const int64_t r = p / (d.P / d.R);
+  q.k_ref = ((b * d.N + n) * d.L + l) * d.R + r;
+  q.k_off = (((b * d.N + n) * d.M + m) * d.Lo + (d.Lo == 1 ? 0 : l)) * d.P + p;
+  q.k_w = (((b * d.N + n) * d.M + m) * d.Lw + (d.Lw == 1 ? 0 : l)) * d.P + p;
+  q.mk = d.has_mask ? MK[q.k_ref] : 1.f;
+  q.wt = W[q.k_w];
+  q.a = q.wt * q.mk;
+  q.gx = REF[2 * q.k_ref] + OFF[2 * q.k_off] * SC[2 * l];
+  q.gy = REF[2 * q.k_ref + 1] + OFF[2 * q.k_off + 1] * SC[2 * l + 1];
+  return q;
+}
+
+}  // namespace
+
+torch::Tensor deform_sample_forward(torch::Tensor value, torch::Tensor shapes, torch::Tensor starts, torch::Tensor ref,
+                      torch::Tensor off, torch::Tensor scale, torch::Tensor w, torch::Tensor mask) {
+  const Dims d = check(value, shapes, starts, ref, off, scale, w, mask);
+  auto out = torch::zeros({d.B, d.N, d.M, d.D}, value.options());
+  const float *V = value.data_ptr<float>(), *REF = ref.data_ptr<float>(), *OFF = off.data_ptr<float>();
+  const float *SC = scale.data_ptr<float>(), *W = w.data_ptr<float>();
+  const float* MK = d.has_mask ? mask.data_ptr<float>() : nullptr;
+  float* O = out.data_ptr<float>();
+  const int64_t *sh = shapes.data_ptr<int64_t>(), *st = starts.data_ptr<int64_t>();
+  const int64_t D = d.D;
+  at::parallel_for(0, d.B * d.N, 16, [&](int64_t lo, int64_t hi) {
+    for (int64_t bn = lo; bn < hi; ++bn) {
+      const int64_t b = bn / d.N, n = bn % d.N;
+      for (int64_t m = 0; m < d.M; ++m) {
+        float* __restrict o = O + (bn * d.M + m) * D;
+        for (int64_t l = 0; l < d.L; ++l) {
+          for (int64_t p = 0; p < d.P; ++p) {
+            const Point q = point(d, REF, OFF, SC, W, MK, b, n, m, l, p);
+            if (q.a == 0.f) continue;
+            const Tap t = make_tap(q.gx, q.gy, sh[2 * l], sh[2 * l + 1], st[l]);
+            for (int c = 0; c < 4; ++c) {
+              if (t.idx[c] < 0) continue;
+              const float wc = q.a * t.w[c];
+              const float* __restrict v = V + ((b * d.S + t.idx[c]) * d.M + m) * D;
+#pragma omp simd
+              for (int64_t k = 0; k < D; ++k) o[k] += wc * v[k];
+            }
+          }
+        }
+      }
+    }
+  });
+  return out;
+}
+
+// Returns grad_value [B, S, M, D], grad_ref_per_head [B, M, N, L, R, 2] (sum over M is grad_ref),
+// grad_off (shape of off), grad_w (shape of w).
+std::vector<torch::Tensor> deform_sample_backward(torch::Tensor grad_out, torch::Tensor value, torch::Tensor shapes,
+                                    torch::Tensor starts, torch::Tensor ref, torch::Tensor off, torch::Tensor scale,
+                                    torch::Tensor w, torch::Tensor mask, bool need_ref) {
+  const Dims d = check(value, shapes, starts, ref, off, scale, w, mask);
+  grad_out = grad_out.contiguous();
+  auto gvalue = torch::zeros_like(value);
+  auto goff = torch::zeros_like(off);
+  auto gw = torch::zeros_like(w);
+  auto gref = need_ref ? torch::zeros({d.B, d.M, d.N, d.L, d.R, 2}, ref.options()) : torch::Tensor();
+  const float *V = value.data_ptr<float>(), *REF = ref.data_ptr<float>(), *OFF = off.data_ptr<float>();
+  const float *SC = scale.data_ptr<float>(), *W = w.data_ptr<float>(), *GO = grad_out.data_ptr<float>();
+  const float* MK = d.has_mask ? mask.data_ptr<float>() : nullptr;
+  float *GV = gvalue.data_ptr<float>(), *GOFF = goff.data_ptr<float>(), *GW = gw.data_ptr<float>();
+  float* GREF = need_ref ? gref.data_ptr<float>() : nullptr;
+  const int64_t *sh = shapes.data_ptr<int64_t>(), *st = starts.data_ptr<int64_t>();
+  const int64_t D = d.D;
+  at::parallel_for(0, d.B * d.M, 1, [&](int64_t lo, int64_t hi) {
+    for (int64_t bm = lo; bm < hi; ++bm) {
+      const int64_t b = bm / d.M, m = bm % d.M;
+      for (int64_t n = 0; n < d.N; ++n) {
+        const float* __restrict go = GO + ((b * d.N + n) * d.M + m) * D;
+        for (int64_t l = 0; l < d.L; ++l) {
+          const float H = static_cast<float>(sh[2 * l]), Wd = static_cast<float>(sh[2 * l + 1]);
+          for (int64_t p = 0; p < d.P; ++p) {
+            const Point q = point(d, REF, OFF, SC, W, MK, b, n, m, l, p);
+            if (q.a == 0.f) continue;
+            const Tap t = make_tap(q.gx, q.gy, sh[2 * l], sh[2 * l + 1], st[l]);
+            float dots[4] = {0.f, 0.f, 0.f, 0.f};  // dot(go, v_c) per corner
+            for (int c = 0; c < 4; ++c) {
+              if (t.idx[c] < 0) continue;
+              const float* __restrict v = V + ((b * d.S + t.idx[c]) * d.M + m) * D;
+              float* __restrict gv = GV + ((b * d.S + t.idx[c]) * d.M + m) * D;
+              const float wc = q.a * t.w[c];
+              float s = 0.f;
+#pragma omp simd reduction(+ : s)
+              for (int64_t k = 0; k < D; ++k) {
+                s += go[k] * v[k];
+                gv[k] += wc * go[k];
+              }
+              dots[c] = s;
+            }
+            const float sampled = t.w[0] * dots[0] + t.w[1] * dots[1] + t.w[2] * dots[2] + t.w[3] * dots[3];
+            GW[q.k_w] += sampled * q.mk;
+            // corners: 0 (x0, y0), 1 (x0+1, y0), 2 (x0, y0+1), 3 (x0+1, y0+1); d pixel / d grid = W/2, H/2
+            const float dfx = (1 - t.fy) * (dots[1] - dots[0]) + t.fy * (dots[3] - dots[2]);
+            const float dfy = (1 - t.fx) * (dots[2] - dots[0]) + t.fx * (dots[3] - dots[1]);
+            const float ggx = q.a * dfx * 0.5f * Wd, ggy = q.a * dfy * 0.5f * H;
+            GOFF[2 * q.k_off] += ggx * SC[2 * l];
+            GOFF[2 * q.k_off + 1] += ggy * SC[2 * l + 1];
+            if (need_ref) {
+              const int64_t kr = (((b * d.M + m) * d.N + n) * d.L + l) * d.R + q.k_ref % d.R;
+              GREF[2 * kr] += ggx;
+              GREF[2 * kr + 1] += ggy;
+            }
+          }
+        }
+      }
+    }
+  });
+  return {gvalue, need_ref ? gref : torch::Tensor(), goff, gw};
+}
+
