@@ -35,6 +35,7 @@ import torch
 
 from vidar_world.clip import collate
 from vidar_world.config_utils import from_dict, to_dict
+from vidar_world.precision import PRECISIONS, autocast, precision_name, resolve_precision
 
 
 @dataclass
@@ -63,6 +64,9 @@ class TrainConfig:
     log_every: int = 10
     seed: int = 0
     num_workers: int = 0  # DataLoader workers
+    # "auto": bf16 autocast where the CPU has AMX / AVX512-BF16 or the GPU supports bf16, else fp32
+    # (vidar_world.precision); "fp32" or "bf16" to force.
+    precision: str = "auto"
 
     def __post_init__(self):
         for name in ("train_clips", "val_clips", "batch_size", "steps", "num_train_futures", "ckpt_every", "log_every"):
@@ -71,6 +75,8 @@ class TrainConfig:
         for name in ("lr", "grad_clip"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.warmup_steps < 0 or self.val_every < 0 or self.num_workers < 0:
             raise ValueError("TrainConfig: warmup_steps, val_every and num_workers must be >= 0")
 
@@ -99,7 +105,8 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 # Fields that may change between a run and its resume without changing what is computed.
-_RESUME_FREE = {"val_every", "ckpt_every", "log_every", "num_workers", "cache_dir", "val_clips"}
+# precision: a resume on another machine may resolve "auto" differently; each log record names the one used.
+_RESUME_FREE = {"val_every", "ckpt_every", "log_every", "num_workers", "cache_dir", "val_clips", "precision"}
 
 
 def get_preset(name: str) -> TrainConfig:
@@ -252,8 +259,9 @@ class _LossModule(torch.nn.Module):
         super().__init__()
         self.model, self.num_train_futures = model, num_train_futures
 
-    def forward(self, batch, generator):
-        return self.model.loss(batch, num_train_futures=self.num_train_futures, generator=generator)
+    def forward(self, batch, generator, log_futures=False):
+        return self.model.loss(batch, num_train_futures=self.num_train_futures, generator=generator,
+                               log_futures=log_futures)
 
 
 def _step_seed(seed: int, step: int, rank: int) -> int:
@@ -360,6 +368,7 @@ def train(
     elif resume and rank == 0:
         print(f"--resume: no checkpoint at {ckpt_path}, starting from step 0", file=sys.stderr)
 
+    amp_dtype = resolve_precision(cfg.precision, dev)
     net = _LossModule(model, cfg.num_train_futures)
     if ddp:
         net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
@@ -400,7 +409,9 @@ def train(
             gen = torch.Generator().manual_seed(_step_seed(cfg.seed + 1, step, rank))
             batch = batch.to(dev)
             batch.images = batch.images.contiguous()  # collate's permute leaves them channels-last in memory
-            loss, stats = net(batch, gen)
+            logging = (step + 1) % cfg.log_every == 0 or step == 0  # the record written after this step
+            with autocast(dev, amp_dtype):
+                loss, stats = net(batch, gen, logging)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -419,7 +430,7 @@ def train(
             bar.set_postfix(loss=f"{lval:.3f}", s_step=f"{dt:.2f}")
             if log and (step % cfg.log_every == 0 or step == 1):
                 rec = {"step": step, "loss": lval, "lr": sched.get_last_lr()[0], "grad_norm": float(gnorm),
-                       "sec_per_step": dt, "elapsed_s": now - t_start}
+                       "sec_per_step": dt, "elapsed_s": now - t_start, "precision": precision_name(amp_dtype)}
                 rec.update({k: float(v) for k, v in (stats or {}).items()})
                 log.write(json.dumps(rec) + "\n")
                 log.flush()

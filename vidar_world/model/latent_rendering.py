@@ -260,8 +260,12 @@ class LatentRendering(nn.Module):
         self.batch_chunk = batch_chunk  # bounds the per-call working set at large batch (env at 64)
 
     def forward(self, bev: torch.Tensor) -> torch.Tensor:
-        p = torch.sigmoid(self.density(bev))
-        f = self.feature(bev)
+        # p in float32 also under bf16 autocast: transmittances are products of (1 - p), and bf16
+        # cannot tell p = 0.997 from 1 (its spacing there is 2^-8). The two C -> G maps are cheap.
+        with torch.autocast(bev.device.type, enabled=False):
+            b32 = full_precision(bev)
+            p = torch.sigmoid(self.density(b32))
+            f = self.feature(b32)
         if self._blocks[0][2].device != bev.device:
             self._blocks = [(s, e, A.to(bev.device), At.to(bev.device)) for s, e, A, At in self._blocks]
         # The kernel stores nothing ray-sized: the whole batch in one call fills its SIMD lanes.

@@ -10,6 +10,7 @@ from __future__ import annotations
 import torch
 
 from vidar_world.geometry import ForecastGrid
+from vidar_world.model.fused import full_precision
 from vidar_world.raycast import ray_waypoints, trilinear
 
 
@@ -57,6 +58,7 @@ def ray_ce_loss(logits: torch.Tensor, rays: torch.Tensor, mask: torch.Tensor, gr
     `-log( exp(P(g)) / (sum_j exp(P(x_j)) + exp(P(g))) )`, P = trilinear read of `logits [B, Z, H, W]`;
     waypoints outside the volume count as -inf. `rays [B, R, 3]`, `mask [B, R]` -> scalar.
     """
+    logits = full_precision(logits)  # the log-sum-exp and the loss in float32 (also under autocast)
     safe = torch.where(mask[..., None], rays, torch.ones_like(rays))  # padded rays: any valid direction
     lw, _, inside = _ray_reads(logits, safe, grid, step)
     lg = trilinear(logits, safe, grid)  # [B, R]
@@ -83,6 +85,7 @@ def dvr_expected_depth(logits_w: torch.Tensor, depth: torch.Tensor, inside: torc
 def dvr_loss(logits: torch.Tensor, rays: torch.Tensor, mask: torch.Tensor, grid: ForecastGrid,
              step: float = 1.0) -> torch.Tensor:
     """L1 between the DVR expected depth and the GT depth |g|, mean over masked rays."""
+    logits = full_precision(logits)  # transmittance products and the loss in float32 (also under autocast)
     safe = torch.where(mask[..., None], rays, torch.ones_like(rays))
     lw, depth, inside = _ray_reads(logits, safe, grid, step)
     pred = dvr_expected_depth(lw, depth, inside, step)

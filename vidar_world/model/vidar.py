@@ -164,16 +164,20 @@ class ViDAR(nn.Module):
                                 cfg.readout_min_logit, cfg.readout_chunk)
 
     # ---------------------------------------------------------------- training
-    def loss(self, batch, num_train_futures: int = 3, generator: torch.Generator | None = None):
+    def loss(self, batch, num_train_futures: int = 3, generator: torch.Generator | None = None,
+             log_futures: bool = False):
         """Training loss on a `Batch` -> `(loss scalar, stats dict of floats)`.
 
-        Rolls out `num_train_futures` decoder steps with the logged future actions. One future s
-        (uniform, from `generator`) is supervised. Where no_grad goes: steps 1..s must keep their
+        Rolls out the logged future actions up to future s, drawn uniformly from the first
+        `num_train_futures` (from `generator`), and supervises F_s alone. Steps 1..s keep their
         graph (F_s depends on the encoder through F_1..F_{s-1}, so the gradient of the supervised
-        future reaches the decoder at every step, the encoder and the image backbone); the head
-        and loss of the other futures before s run under no_grad on detached states (logged
-        only), and every step after s runs entirely under no_grad. That is the paper's memory trick
-        without cutting the autoregressive chain.
+        future reaches the decoder at every step, the encoder and the image backbone). That is
+        the paper's memory trick without cutting the autoregressive chain.
+
+        `log_futures=True` also scores the other futures without grad (`loss_t{k}` in stats),
+        rolling on past s: that costs up to a third of a step, so the training loop asks for it
+        on logging steps only. The random draws are the same either way (the GT rays of every
+        future are drawn), so a run's numbers do not depend on how often it logs.
         """
         cfg = self.config
         F_avail = batch.future_actions.shape[1]
@@ -182,19 +186,20 @@ class ViDAR(nn.Module):
             raise ValueError(f"loss: need >= 1 future, batch has {F_avail}, num_train_futures={num_train_futures}")
         _check_finite("loss: future_actions", batch.future_actions)
         s = int(torch.randint(T, (1,), generator=generator).item())
+        gt = [sample_gt_rays(batch.future_points[:, t], batch.future_valid[:, t], cfg.grid, cfg.rays_per_future, generator)
+              for t in range(T)]
         state = self.encode_batch(batch)
         loss_fn = ray_ce_loss if cfg.loss == "ray_ce" else dvr_loss
         stats, loss = {"supervised_future": float(s + 1)}, None
-        for t in range(T):
+        for t in range(T if log_futures else s + 1):
             with torch.set_grad_enabled(torch.is_grad_enabled() and t <= s):
                 state = self.step(state, batch.future_actions[:, t])
-            rays, mask = sample_gt_rays(batch.future_points[:, t], batch.future_valid[:, t], cfg.grid,
-                                        cfg.rays_per_future, generator)
+            rays, mask = gt[t]
             if t == s:
                 loss = loss_fn(self.occupancy(state), rays, mask, cfg.grid, cfg.ray_step)
                 stats[f"loss_t{t + 1}"] = float(loss.detach())
                 stats["rays"] = float(mask.sum())
-            else:
+            elif log_futures:
                 with torch.no_grad():
                     stats[f"loss_t{t + 1}"] = float(loss_fn(self.occupancy(state.detach()), rays, mask, cfg.grid, cfg.ray_step))
         stats["loss"] = float(loss.detach())

@@ -110,39 +110,105 @@ inline Point point(const Dims& d, const float* REF, const float* OFF, const floa
 
 }  // namespace
 
+// Accumulates one (b, n, m) output row in registers: D is a template constant for the common
+// head widths (the compiler then keeps the row in vector registers), 0 = any width.
+template <int64_t DC>
+void forward_rows(const Dims& d, const float* V, const float* REF, const float* OFF, const float* SC, const float* W,
+                  const float* MK, const int64_t* sh, const int64_t* st, float* O, int64_t lo, int64_t hi) {
+  const int64_t D = DC ? DC : d.D;
+  std::vector<float> acc_buf(DC ? 0 : D);
+  for (int64_t bn = lo; bn < hi; ++bn) {
+    const int64_t b = bn / d.N, n = bn % d.N;
+    for (int64_t m = 0; m < d.M; ++m) {
+      float acc_fixed[DC ? DC : 1];
+      float* __restrict acc = DC ? acc_fixed : acc_buf.data();
+      for (int64_t k = 0; k < D; ++k) acc[k] = 0.f;
+      for (int64_t l = 0; l < d.L; ++l) {
+        for (int64_t p = 0; p < d.P; ++p) {
+          const Point q = point(d, REF, OFF, SC, W, MK, b, n, m, l, p);
+          if (q.a == 0.f) continue;
+          const Tap t = make_tap(q.gx, q.gy, sh[2 * l], sh[2 * l + 1], st[l]);
+          for (int c = 0; c < 4; ++c) {
+            if (t.idx[c] < 0) continue;
+            const float wc = q.a * t.w[c];
+            const float* __restrict v = V + ((b * d.S + t.idx[c]) * d.M + m) * D;
+#pragma omp simd
+            for (int64_t k = 0; k < D; ++k) acc[k] += wc * v[k];
+          }
+        }
+      }
+      float* __restrict o = O + (bn * d.M + m) * D;
+      for (int64_t k = 0; k < D; ++k) o[k] = acc[k];
+    }
+  }
+}
+
 torch::Tensor deform_sample_forward(torch::Tensor value, torch::Tensor shapes, torch::Tensor starts, torch::Tensor ref,
-                      torch::Tensor off, torch::Tensor scale, torch::Tensor w, torch::Tensor mask) {
+                                    torch::Tensor off, torch::Tensor scale, torch::Tensor w, torch::Tensor mask) {
   const Dims d = check(value, shapes, starts, ref, off, scale, w, mask);
-  auto out = torch::zeros({d.B, d.N, d.M, d.D}, value.options());
+  auto out = torch::empty({d.B, d.N, d.M, d.D}, value.options());  // every row is written
   const float *V = value.data_ptr<float>(), *REF = ref.data_ptr<float>(), *OFF = off.data_ptr<float>();
   const float *SC = scale.data_ptr<float>(), *W = w.data_ptr<float>();
   const float* MK = d.has_mask ? mask.data_ptr<float>() : nullptr;
   float* O = out.data_ptr<float>();
   const int64_t *sh = shapes.data_ptr<int64_t>(), *st = starts.data_ptr<int64_t>();
-  const int64_t D = d.D;
   at::parallel_for(0, d.B * d.N, 16, [&](int64_t lo, int64_t hi) {
-    for (int64_t bn = lo; bn < hi; ++bn) {
-      const int64_t b = bn / d.N, n = bn % d.N;
-      for (int64_t m = 0; m < d.M; ++m) {
-        float* __restrict o = O + (bn * d.M + m) * D;
-        for (int64_t l = 0; l < d.L; ++l) {
-          for (int64_t p = 0; p < d.P; ++p) {
-            const Point q = point(d, REF, OFF, SC, W, MK, b, n, m, l, p);
-            if (q.a == 0.f) continue;
-            const Tap t = make_tap(q.gx, q.gy, sh[2 * l], sh[2 * l + 1], st[l]);
-            for (int c = 0; c < 4; ++c) {
-              if (t.idx[c] < 0) continue;
-              const float wc = q.a * t.w[c];
-              const float* __restrict v = V + ((b * d.S + t.idx[c]) * d.M + m) * D;
-#pragma omp simd
-              for (int64_t k = 0; k < D; ++k) o[k] += wc * v[k];
+    switch (d.D) {
+      case 8: forward_rows<8>(d, V, REF, OFF, SC, W, MK, sh, st, O, lo, hi); break;
+      case 16: forward_rows<16>(d, V, REF, OFF, SC, W, MK, sh, st, O, lo, hi); break;
+      case 32: forward_rows<32>(d, V, REF, OFF, SC, W, MK, sh, st, O, lo, hi); break;
+      default: forward_rows<0>(d, V, REF, OFF, SC, W, MK, sh, st, O, lo, hi);
+    }
+  });
+  return out;
+}
+
+template <int64_t DC>
+void backward_rows(const Dims& d, const float* V, const float* REF, const float* OFF, const float* SC, const float* W,
+                   const float* MK, const float* GO, const int64_t* sh, const int64_t* st, float* GV, float* GOFF,
+                   float* GW, float* GREF, bool need_ref, int64_t lo, int64_t hi) {
+  const int64_t D = DC ? DC : d.D;
+  for (int64_t bm = lo; bm < hi; ++bm) {
+    const int64_t b = bm / d.M, m = bm % d.M;
+    for (int64_t n = 0; n < d.N; ++n) {
+      const float* __restrict go = GO + ((b * d.N + n) * d.M + m) * D;
+      for (int64_t l = 0; l < d.L; ++l) {
+        const float H = static_cast<float>(sh[2 * l]), Wd = static_cast<float>(sh[2 * l + 1]);
+        for (int64_t p = 0; p < d.P; ++p) {
+          const Point q = point(d, REF, OFF, SC, W, MK, b, n, m, l, p);
+          if (q.a == 0.f) continue;
+          const Tap t = make_tap(q.gx, q.gy, sh[2 * l], sh[2 * l + 1], st[l]);
+          float dots[4] = {0.f, 0.f, 0.f, 0.f};  // dot(go, v_c) per corner
+          for (int c = 0; c < 4; ++c) {
+            if (t.idx[c] < 0) continue;
+            const float* __restrict v = V + ((b * d.S + t.idx[c]) * d.M + m) * D;
+            float* __restrict gv = GV + ((b * d.S + t.idx[c]) * d.M + m) * D;
+            const float wc = q.a * t.w[c];
+            float s = 0.f;
+#pragma omp simd reduction(+ : s)
+            for (int64_t k = 0; k < D; ++k) {
+              s += go[k] * v[k];
+              gv[k] += wc * go[k];
             }
+            dots[c] = s;
+          }
+          const float sampled = t.w[0] * dots[0] + t.w[1] * dots[1] + t.w[2] * dots[2] + t.w[3] * dots[3];
+          GW[q.k_w] += sampled * q.mk;
+          // corners: 0 (x0, y0), 1 (x0+1, y0), 2 (x0, y0+1), 3 (x0+1, y0+1); d pixel / d grid = W/2, H/2
+          const float dfx = (1 - t.fy) * (dots[1] - dots[0]) + t.fy * (dots[3] - dots[2]);
+          const float dfy = (1 - t.fx) * (dots[2] - dots[0]) + t.fx * (dots[3] - dots[1]);
+          const float ggx = q.a * dfx * 0.5f * Wd, ggy = q.a * dfy * 0.5f * H;
+          GOFF[2 * q.k_off] += ggx * SC[2 * l];
+          GOFF[2 * q.k_off + 1] += ggy * SC[2 * l + 1];
+          if (need_ref) {
+            const int64_t kr = (((b * d.M + m) * d.N + n) * d.L + l) * d.R + q.k_ref % d.R;
+            GREF[2 * kr] += ggx;
+            GREF[2 * kr + 1] += ggy;
           }
         }
       }
     }
-  });
-  return out;
+  }
 }
 
 // Returns grad_value [B, S, M, D], grad_ref_per_head [B, M, N, L, R, 2] (sum over M is grad_ref),
@@ -162,48 +228,12 @@ std::vector<torch::Tensor> deform_sample_backward(torch::Tensor grad_out, torch:
   float *GV = gvalue.data_ptr<float>(), *GOFF = goff.data_ptr<float>(), *GW = gw.data_ptr<float>();
   float* GREF = need_ref ? gref.data_ptr<float>() : nullptr;
   const int64_t *sh = shapes.data_ptr<int64_t>(), *st = starts.data_ptr<int64_t>();
-  const int64_t D = d.D;
   at::parallel_for(0, d.B * d.M, 1, [&](int64_t lo, int64_t hi) {
-    for (int64_t bm = lo; bm < hi; ++bm) {
-      const int64_t b = bm / d.M, m = bm % d.M;
-      for (int64_t n = 0; n < d.N; ++n) {
-        const float* __restrict go = GO + ((b * d.N + n) * d.M + m) * D;
-        for (int64_t l = 0; l < d.L; ++l) {
-          const float H = static_cast<float>(sh[2 * l]), Wd = static_cast<float>(sh[2 * l + 1]);
-          for (int64_t p = 0; p < d.P; ++p) {
-            const Point q = point(d, REF, OFF, SC, W, MK, b, n, m, l, p);
-            if (q.a == 0.f) continue;
-            const Tap t = make_tap(q.gx, q.gy, sh[2 * l], sh[2 * l + 1], st[l]);
-            float dots[4] = {0.f, 0.f, 0.f, 0.f};  // dot(go, v_c) per corner
-            for (int c = 0; c < 4; ++c) {
-              if (t.idx[c] < 0) continue;
-              const float* __restrict v = V + ((b * d.S + t.idx[c]) * d.M + m) * D;
-              float* __restrict gv = GV + ((b * d.S + t.idx[c]) * d.M + m) * D;
-              const float wc = q.a * t.w[c];
-              float s = 0.f;
-#pragma omp simd reduction(+ : s)
-              for (int64_t k = 0; k < D; ++k) {
-                s += go[k] * v[k];
-                gv[k] += wc * go[k];
-              }
-              dots[c] = s;
-            }
-            const float sampled = t.w[0] * dots[0] + t.w[1] * dots[1] + t.w[2] * dots[2] + t.w[3] * dots[3];
-            GW[q.k_w] += sampled * q.mk;
-            // corners: 0 (x0, y0), 1 (x0+1, y0), 2 (x0, y0+1), 3 (x0+1, y0+1); d pixel / d grid = W/2, H/2
-            const float dfx = (1 - t.fy) * (dots[1] - dots[0]) + t.fy * (dots[3] - dots[2]);
-            const float dfy = (1 - t.fx) * (dots[2] - dots[0]) + t.fx * (dots[3] - dots[1]);
-            const float ggx = q.a * dfx * 0.5f * Wd, ggy = q.a * dfy * 0.5f * H;
-            GOFF[2 * q.k_off] += ggx * SC[2 * l];
-            GOFF[2 * q.k_off + 1] += ggy * SC[2 * l + 1];
-            if (need_ref) {
-              const int64_t kr = (((b * d.M + m) * d.N + n) * d.L + l) * d.R + q.k_ref % d.R;
-              GREF[2 * kr] += ggx;
-              GREF[2 * kr + 1] += ggy;
-            }
-          }
-        }
-      }
+    switch (d.D) {
+      case 8: backward_rows<8>(d, V, REF, OFF, SC, W, MK, GO, sh, st, GV, GOFF, GW, GREF, need_ref, lo, hi); break;
+      case 16: backward_rows<16>(d, V, REF, OFF, SC, W, MK, GO, sh, st, GV, GOFF, GW, GREF, need_ref, lo, hi); break;
+      case 32: backward_rows<32>(d, V, REF, OFF, SC, W, MK, GO, sh, st, GV, GOFF, GW, GREF, need_ref, lo, hi); break;
+      default: backward_rows<0>(d, V, REF, OFF, SC, W, MK, GO, sh, st, GV, GOFF, GW, GREF, need_ref, lo, hi);
     }
   });
   return {gvalue, need_ref ? gref : torch::Tensor(), goff, gw};
