@@ -1,7 +1,13 @@
 """Benchmark of the ViDAR model on this CPU: parameters, FLOPs, times, peak memory.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_model.py              # default "cpu" preset, 1 thread
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_model.py --baseline   # "cpu" preset, 1 thread, A/B table
     .venv/bin/python benchmarks/bench_model.py --threads 2 --config tiny
+
+`--baseline` times the training step three ways side by side in one run: the baseline
+(plain PyTorch ops: `grid_sample` deformable attention and sparse-matrix latent rendering,
+float32, every future rolled out and scored each step, as the v1 code did), the fused CPU
+kernels in float32, and the fused kernels with the run-time precision (`--precision`,
+default auto: bf16 on AMX / AVX512-BF16 CPUs), and prints the speed-up over the baseline.
 
 Every phase runs in its own subprocess so that its peak resident memory (ru_maxrss from
 os.wait4) is its own. FLOPs are counted with the formulas of torch.utils.flop_counter (FlopCounterMode's
@@ -69,9 +75,10 @@ def phase(name: str, args) -> dict:
     from vidar_world.model import ViDAR, preset
     from vidar_world.model.synthetic import synthetic_batch
 
-    if name == "matmul":
+    if name in ("matmul", "matmul_bf16"):
         n = 1024
-        a, b = torch.randn(n, n), torch.randn(n, n)
+        dt = torch.bfloat16 if name == "matmul_bf16" else torch.float32
+        a, b = torch.randn(n, n, dtype=dt), torch.randn(n, n, dtype=dt)
         r = _timeit(lambda: a @ b, 20)
         return {"flops_per_s": 2 * n ** 3 / r["cpu_s"]}
     torch.manual_seed(0)
@@ -79,13 +86,20 @@ def phase(name: str, args) -> dict:
     model = ViDAR(cfg)
     if name == "params":
         return {"params": sum(p.numel() for p in model.parameters())}
-    if name == "train":
+    if name.startswith("train"):
+        from vidar_world.precision import autocast, resolve_precision
+
+        # train: fused kernels, --precision; train_fp32: fused, float32; train_baseline: run with
+        # VIDAR_FUSED=0 (plain PyTorch ops), float32, every future rolled out and scored (v1's work per step)
+        dt = resolve_precision(args.precision, "cpu") if name == "train" else None
+        all_futures = name == "train_baseline"
         batch = synthetic_batch(cfg, args.train_batch, num_future=3, num_points=max(cfg.rays_per_future * 2, 8192))
         opt = torch.optim.AdamW(model.parameters(), 1e-4)
         gen = torch.Generator().manual_seed(0)
 
         def step():
-            loss, _ = model.loss(batch, 3, gen)
+            with autocast("cpu", dt):
+                loss, _ = model.loss(batch, 3, gen, log_futures=all_futures)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -95,7 +109,7 @@ def phase(name: str, args) -> dict:
         r["wall_s"], r["cpu_s"] = r["wall_mean_s"], r["cpu_mean_s"]
         with flop_counter() as fc:
             g2 = torch.Generator().manual_seed(seed_for(torch, 2))  # future 2 = the mean cost of 1..3
-            model.loss(batch, 3, g2)[0].backward()
+            model.loss(batch, 3, g2, log_futures=all_futures)[0].backward()
         r["flops"] = fc.total
         return r
     B = args.large_batch if name.endswith("_large") else 1
@@ -134,6 +148,8 @@ def seed_for(torch, s, T=3):
 def run_phase(name, argv) -> dict:
     """Run one phase in a child process; attach its peak RSS."""
     env = dict(os.environ, OMP_NUM_THREADS=str(_threads(argv)))
+    if name.endswith("_baseline"):
+        env["VIDAR_FUSED"] = "0"
     p = subprocess.Popen([sys.executable, __file__, "--phase", name, *argv], stdout=subprocess.PIPE, env=env)
     out = p.stdout.read()
     _, status, usage = os.wait4(p.pid, 0)
@@ -153,31 +169,44 @@ def main():
     ap.add_argument("--config", default="cpu", help="ModelConfig preset: tiny | cpu | gpu")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--train-batch", type=int, default=1)
+    ap.add_argument("--train-batch", type=int, default=2, help="the shipped recipe trains at batch 2")
     ap.add_argument("--large-batch", type=int, default=64)
     ap.add_argument("--rays", type=int, default=16384, help="rays for the read-out (the env's LiDAR rig)")
     ap.add_argument("--skip-large", action="store_true", help="skip the batch-64 phases")
+    ap.add_argument("--baseline", action="store_true", help="also time the training step in the baseline and fused-fp32 paths")
+    ap.add_argument("--precision", default="auto", help="auto | fp32 | bf16 for the training step (default auto)")
     ap.add_argument("--phase", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.phase:
         print(json.dumps(phase(args.phase, args)))
         return
     argv = [a for a in sys.argv[1:]]
-    names = ["matmul", "params", "train", "encode", "step", "readout"]
+    names = ["matmul", "matmul_bf16", "params", "train", "encode", "step", "readout"]
+    if args.baseline:
+        names[3:3] = ["train_baseline", "train_fp32"]
     if not args.skip_large:
         names += ["encode_large", "step_large", "readout_large"]
     res = {n: run_phase(n, argv) for n in names}
     peak = res["matmul"]["flops_per_s"]
     B = args.large_batch
     print(f"ViDAR benchmark: config={args.config}, threads={args.threads}, {os.cpu_count()} CPUs visible")
-    print(f"measured float32 matmul (1024^3, per CPU second): {peak / 1e9:.1f} GFLOP/s, the limit each figure is compared to")
+    from vidar_world.precision import precision_name, resolve_precision
+
+    bf16_peak = res["matmul_bf16"]["flops_per_s"]
+    print(f"measured matmul (1024^3, per CPU second): float32 {peak / 1e9:.1f} GFLOP/s (the 'of peak' reference), "
+          f"bf16 {bf16_peak / 1e9:.1f} GFLOP/s")
+    print(f"training precision: {args.precision} -> {precision_name(resolve_precision(args.precision, 'cpu'))}")
     print(f"parameters: {res['params']['params']:,}")
     print()
     hdr = f"{'phase':<36}{'wall s':>9}{'cpu s':>9}{'GFLOP':>9}{'GFLOP/s':>9}{'of peak':>9}{'peak RSS MB':>13}"
     print(hdr)
     print("-" * len(hdr))
-    rows = [("train", f"train step (batch {args.train_batch}, mean of {3 * args.repeats})"), ("encode", "encode (batch 1)"),
+    prec = precision_name(resolve_precision(args.precision, "cpu"))
+    rows = [("train", f"train step, fused, {prec} (batch {args.train_batch})"), ("encode", "encode (batch 1)"),
             ("step", "decoder step + head (batch 1)"), ("readout", f"read_out (batch 1, {args.rays} rays)")]
+    if args.baseline:
+        rows[0:0] = [("train_baseline", f"train step, baseline (batch {args.train_batch})"),
+                     ("train_fp32", f"train step, fused, fp32 (batch {args.train_batch})")]
     if not args.skip_large:
         rows += [("encode_large", f"encode (batch {B})"), ("step_large", f"decoder step + head (batch {B})"),
                  ("readout_large", f"read_out (batch {B}, {args.rays} rays)")]
@@ -188,6 +217,11 @@ def main():
         print(f"{label:<36}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}{gf:>9.2f}{rate:>9.2f}{rate * 1e9 / peak:>8.1%}"
               f"{r['peak_rss_mb']:>13.0f}")
     print()
+    if args.baseline:
+        base = res["train_baseline"]["cpu_s"]
+        print(f"training step speed-up over the baseline (CPU time): fused fp32 {base / res['train_fp32']['cpu_s']:.2f}x, "
+              f"fused {prec} {base / res['train']['cpu_s']:.2f}x; fused {prec} at "
+              f"{res['train']['flops'] / res['train']['cpu_s'] / (bf16_peak if prec == 'bf16' else peak):.1%} of the {prec} matmul peak")
     print("GFLOP: matmul/conv FLOPs counted with FlopCounterMode's formulas (training step: forward + backward with future 2")
     print("supervised, the mean of 1..3). GFLOP/s = GFLOP / cpu s; 'of peak' = that / the measured matmul FLOP/s")
     print("(both per CPU second, so other processes on a shared machine do not distort the ratio).")

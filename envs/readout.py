@@ -11,6 +11,9 @@ waypoint; optional `min_logit`). Measured on this 2-core CPU with the default ri
 1, 89 ms instead of 911 ms at batch 8. Results equal `raycast.read_out` except
 on near-ties of the argmax (float32 vs float64 weights; 2 rays in 100,000 in the test). Building the matrix
 takes about 0.35 s for that rig, once per process (`rig_readout` caches it).
+On the CPU, where the project's C++ kernels build, the same argmax runs in one pass per ray
+(`csrc/ray_argmax.cpp`, taps computed on the fly) instead of the sparse product;
+`benchmarks/bench_env.py --baseline` times both.
 """
 from __future__ import annotations
 
@@ -24,6 +27,7 @@ import torch
 
 from vidar_world import raycast
 from vidar_world.geometry import ForecastGrid
+from vidar_world.model.fused import kernel
 
 _CACHE: "OrderedDict[tuple, RigReadout]" = OrderedDict()
 
@@ -76,20 +80,34 @@ class RigReadout:
         self.dirs = d.float().to(device)  # [N, 3]
         self.min_logit = min_logit
         self.batch_chunk = int(batch_chunk)
+        # For the fused kernel (vidar_world.model.fused): waypoints are evenly spaced and the in-volume
+        # ones a prefix of each ray (the volume is convex and holds the origin), so a ray is its first
+        # waypoint and step in voxel-index coordinates (row, column, bin) and an in-volume count.
+        pix = torch.stack([((gc[..., a] + 1) * size - 1) / 2
+                           for a, size in ((1, grid.bev_size), (0, grid.bev_size), (2, grid.z_bins))], -1)  # [N, M, 3]
+        self.count = inside.sum(-1)
+        prefix = torch.arange(M)[None] < self.count[:, None]
+        self.kernel_ok = bool((prefix == inside).all()) and M > 1
+        self.start = pix[:, 0].float().contiguous()
+        self.delta = (pix[:, 1] - pix[:, 0]).float().contiguous()
 
     @torch.no_grad()
     def __call__(self, logits: torch.Tensor):
         g = self.grid
         if logits.dim() != 4 or tuple(logits.shape[1:]) != (g.z_bins, g.bev_size, g.bev_size):
             raise ValueError(f"read-out: logits must be [B, {g.z_bins}, {g.bev_size}, {g.bev_size}], got {tuple(logits.shape)}")
+        k = kernel() if self.kernel_ok and logits.device.type == "cpu" else None
         pts, dep, val = [], [], []
         for s in range(0, logits.shape[0], self.batch_chunk):  # bounds the [b, N * M] intermediate
             lg = logits[s:s + self.batch_chunk].float()
             b = lg.shape[0]
-            with _quiet_sparse():
-                lw = (self.A @ lg.reshape(b, -1).T).T.reshape(b, self.N, self.M)
-            lw = lw.masked_fill(~self.inside, float("-inf"))
-            best, idx = lw.max(-1)
+            if k is not None:
+                idx, best = k.ray_argmax(lg.contiguous(), self.start, self.delta, self.count)
+            else:
+                with _quiet_sparse():
+                    lw = (self.A @ lg.reshape(b, -1).T).T.reshape(b, self.N, self.M)
+                lw = lw.masked_fill(~self.inside, float("-inf"))
+                best, idx = lw.max(-1)
             ok = (idx != self.last) & torch.isfinite(best)
             if self.min_logit is not None:
                 ok &= best >= self.min_logit

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 _KERNEL = None  # the loaded extension, False once it failed to build
 _CSRC = Path(__file__).with_name("csrc")
-_SOURCES = ["bindings.cpp", "deform_sample.cpp", "latent_render.cpp"]
+_SOURCES = ["bindings.cpp", "deform_sample.cpp", "latent_render.cpp", "ray_argmax.cpp"]
 
 
 def _cflags() -> list[str]:

@@ -14,10 +14,13 @@ std::vector<torch::Tensor> latent_render_forward(torch::Tensor x, torch::Tensor 
 torch::Tensor latent_render_backward(torch::Tensor gP, torch::Tensor gR, torch::Tensor x, torch::Tensor idx,
                                      torch::Tensor wt, torch::Tensor nearer, torch::Tensor P, torch::Tensor R,
                                      double eps);
+std::vector<torch::Tensor> ray_argmax(torch::Tensor logits, torch::Tensor start, torch::Tensor delta,
+                                      torch::Tensor count);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("deform_sample_forward", &deform_sample_forward, "fused deformable sampling, forward");
   m.def("deform_sample_backward", &deform_sample_backward, "fused deformable sampling, backward");
   m.def("latent_render_forward", &latent_render_forward, "latent rendering P and R, forward");
+  m.def("ray_argmax", &ray_argmax, "argmax of a logits volume along fixed rays");
   m.def("latent_render_backward", &latent_render_backward, "latent rendering P and R, backward");
 }

@@ -1,0 +1,88 @@
+"""Training-step time of this checkout against an earlier commit, side by side in one run.
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_train_vs_commit.py --commit 1226a5c   # v1 code
+
+The other commit is checked out into a temporary `git worktree`; both run the same step
+(synthetic batch of the `cpu` preset, batch 2, one thread, AdamW, the supervised future
+drawn from the same seeds) in alternating child processes (A B A B ...), so machine load
+hits both alike. This checkout runs at `--precision` (default auto) and at fp32.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+STEP = r"""
+import json, sys, time, torch
+torch.set_num_threads(1)
+sys.path.insert(0, sys.argv[1])
+from vidar_world.model import ViDAR, preset
+from vidar_world.model.synthetic import synthetic_batch
+precision = sys.argv[2]
+ctx = __import__("contextlib").nullcontext()
+if precision != "v1":
+    from vidar_world.precision import autocast, resolve_precision
+    ctx = autocast("cpu", resolve_precision(precision, "cpu"))
+torch.manual_seed(0)
+cfg = preset("cpu")
+model = ViDAR(cfg)
+batch = synthetic_batch(cfg, 2, num_future=3, num_points=8192)
+opt = torch.optim.AdamW(model.parameters(), 1e-4)
+gen = torch.Generator().manual_seed(0)
+def step():
+    with ctx:
+        loss, _ = model.loss(batch, 3, gen)
+    opt.zero_grad(); loss.backward(); opt.step()
+step()
+times = []
+for _ in range(int(sys.argv[3])):
+    t = time.process_time(); step(); times.append(time.process_time() - t)
+print(json.dumps(times))
+"""
+
+
+def run(root, precision, steps):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    out = subprocess.run([sys.executable, "-c", STEP, root, precision, str(steps)], capture_output=True, text=True,
+                         env=env, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--commit", default="1226a5c", help="the commit to compare against (default: v1)")
+    ap.add_argument("--rounds", type=int, default=2, help="alternating rounds")
+    ap.add_argument("--steps", type=int, default=6, help="timed steps per round and variant")
+    ap.add_argument("--precision", default="auto")
+    args = ap.parse_args()
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    with tempfile.TemporaryDirectory() as tmp:
+        old = os.path.join(tmp, "old")
+        subprocess.run(["git", "-C", here, "worktree", "add", "--detach", old, args.commit], check=True,
+                       capture_output=True)
+        try:
+            variants = {f"{args.commit} (fp32)": (old, "v1"), "this checkout, fp32": (here, "fp32"),
+                        f"this checkout, {args.precision}": (here, args.precision)}
+            times = {k: [] for k in variants}
+            for r in range(args.rounds):
+                for k, (root, prec) in variants.items():
+                    times[k] += run(root, prec, args.steps)
+                    print(f"  round {r + 1}: {k}: {sum(times[k]) / len(times[k]):.3f} s/step", file=sys.stderr)
+        finally:
+            subprocess.run(["git", "-C", here, "worktree", "remove", "--force", old], capture_output=True)
+    base = sum(next(iter(times.values()))) / len(next(iter(times.values())))
+    print(f"training step, cpu preset, batch 2, one thread; CPU seconds, mean of {args.rounds * args.steps} "
+          f"steps each, alternating processes")
+    print("| code | s / step | speed-up |")
+    print("|---|---:|---:|")
+    for k, t in times.items():
+        m = sum(t) / len(t)
+        print(f"| {k} | {m:.3f} | {base / m:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()
