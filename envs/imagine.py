@@ -22,7 +22,7 @@ import torch
 from vidar_world.clip import Clip, collate
 from vidar_world.geometry import EGO_MOTION_HIGH, ForecastGrid, apply_action
 
-from .readout import rig_readout
+from .readout import model_readout
 from .core import (DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingEnv, Frame, as_world_config,
                    default_world_config)
 from .rewards import EgoFootprint, StepContext, footprint_indices, footprint_occupancy
@@ -165,7 +165,7 @@ class ImagineSimulator:
         self.device = next(model.parameters()).device
         self.directions = torch.as_tensor(rig.directions(), dtype=torch.float32, device=self.device)
         # the same rays every step: precomputed trilinear weights (envs.readout), same rule as model.read_out
-        self.readout = rig_readout(rig.directions(), self.grid, self.cfg.ray_step, self.cfg.readout_min_logit, self.device)
+        self.readout = model_readout(model, rig.directions())
         self.footprint = torch.as_tensor(footprint_indices(self.grid, self.lidar_to_ego, footprint), device=self.device)
         if not 0.0 < collision_threshold < 1.0:
             raise ValueError(f"collision_threshold must lie in (0, 1), got {collision_threshold}")
@@ -331,7 +331,7 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
         from vidar_world.world.sensors import LidarRig
 
         directions = LidarRig(WorldConfig().lidar).directions()
-    readout = rig_readout(directions, cfg.grid, cfg.ray_step, cfg.readout_min_logit, device)
+    readout = model_readout(model, directions)
     fp = torch.as_tensor(footprint_indices(cfg.grid, lidar_to_ego), device=device)
     pts, val, logs, probs = [], [], [], []
     for t in range(T):

@@ -44,7 +44,7 @@ class RigReadout:
     """Argmax read-out along fixed rays: `logits [B, Z, H, W]` -> `(points [B, N, 3], depth [B, N], valid [B, N])`."""
 
     def __init__(self, directions, grid: ForecastGrid, step: float = 1.0, min_logit: float | None = None,
-                 device="cpu", batch_chunk: int = 32):
+                 device="cpu", batch_chunk: int = 32, window: int = 0):
         d = torch.as_tensor(np.asarray(directions, dtype=np.float64))
         d = raycast.unit_directions(d)
         wp, depth, inside = raycast.ray_waypoints(d, grid, step)  # [N, M, 3], [N, M], [N, M]
@@ -80,6 +80,7 @@ class RigReadout:
         self.dirs = d.float().to(device)  # [N, 3]
         self.min_logit = min_logit
         self.batch_chunk = int(batch_chunk)
+        self.window = int(window)  # soft-argmax refinement (raycast.soft_offset)
         # For the fused kernel (vidar_world.model.fused): waypoints are evenly spaced and the in-volume
         # ones a prefix of each ray (the volume is convex and holds the origin), so a ray is its first
         # waypoint and step in voxel-index coordinates (row, column, bin) and an in-volume count.
@@ -102,32 +103,41 @@ class RigReadout:
             lg = logits[s:s + self.batch_chunk].float()
             b = lg.shape[0]
             if k is not None:
-                idx, best = k.ray_argmax(lg.contiguous(), self.start, self.delta, self.count)
+                idx, best, offset = k.ray_argmax(lg.contiguous(), self.start, self.delta, self.count, self.window)
             else:
                 with _quiet_sparse():
                     lw = (self.A @ lg.reshape(b, -1).T).T.reshape(b, self.N, self.M)
                 lw = lw.masked_fill(~self.inside, float("-inf"))
                 best, idx = lw.max(-1)
+                offset = raycast.soft_offset(lw, idx, self.window)
             ok = (idx != self.last) & torch.isfinite(best)
             if self.min_logit is not None:
                 ok &= best >= self.min_logit
-            dd = self.depth.expand(b, -1, -1).gather(-1, idx[..., None])[..., 0]
+            dd = raycast.refined_depth(self.depth.expand(b, -1, -1), idx, offset)
             pts.append(dd[..., None] * self.dirs)
             dep.append(dd)
             val.append(ok)
         return torch.cat(pts), torch.cat(dep), torch.cat(val)
 
 
+def model_readout(model, directions) -> RigReadout:
+    """The read-out the env applies to `model`'s logits on a rig: its ray step, return threshold
+    (`ViDAR.readout_threshold`: a learned null logit and/or `readout_min_logit`) and soft-argmax window."""
+    cfg = model.config
+    device = next(model.parameters()).device
+    return rig_readout(directions, cfg.grid, cfg.ray_step, model.readout_threshold(), device, cfg.readout_window)
+
+
 def rig_readout(directions, grid: ForecastGrid, step: float = 1.0, min_logit: float | None = None,
-                device="cpu") -> RigReadout:
-    """A cached `RigReadout` (one per rig, grid, step and device in this process; LRU of 4)."""
+                device="cpu", window: int = 0) -> RigReadout:
+    """A cached `RigReadout` (one per rig, grid, step, threshold, window and device in this process; LRU of 4)."""
     d = np.ascontiguousarray(np.asarray(directions.detach().cpu() if hasattr(directions, "detach") else directions,
                                         dtype=np.float64))
-    key = (hashlib.sha1(d.tobytes()).hexdigest(), d.shape, grid, float(step), min_logit, str(device))
+    key = (hashlib.sha1(d.tobytes()).hexdigest(), d.shape, grid, float(step), min_logit, str(device), int(window))
     if key in _CACHE:
         _CACHE.move_to_end(key)
         return _CACHE[key]
-    ro = RigReadout(d, grid, step, min_logit, device)
+    ro = RigReadout(d, grid, step, min_logit, device, window=window)
     _CACHE[key] = ro
     while len(_CACHE) > 4:
         _CACHE.popitem(last=False)

@@ -180,3 +180,23 @@ def test_ray_argmax_kernel_equals_the_sparse_read_out(kernel):
     _, depth, valid = raycast.read_out(logits.double(), d, grid)
     assert (valid == a[2]).float().mean() > 0.99
     assert torch.allclose(depth[valid & a[2]].float(), a[1][valid & a[2]], atol=1e-4)
+
+
+def test_soft_argmax_window_kernel_equals_sparse_and_a_hand_computed_offset(kernel):
+    grid = ForecastGrid(bev_size=16, z_bins=4)
+    g = torch.Generator().manual_seed(1)
+    d = torch.randn(200, 3, generator=g, dtype=torch.float64)
+    d[:, 2] = d[:, 2].abs() * -0.3
+    ro = RigReadout(d.numpy(), grid, window=2)
+    logits = torch.randn(2, 4, 16, 16, generator=g) * 3
+    a = ro(logits)
+    ro.kernel_ok = False
+    b = ro(logits)
+    torch.testing.assert_close(a[1], b[1], atol=1e-4, rtol=1e-5)
+    assert torch.equal(a[2], b[2])
+    # offset = sum_k softmax(v_{i+k}) k over the window
+    lw = torch.tensor([[0.0, 1.0, 3.0, 2.0, float("-inf")]])
+    e = torch.exp(torch.tensor([0.0, 1.0, 3.0, 2.0]) - 3.0)
+    want = (e * torch.tensor([-2.0, -1.0, 0.0, 1.0])).sum() / e.sum()
+    assert raycast.soft_offset(lw, torch.tensor([2]), 2).item() == pytest.approx(want.item(), rel=1e-6)
+    assert raycast.soft_offset(lw, torch.tensor([2]), 0).item() == 0.0

@@ -68,9 +68,42 @@ def test_dvr_loss_is_l1_of_expected_depth():
 def test_sample_gt_rays_drops_outside_and_invalid_and_is_seeded():
     pts = torch.tensor([[[1.0, 1.0, 0.0], [100.0, 0.0, 0.0], [0.0, 0.0, 0.0], [2.0, -1.0, -1.0], [3.0, 3.0, 5.0]]])
     valid = torch.tensor([[True, True, True, False, True]])
-    rays, mask = sample_gt_rays(pts, valid, GRID, num=10)
+    rays, mask, inside = sample_gt_rays(pts, valid, GRID, num=10)
+    assert inside[mask].all()
     assert mask.sum() == 1 and torch.equal(rays[0, 0], pts[0, 0])  # outside / at sensor / invalid dropped
     big = torch.rand(2, 500, 3) * 8 - 4
     a = sample_gt_rays(big, torch.ones(2, 500, dtype=torch.bool), GRID, 64, torch.Generator().manual_seed(5))
     b = sample_gt_rays(big, torch.ones(2, 500, dtype=torch.bool), GRID, 64, torch.Generator().manual_seed(5))
     assert a[0].shape == (2, 64, 3) and torch.equal(a[0], b[0]) and a[1].all()
+
+
+def test_null_logit_ce_against_a_hand_computed_softmax():
+    """A ray with its GT point outside the volume takes the null logit as its target."""
+    logits = torch.randn(1, 4, 8, 8, generator=torch.Generator().manual_seed(0))
+    ray = torch.tensor([[[100.0, 0.0, 0.0]]])  # far beyond the +-12.8 m test grid
+    null = torch.tensor(0.7, requires_grad=True)
+    loss = ray_ce_loss(logits, ray, torch.ones(1, 1, dtype=torch.bool), GRID, null=null,
+                       inside=torch.zeros(1, 1, dtype=torch.bool))
+    wp, _, ins = ray_waypoints(ray[0], GRID)
+    from vidar_world.raycast import trilinear
+    lw = trilinear(logits, wp[0][ins[0]][None], GRID)[0]
+    want = -torch.log_softmax(torch.cat([lw, null.detach()[None]]), 0)[-1]
+    assert loss.item() == pytest.approx(want.item(), rel=1e-5)
+    loss.backward()
+    assert null.grad < 0  # raising the null logit lowers this ray's loss
+    with pytest.raises(ValueError, match="null logit"):
+        ray_ce_loss(logits, ray, torch.ones(1, 1, dtype=torch.bool), GRID, inside=torch.zeros(1, 1, dtype=torch.bool))
+
+
+def test_voxel_sampling_keeps_one_point_per_cube():
+    # 200 points in one 1 m cube (a ground patch) and 5 in five other cubes (an object)
+    g = torch.Generator().manual_seed(0)
+    ground = torch.rand(200, 3, generator=g) * 0.9 + torch.tensor([2.05, 2.05, -1.95])
+    obj = torch.tensor([[3.5, 0.5, 0.5], [4.5, 0.5, 0.5], [5.5, 0.5, 0.5], [3.5, 1.5, 0.5], [3.5, 0.5, 1.5]])
+    pts = torch.cat([ground, obj])[None]
+    rays, mask, _ = sample_gt_rays(pts, torch.ones(1, 205, dtype=torch.bool), GRID, 100, g, sampling="voxel")
+    assert int(mask.sum()) == 6  # 1 ground cube + 5 object cubes
+    kept = rays[0, mask[0]]
+    assert ((kept[:, None] - obj[None]).abs().sum(-1) < 1e-6).any(1).sum() == 5
+    uni, m2, _ = sample_gt_rays(pts, torch.ones(1, 205, dtype=torch.bool), GRID, 6, g)
+    assert int(m2.sum()) == 6  # uniform draws: mostly ground

@@ -31,7 +31,7 @@ def seed_for_future(s, T=3):
 def test_end_to_end_loss_and_read_out(tiny):
     model, batch = tiny
     model.zero_grad()
-    loss, stats = model.loss(batch, num_train_futures=3, generator=torch.Generator().manual_seed(0))
+    loss, stats = model.loss(batch, num_train_futures=3, generator=torch.Generator().manual_seed(0), log_futures=True)
     assert torch.isfinite(loss) and loss.requires_grad
     loss.backward()
     assert set(stats) >= {"loss", "loss_t1", "loss_t2", "loss_t3", "supervised_future", "rays"}
@@ -218,3 +218,43 @@ def test_overfits_one_batch():
         losses.append(loss.item())
     first, last = sum(losses[:4]) / 4, sum(losses[-4:]) / 4
     assert last < 0.8 * first, (first, last)
+
+
+def test_log_futures_changes_only_the_logged_stats(tiny):
+    """Skipping the unsupervised futures gives the same loss and gradients (same random draws)."""
+    model, batch = tiny
+    out = []
+    for log in (False, True):
+        model.zero_grad()
+        torch.manual_seed(0)
+        loss, stats = model.loss(batch, 3, torch.Generator().manual_seed(4), log_futures=log)
+        loss.backward()
+        out.append((loss.detach(), [p.grad.clone() for p in model.parameters() if p.grad is not None], stats))
+    (l0, g0, s0), (l1, g1, s1) = out
+    assert torch.equal(l0, l1) and len(g0) == len(g1)
+    assert all(torch.allclose(a, b, atol=1e-7) for a, b in zip(g0, g1))
+    assert {"loss_t1", "loss_t2", "loss_t3"} <= set(s1)
+    assert set(s0) == {"loss", "supervised_future", "rays", f"loss_t{int(s0['supervised_future'])}"}
+
+
+def test_v2_recipe_options_train_and_read_out():
+    """null logit, voxel ray sampling, current-frame loss, decoder residual, soft-argmax read-out:
+    the loss has gradients for the new parameters and the read-out uses the learned threshold."""
+    from vidar_world.model import ViDAR, preset
+    from vidar_world.model.synthetic import synthetic_batch
+
+    torch.manual_seed(0)
+    cfg = preset("tiny", null_logit=True, ray_sampling="voxel", current_frame_weight=1.0, decoder_residual=True,
+                 readout_window=2)
+    model = ViDAR(cfg)
+    batch = synthetic_batch(cfg, 2, num_future=2, num_points=300)
+    loss, stats = model.loss(batch, 2, torch.Generator().manual_seed(0))
+    loss.backward()
+    assert "loss_t0" in stats and torch.isfinite(loss)
+    assert model.null.grad is not None and model.null.grad.abs() > 0
+    assert model.decoder.residual_norm.weight.grad.abs().sum() > 0
+    with torch.no_grad():
+        model.null.fill_(1e6)  # nothing beats this threshold: no ray returns
+        state = model.encode_batch(batch)
+        _, _, valid = model.read_out(model.occupancy(state), torch.nn.functional.normalize(torch.randn(50, 3), dim=-1))
+    assert model.readout_threshold() == 1e6 and not valid.any()

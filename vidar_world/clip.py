@@ -105,6 +105,15 @@ class Batch:
     def batch_size(self) -> int:
         return int(self.images.shape[0])
 
+    def last_history(self, h: int) -> "Batch":
+        """The same batch with only its last `h` history frames (and the actions between them)."""
+        H = int(self.images.shape[1])
+        if not 1 <= h <= H:
+            raise ValueError(f"Batch.last_history: h must be in [1, {H}], got {h}")
+        return Batch(**{**self.__dict__, "images": self.images[:, H - h:],
+                        "history_actions": self.history_actions[:, H - h:],
+                        "history_points": self.history_points[:, H - h:], "history_valid": self.history_valid[:, H - h:]})
+
 
 def _pad_points(arrays: list[np.ndarray], valids: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     n = max(a.shape[1] for a in arrays)

@@ -1,9 +1,23 @@
-"""`vidar-world evaluate`: the paper's Table 1 on held-out SynthTown test towns.
+"""`vidar-world evaluate`: the simulator table, then the paper's Table 1, on held-out SynthTown test towns.
 
     vidar-world evaluate                                  # the shipped checkpoint
     vidar-world evaluate --checkpoint runs/cpu/last.pt --dvr-checkpoint runs/cpu-dvr/last.pt \\
         --num-clips 32 --out out/eval
 
+Two read-outs, both reported (DESIGN.md section 6); the simulator table leads.
+
+Simulator table (`evaluate_simulator`, what users of `ViDAR-Imagine-v0` get): the model runs exactly
+as the env runs it (the env's own `ImagineSimulator`: encode the history, one decoder step per action,
+occupancy head, the env's rig read-out), so the forecast is read out along the LiDAR rig's own fixed
+rays (all beams x azimuths) with the model's own decision of which rays return. It is scored against
+the true sweep on the same rays: squared Chamfer distance per horizon (both clouds cropped to the
+forecast volume) and per-ray return precision / recall (pooled over clips), under the logged actions
+and under left / right turns (truth: `SynthTown.true_future`). Baselines on the same rays and truth:
+LiDAR copy (the current sweep moved by the ego-motion, put onto the rig's rays) and the ground-plane prior.
+
+Paper protocol (`evaluate_models`): every method forecasts along the ground-truth rays (the model
+reads out its occupancy along them, as in the paper), so it knows which rays return and where they
+point; this is how the literature scores and is kept for comparison with it.
 Rows: the model, LiDAR copy, ground-plane prior, the DVR ablation (if given),
 zero error (the limit); columns: squared Chamfer distance (m^2, both clouds
 cropped to the forecast volume) at 0.5 ... 3.0 s, for 1 s and 3 s of history
@@ -12,8 +26,6 @@ Counterfactual rows: the model's forecast under left- and right-turn action
 sequences, scored against what SynthTown ray-casts for those actions
 (`SynthTown.true_future`), next to its CD under the logged actions on the same clips.
 
-Every method forecasts along the ground-truth rays (the model reads out its
-occupancy along them, as in the paper), so CD compares like with like.
 Writes `table.md`, `results.json` and `cd_vs_horizon.png` into `--out`.
 """
 from __future__ import annotations

@@ -126,7 +126,31 @@ def _readout_plan(directions: torch.Tensor, grid: ForecastGrid, step: float):
     return d, blocks
 
 
-def _read_out_shared(logits, directions, grid, step, min_logit):
+def soft_offset(lw: torch.Tensor, idx: torch.Tensor, window: int) -> torch.Tensor:
+    """Sub-waypoint refinement of an argmax: `sum_k softmax(lw[i+k]) k` over the finite
+    (in-volume) waypoints within `window` of the argmax `idx`. `lw [..., M]` (-inf outside the
+    volume), `idx [...]` -> offsets `[...]` in waypoints (0 for window 0)."""
+    if window <= 0:
+        return torch.zeros(idx.shape, dtype=lw.dtype, device=lw.device)
+    M = lw.shape[-1]
+    k = torch.arange(-window, window + 1, device=lw.device)
+    j = idx[..., None] + k  # [..., 2w+1]
+    ok = (j >= 0) & (j < M)
+    v = lw.gather(-1, j.clamp(0, M - 1)).masked_fill(~ok, float("-inf"))
+    best = lw.gather(-1, idx[..., None])
+    e = torch.exp(v - best).nan_to_num(0.0)  # rays with no finite waypoint: all 0
+    return (e * k.to(lw.dtype)).sum(-1) / e.sum(-1).clamp_min(1e-12)
+
+
+def refined_depth(depth: torch.Tensor, idx: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+    """Depth at waypoint `idx + offset`: waypoints are evenly spaced along each ray, so the depth
+    is linear in the index. `depth [..., M]` (per-ray waypoint depths), `idx, offset [...]`."""
+    d = depth.expand(*idx.shape, depth.shape[-1]) if depth.dim() < idx.dim() + 1 else depth
+    spacing = d[..., 1] - d[..., 0] if d.shape[-1] > 1 else torch.zeros_like(d[..., 0])
+    return d.gather(-1, idx[..., None])[..., 0] + offset * spacing
+
+
+def _read_out_shared(logits, directions, grid, step, min_logit, window=0):
     """Shared directions `[N, 3]`: all batch elements read the same waypoints, so the reads are one
     sparse product per block of rays with the batch as columns (~7x faster than grid_sample here)."""
     B = logits.shape[0]
@@ -141,7 +165,7 @@ def _read_out_shared(logits, directions, grid, step, min_logit):
         ok = (idx != last) & torch.isfinite(best)
         if min_logit is not None:
             ok &= best >= min_logit
-        dd = depth[None].expand(B, -1, -1).gather(-1, idx[..., None])[..., 0]
+        dd = refined_depth(depth[None].expand(B, -1, -1), idx, soft_offset(lw, idx, window))
         pts.append(dd[..., None] * d[None, s:s + n])
         dep.append(dd)
         val.append(ok)
@@ -150,7 +174,7 @@ def _read_out_shared(logits, directions, grid, step, min_logit):
 
 
 def read_out(logits: torch.Tensor, directions: torch.Tensor, grid: ForecastGrid, step: float = 1.0,
-             min_logit: float | None = None, chunk: int = 65536):
+             min_logit: float | None = None, chunk: int = 65536, window: int = 0):
     """Argmax read-out of a logits volume along rays from the LiDAR at the origin.
 
     `logits [B, Z, H, W]`, `directions [B, N, 3]` or `[N, 3]` (shared by the batch).
@@ -166,12 +190,15 @@ def read_out(logits: torch.Tensor, directions: torch.Tensor, grid: ForecastGrid,
     Directions `[N, 3]` shared by the batch (the env's fixed rig) take a faster path: their
     waypoints' trilinear weights are built once as sparse matrices (cached for the last 4
     ray sets) and every call is a sparse product, in blocks of `PLAN_RAYS` rays.
+    `window > 0` refines the depth by a soft-argmax over the waypoints within `window` of the
+    argmax (`soft_offset`): the hard argmax quantises depth to the waypoint spacing (1.6 m on
+    the default grid).
     """
     if logits.dim() != 4 or logits.shape[1] != grid.z_bins or logits.shape[2] != grid.bev_size or logits.shape[3] != grid.bev_size:
         raise ValueError(f"read_out: logits must be [B, {grid.z_bins}, {grid.bev_size}, {grid.bev_size}], got {tuple(logits.shape)}")
     B = logits.shape[0]
     if directions.dim() == 2 and directions.shape[-1] == 3 and logits.device.type == "cpu":
-        return _read_out_shared(logits, directions, grid, step, min_logit)
+        return _read_out_shared(logits, directions, grid, step, min_logit, window)
     if directions.dim() == 2:
         directions = directions[None].expand(B, -1, -1)
     if directions.dim() != 3 or directions.shape[0] != B or directions.shape[-1] != 3:
@@ -192,7 +219,7 @@ def read_out(logits: torch.Tensor, directions: torch.Tensor, grid: ForecastGrid,
             ok = (idx != last) & torch.isfinite(best)
             if min_logit is not None:
                 ok &= best >= min_logit
-            dd = depth.gather(-1, idx[..., None])[..., 0]
+            dd = refined_depth(depth, idx, soft_offset(lw, idx, window))
             pts.append(dd[..., None] * d)
             dep.append(dd)
             val.append(ok)

@@ -67,6 +67,9 @@ class TrainConfig:
     # "auto": bf16 autocast where the CPU has AMX / AVX512-BF16 or the GPU supports bf16, else fp32
     # (vidar_world.precision); "fp32" or "bf16" to force.
     precision: str = "auto"
+    # Train on random history lengths: each step keeps the last h frames, h uniform in
+    # [min_history, the clips' num_history] from the step's seed (0: always the full history).
+    min_history: int = 0
 
     def __post_init__(self):
         for name in ("train_clips", "val_clips", "batch_size", "steps", "num_train_futures", "ckpt_every", "log_every"):
@@ -75,6 +78,8 @@ class TrainConfig:
         for name in ("lr", "grad_clip"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.min_history < 0:
+            raise ValueError(f"TrainConfig.min_history must be >= 0, got {self.min_history}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.warmup_steps < 0 or self.val_every < 0 or self.num_workers < 0:
@@ -408,6 +413,10 @@ def train(
             torch.manual_seed(_step_seed(cfg.seed, step, rank))  # dropout etc.: a function of the step
             gen = torch.Generator().manual_seed(_step_seed(cfg.seed + 1, step, rank))
             batch = batch.to(dev)
+            if cfg.min_history:
+                H = int(batch.images.shape[1])
+                h = int(np.random.default_rng([cfg.seed + 2, step, rank]).integers(min(cfg.min_history, H), H + 1))
+                batch = batch.last_history(h)
             batch.images = batch.images.contiguous()  # collate's permute leaves them channels-last in memory
             logging = (step + 1) % cfg.log_every == 0 or step == 0  # the record written after this step
             with autocast(dev, amp_dtype):

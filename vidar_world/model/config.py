@@ -41,6 +41,14 @@ class ModelConfig:
     rays_per_future: int = 4096  # GT points subsampled per supervised future
     ray_step: float = 1.0  # waypoint spacing along a ray, in voxel units (1 voxel = one cell in every axis)
     readout_min_logit: float | None = None  # read-out: rays whose max logit is below this are invalid (None: off)
+    readout_window: int = 0  # read-out: soft-argmax over +-this many waypoints around the argmax (0: hard argmax)
+    # v2 recipe (defaults reproduce v1; see docs/fidelity.md for the matched comparisons):
+    null_logit: bool = False  # a learned "no return inside the volume" logit: rays whose true point lies outside
+    #                           the volume are trained towards it, and a ray returns iff its peak beats it
+    ray_sampling: str = "uniform"  # "uniform": GT rays drawn from raw points; "voxel": one point per ray_voxel cube first
+    ray_voxel: float = 1.0  # metres (the official code voxel-downsamples the truth at 1 m)
+    current_frame_weight: float = 0.0  # ray CE on the encoder's BEV of the current sweep (official: always on)
+    decoder_residual: bool = False  # F_t = LN(Dec(F_{t-1}, a_t) + warp(F_{t-1}, a_t)): the ego-warped state carries on
     readout_chunk: int = 65536  # (batch x rays) per chunk in read_out: bounds memory at batch 64 x 16384 rays
     # encode()/step() without grad run the batch in chunks of this size: bounds memory at batch 64 and
     # keeps the working set in cache (measured, decoder step at batch 64: chunk 64 -> 4.1 s, chunk 2 -> ~1.7 s).
@@ -73,6 +81,12 @@ class ModelConfig:
             )
         if self.loss not in ("ray_ce", "dvr"):
             raise ValueError(f"ModelConfig.loss must be 'ray_ce' or 'dvr', got {self.loss!r}")
+        if self.ray_sampling not in ("uniform", "voxel"):
+            raise ValueError(f"ModelConfig.ray_sampling must be 'uniform' or 'voxel', got {self.ray_sampling!r}")
+        if self.ray_voxel <= 0 or self.current_frame_weight < 0 or int(self.readout_window) < 0:
+            raise ValueError("ModelConfig: ray_voxel must be > 0, current_frame_weight and readout_window >= 0")
+        if self.null_logit and self.loss != "ray_ce":
+            raise ValueError("ModelConfig.null_logit needs loss='ray_ce' (the DVR loss has no return class)")
         if self.ray_step <= 0:
             raise ValueError(f"ModelConfig.ray_step must be positive, got {self.ray_step}")
 

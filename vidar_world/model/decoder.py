@@ -10,6 +10,7 @@ The last layer's output is the next BEV state, in frame t's LiDAR coordinates.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from vidar_world.geometry import EGO_MOTION_HIGH
@@ -56,6 +57,7 @@ class FutureDecoder(nn.Module):
         self.action_embed = ActionEmbedding(C)
         self.layers = nn.ModuleList(DecoderLayer(cfg) for _ in range(cfg.decoder_layers))
         self.register_buffer("centres", bev_cell_centres(cfg.grid), persistent=False)
+        self.residual_norm = nn.LayerNorm(C) if cfg.decoder_residual else None
 
     def forward(self, prev: torch.Tensor, action: torch.Tensor, lidar_to_ego: torch.Tensor) -> torch.Tensor:
         """`prev [B, C, S, S]` BEV of frame t-1, `action [B, 3]` ego-motion t-1 -> t,
@@ -68,4 +70,11 @@ class FutureDecoder(nn.Module):
         prev_tokens = prev.flatten(2).transpose(1, 2)  # [B, Q, C] view
         for layer in self.layers:
             q = layer(q, pos, prev_tokens, self_ref, warp_ref, S)
+        if self.residual_norm is not None:
+            # The previous state moved by the ego-motion carries on (what makes the LiDAR copy strong
+            # on a mostly static street); the decoder learns what changes. Normalised so that the
+            # state's scale does not grow along a rollout.
+            warped = F.grid_sample(prev, warp_ref.view(B, S, S, 2), mode="bilinear", padding_mode="zeros",
+                                   align_corners=False)
+            q = self.residual_norm(q + warped.flatten(2).transpose(1, 2))
         return q.transpose(1, 2).reshape(B, C, S, S)

@@ -15,31 +15,43 @@ from vidar_world.raycast import ray_waypoints, trilinear
 
 
 def sample_gt_rays(points: torch.Tensor, valid: torch.Tensor, grid: ForecastGrid, num: int,
-                   generator: torch.Generator | None = None):
+                   generator: torch.Generator | None = None, sampling: str = "uniform", voxel: float = 1.0,
+                   outside: bool = False):
     """Subsample up to `num` usable GT points per batch element.
 
-    `points [B, N, 3]` (own LiDAR frame), `valid [B, N]` -> `(rays [B, R, 3], mask [B, R])`,
-    R = min(num, max usable count). Usable: valid, inside the volume, not at the sensor.
-    The draw uses `generator` (torch's default generator when None).
+    `points [B, N, 3]` (own LiDAR frame), `valid [B, N]` -> `(rays [B, R, 3], mask [B, R], inside [B, R])`,
+    R = min(num, max usable count). Usable: valid, not at the sensor, and inside the volume
+    (or anywhere with `outside=True`; `inside` says which). `sampling="voxel"` first keeps one
+    random point per `voxel`-metre cube, so that the ground (most raw points of a sweep) does not
+    outweigh cars, poles and far facades. The draw uses `generator` (torch's default when None).
     """
     device = points.device
     points, valid = points.detach().cpu(), valid.cpu()  # index bookkeeping on CPU (the draw uses a CPU generator)
     B = points.shape[0]
     lo = torch.tensor(grid.lower, dtype=points.dtype)
     hi = torch.tensor(grid.upper, dtype=points.dtype)
-    usable = valid & ((points >= lo) & (points < hi)).all(-1) & (points.norm(dim=-1) > 1e-3)
+    in_vol = ((points >= lo) & (points < hi)).all(-1)
+    usable = valid & (points.norm(dim=-1) > 1e-3) & (in_vol | outside)
     picks = []
     for b in range(B):
         idx = torch.nonzero(usable[b], as_tuple=False)[:, 0]
-        perm = torch.randperm(idx.numel(), generator=generator)[:num]
-        picks.append(idx[perm])
+        idx = idx[torch.randperm(idx.numel(), generator=generator)]
+        if sampling == "voxel" and idx.numel():
+            key = torch.floor(points[b, idx] / voxel).long()
+            _, inv = torch.unique(key, dim=0, return_inverse=True)
+            first = torch.full((int(inv.max()) + 1,), idx.numel(), dtype=torch.long)
+            first.scatter_reduce_(0, inv, torch.arange(idx.numel()), reduce="amin")  # first point (in random order) per cube
+            idx = idx[first.sort().values]
+        picks.append(idx[:num])
     R = max([p.numel() for p in picks] + [1])
     rays = torch.zeros(B, R, 3, dtype=points.dtype)
     mask = torch.zeros(B, R, dtype=torch.bool)
+    inside = torch.ones(B, R, dtype=torch.bool)
     for b, p in enumerate(picks):
         rays[b, : p.numel()] = points[b, p]
         mask[b, : p.numel()] = True
-    return rays.to(device), mask.to(device)
+        inside[b, : p.numel()] = in_vol[b, p]
+    return rays.to(device), mask.to(device), inside.to(device)
 
 
 def _ray_reads(logits: torch.Tensor, rays: torch.Tensor, grid: ForecastGrid, step: float):
@@ -51,20 +63,33 @@ def _ray_reads(logits: torch.Tensor, rays: torch.Tensor, grid: ForecastGrid, ste
 
 
 def ray_ce_loss(logits: torch.Tensor, rays: torch.Tensor, mask: torch.Tensor, grid: ForecastGrid,
-                step: float = 1.0) -> torch.Tensor:
+                step: float = 1.0, null: torch.Tensor | None = None, inside: torch.Tensor | None = None) -> torch.Tensor:
     """ViDAR ray-wise cross-entropy (paper Eq. loss), mean over the rays with `mask`.
 
     For ray i with GT point g and waypoints x_j:
     `-log( exp(P(g)) / (sum_j exp(P(x_j)) + exp(P(g))) )`, P = trilinear read of `logits [B, Z, H, W]`;
     waypoints outside the volume count as -inf. `rays [B, R, 3]`, `mask [B, R]` -> scalar.
+    With a `null` logit (a scalar: "no return inside the volume") it joins every ray's
+    softmax as one more class, and rays whose GT point lies outside the volume (`inside [B, R]`
+    False) take it as their target: `-log( exp(null) / (sum_j exp(P(x_j)) + exp(null)) )`.
     """
     logits = full_precision(logits)  # the log-sum-exp and the loss in float32 (also under autocast)
     safe = torch.where(mask[..., None], rays, torch.ones_like(rays))  # padded rays: any valid direction
-    lw, _, inside = _ray_reads(logits, safe, grid, step)
+    lw, _, wp_inside = _ray_reads(logits, safe, grid, step)
     lg = trilinear(logits, safe, grid)  # [B, R]
-    lw = lw.masked_fill(~inside, float("-inf"))
-    lse = torch.logsumexp(torch.cat([lg[..., None], lw], -1), -1)
-    per_ray = lse - lg
+    lw = lw.masked_fill(~wp_inside, float("-inf"))
+    if null is None:
+        if inside is not None and not bool(inside[mask].all()):
+            raise ValueError("ray_ce_loss: rays outside the volume need a null logit")
+        lse = torch.logsumexp(torch.cat([lg[..., None], lw], -1), -1)
+        per_ray = lse - lg
+    else:
+        inside = torch.ones_like(mask) if inside is None else inside
+        nl = full_precision(null).reshape(1, 1, 1).expand(*lg.shape, 1)
+        target = torch.where(inside, lg, nl[..., 0])
+        lg_in = lg.masked_fill(~inside, float("-inf"))  # an outside point is no class of its own
+        lse = torch.logsumexp(torch.cat([lg_in[..., None], lw, nl], -1), -1)
+        per_ray = lse - target
     m = mask.to(per_ray.dtype)
     return (per_ray * m).sum() / m.sum().clamp_min(1.0)
 
@@ -83,7 +108,7 @@ def dvr_expected_depth(logits_w: torch.Tensor, depth: torch.Tensor, inside: torc
 
 
 def dvr_loss(logits: torch.Tensor, rays: torch.Tensor, mask: torch.Tensor, grid: ForecastGrid,
-             step: float = 1.0) -> torch.Tensor:
+             step: float = 1.0, null=None, inside=None) -> torch.Tensor:
     """L1 between the DVR expected depth and the GT depth |g|, mean over masked rays."""
     logits = full_precision(logits)  # transmittance products and the loss in float32 (also under autocast)
     safe = torch.where(mask[..., None], rays, torch.ones_like(rays))

@@ -72,6 +72,8 @@ class ViDAR(nn.Module):
         self.encoder = HistoryEncoder(cfg)
         self.decoder = FutureDecoder(cfg)
         self.head = OccupancyHead(cfg.embed_dim, cfg.grid.z_bins)
+        if cfg.null_logit:
+            self.null = nn.Parameter(torch.zeros(()))  # "no return inside the volume" (a ray's extra class)
 
     # ---------------------------------------------------------------- inputs
     def _check_history(self, images, intrinsics, cam_to_ego, lidar_to_ego, history_actions):
@@ -156,12 +158,21 @@ class ViDAR(nn.Module):
         """State -> occupancy logits `[B, Z, H, W]` over the forecast volume."""
         return self.head(state.bev)
 
+    def readout_threshold(self) -> float | None:
+        """The peak logit a ray needs to return: the learned null logit (if the model has one) and/or
+        `config.readout_min_logit`, whichever is higher; None when neither is set."""
+        ts = [float(self.null.detach())] if self.config.null_logit else []
+        if self.config.readout_min_logit is not None:
+            ts.append(float(self.config.readout_min_logit))
+        return max(ts) if ts else None
+
     def read_out(self, logits: torch.Tensor, directions: torch.Tensor):
         """Argmax along rays from the LiDAR at the origin -> `(points [B, N, 3], depth [B, N], valid [B, N])`.
-        `directions [B, N, 3]` or `[N, 3]`. Validity rule: see `vidar_world.raycast.read_out`."""
+        `directions [B, N, 3]` or `[N, 3]`. Validity rule: see `vidar_world.raycast.read_out`, with
+        `readout_threshold()` as its `min_logit` and `config.readout_window` as its soft-argmax window."""
         cfg = self.config
         return raycast.read_out(logits, torch.as_tensor(directions, device=logits.device), cfg.grid, cfg.ray_step,
-                                cfg.readout_min_logit, cfg.readout_chunk)
+                                self.readout_threshold(), cfg.readout_chunk, cfg.readout_window)
 
     # ---------------------------------------------------------------- training
     def loss(self, batch, num_train_futures: int = 3, generator: torch.Generator | None = None,
@@ -186,21 +197,32 @@ class ViDAR(nn.Module):
             raise ValueError(f"loss: need >= 1 future, batch has {F_avail}, num_train_futures={num_train_futures}")
         _check_finite("loss: future_actions", batch.future_actions)
         s = int(torch.randint(T, (1,), generator=generator).item())
-        gt = [sample_gt_rays(batch.future_points[:, t], batch.future_valid[:, t], cfg.grid, cfg.rays_per_future, generator)
-              for t in range(T)]
+        draw = lambda pts, val: sample_gt_rays(pts, val, cfg.grid, cfg.rays_per_future, generator, cfg.ray_sampling,
+                                               cfg.ray_voxel, outside=cfg.null_logit)
+        gt = [draw(batch.future_points[:, t], batch.future_valid[:, t]) for t in range(T)]
         state = self.encode_batch(batch)
         loss_fn = ray_ce_loss if cfg.loss == "ray_ce" else dvr_loss
-        stats, loss = {"supervised_future": float(s + 1)}, None
+        null = self.null if cfg.null_logit else None
+        stats, loss, aux = {"supervised_future": float(s + 1)}, None, None
+        if cfg.current_frame_weight > 0:
+            # The official recipe's auxiliary supervision on the current frame: the encoder's BEV read
+            # out against the current sweep, so geometry reaches the encoder directly.
+            rays, mask, inside = draw(batch.history_points[:, -1], batch.history_valid[:, -1])
+            aux = loss_fn(self.occupancy(state), rays, mask, cfg.grid, cfg.ray_step, null, inside)
+            stats["loss_t0"] = float(aux.detach())
         for t in range(T if log_futures else s + 1):
             with torch.set_grad_enabled(torch.is_grad_enabled() and t <= s):
                 state = self.step(state, batch.future_actions[:, t])
-            rays, mask = gt[t]
+            rays, mask, inside = gt[t]
             if t == s:
-                loss = loss_fn(self.occupancy(state), rays, mask, cfg.grid, cfg.ray_step)
+                loss = loss_fn(self.occupancy(state), rays, mask, cfg.grid, cfg.ray_step, null, inside)
                 stats[f"loss_t{t + 1}"] = float(loss.detach())
                 stats["rays"] = float(mask.sum())
             elif log_futures:
                 with torch.no_grad():
-                    stats[f"loss_t{t + 1}"] = float(loss_fn(self.occupancy(state.detach()), rays, mask, cfg.grid, cfg.ray_step))
+                    stats[f"loss_t{t + 1}"] = float(loss_fn(self.occupancy(state.detach()), rays, mask, cfg.grid,
+                                                            cfg.ray_step, null, inside))
+        if aux is not None:
+            loss = loss + cfg.current_frame_weight * aux
         stats["loss"] = float(loss.detach())
         return loss, stats

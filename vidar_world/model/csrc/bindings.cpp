@@ -15,7 +15,7 @@ torch::Tensor latent_render_backward(torch::Tensor gP, torch::Tensor gR, torch::
                                      torch::Tensor wt, torch::Tensor nearer, torch::Tensor P, torch::Tensor R,
                                      double eps);
 std::vector<torch::Tensor> ray_argmax(torch::Tensor logits, torch::Tensor start, torch::Tensor delta,
-                                      torch::Tensor count);
+                                      torch::Tensor count, int64_t window);
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("deform_sample_forward", &deform_sample_forward, "fused deformable sampling, forward");
