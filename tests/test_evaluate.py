@@ -71,12 +71,27 @@ def test_evaluate_command_writes_markdown_json_png(tiny_setup, tmp_path):
     parser = argparse.ArgumentParser()
     E.add_arguments(parser)
     args = parser.parse_args(["--checkpoint", str(ck), "--data", "random", "--num-clips", "2", "--histories", "2", "3",
-                              "--out", str(tmp_path / "eval")])
+                              "--simulator-clips", "1", "--out", str(tmp_path / "eval")])
     assert E.run(args) == 0
     res = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert set(res["tables"]) == {"1 s", "1.5 s"}
     assert (tmp_path / "eval" / "cd_vs_horizon.png").stat().st_size > 1000
-    assert "LiDAR copy" in (tmp_path / "eval" / "table.md").read_text()
+    md = (tmp_path / "eval" / "table.md").read_text()
+    assert "LiDAR copy" in md
+    # the simulator table: every history, the baselines beside the model (random clips: logged actions only)
+    assert set(res["simulator"]) == {"1 s", "1.5 s"} and res["simulator_clips"] == 1
+    for rows in res["simulator"].values():
+        assert set(rows) == {"ViDAR, logged", "LiDAR copy, logged", "Ground-plane prior, logged"}
+        for r in rows.values():
+            assert r["frames"] == 1 and len(r["cd"]) == res["num_future"]
+            assert r["truth_resampled_frames"] == res["num_future"]  # random clips' points are not the rig's rays
+    # and it leads the markdown, with return precision / recall
+    assert md.index("## Simulator") < md.index("## Paper protocol") < md.index("| 1 s | ViDAR (ours) |")
+    assert "| Precision | Recall |" in md and "| 1.5 s | Ground-plane prior | logged |" in md
+    args.simulator_clips, args.histories, args.out = 0, [2], str(tmp_path / "eval0")
+    assert E.run(args) == 0
+    res = json.loads((tmp_path / "eval0" / "results.json").read_text())
+    assert "simulator" not in res and "## Simulator" not in (tmp_path / "eval0" / "table.md").read_text()
 
 
 def test_counterfactual_against_synthtown_truth(tiny_setup):
@@ -129,3 +144,115 @@ def test_clips_of_different_sizes_score_as_alone(tiny_setup):
     for t in range(clips[0].num_future):
         want = np.nanmean([a["cd"][t] for a in alone])
         assert together["cd"][t] == pytest.approx(want, rel=1e-5, nan_ok=True)
+
+
+# ---------------------------------------------------------------------------- simulator table
+
+
+@pytest.fixture(scope="module")
+def synthtown_clips(tiny_setup):
+    from vidar_world.data.dataset import SynthTownDataset
+
+    cfg, mcfg, _, _ = tiny_setup
+    wcfg = T.world_config(cfg, mcfg)
+    ds = SynthTownDataset("test", 2, wcfg)
+    return wcfg, ds, [ds[i] for i in range(len(ds))]
+
+
+def test_synthtown_sweeps_are_the_rigs_rays(synthtown_clips):
+    wcfg, ds, clips = synthtown_clips
+    rig = E.lidar_rig(wcfg)
+    c = clips[0]
+    assert c.future_points.shape[1] == rig.num_rays
+    assert all(E.on_rig(c.future_points[t], c.future_valid[t], rig) for t in range(c.num_future))
+    # a sweep with its rays out of rig order is not the rig's: it gets resampled onto it
+    shuffled = np.roll(c.future_points[0], 1, axis=0), np.roll(c.future_valid[0], 1)
+    assert not E.on_rig(*shuffled, rig)
+    p, v, resampled = E.truth_on_rig(*shuffled, rig)
+    assert resampled and np.array_equal(v, c.future_valid[0]) and np.allclose(p, c.future_points[0])
+
+
+def test_ray_return_precision_recall_by_hand():
+    from vidar_world.geometry import ForecastGrid
+
+    grid = ForecastGrid()
+    # 6 rays; a return outside the forecast volume counts as no return on either side
+    pred = np.array([[5, 0, 0], [0, 5, 0], [-5, 0, 0], [0, -5, 0], [60, 0, 0], [1, 1, 0]], float)
+    pred_valid = np.array([1, 1, 1, 0, 1, 0], bool)  # returns: rays 0, 1, 2 (ray 4 lies outside)
+    true = np.array([[6, 0, 0], [0, 6, 0], [-6, 0, 0], [0, -6, 0], [7, 0, 0], [1, 1, 10]], float)
+    true_valid = np.array([1, 0, 1, 1, 1, 1], bool)  # returns: rays 0, 2, 3, 4 (ray 5 lies above the volume)
+    assert E.ray_return_counts(pred, pred_valid, true, true_valid, grid) == (2, 3, 4)
+    s = E._SimScores(2)
+    s.add(0, pred, pred_valid, true, true_valid, grid)
+    s.add(0, true, true_valid & (np.arange(6) == 0), true, true_valid & (np.arange(6) == 0), grid)  # 1 of 1: exact
+    s.add(1, true, true_valid, true, true_valid, grid)
+    r = s.summary()
+    # pooled over clips: ratios of summed counts (3/4, 3/5), not means of per-clip ratios (5/6, 3/4)
+    assert r["precision"][0] == pytest.approx(3 / 4) and r["recall"][0] == pytest.approx(3 / 5)
+    assert r["precision"][1] == 1.0 and r["recall"][1] == 1.0
+    assert r["precision_all"] == pytest.approx(7 / 8) and r["recall_all"] == pytest.approx(7 / 9)
+    assert r["hits"] == [3, 4] and r["predicted_returns"] == [4, 4] and r["true_returns"] == [5, 4]
+    # CD on the returns only: first frame = mean of two clips, the second of which is exact
+    want = E.chamfer_distance(pred[:3], true[[0, 2, 3, 4]], grid)
+    assert r["cd"][0] == pytest.approx(want / 2) and r["cd"][1] == 0.0 and want > 1
+
+
+def test_simulator_perfect_stand_in_scores_zero(tiny_setup, synthtown_clips, monkeypatch):
+    # A stand-in that imagines the true future of each (clip, actions) it is handed: CD 0 and
+    # precision = recall = 1 for every action mode, if the evaluation pairs truth and rollout correctly.
+    from vidar_world.world.synthtown import SynthTown
+
+    _, mcfg, model, _ = tiny_setup
+    wcfg, ds, clips = synthtown_clips
+    towns = {}
+
+    def oracle(model, rig, cl, actions):
+        out = [towns.setdefault(c.meta["town_seed"], SynthTown(c.meta["town_seed"], wcfg)).true_future(c, a)
+               for c, a in zip(cl, actions)]
+        return np.stack([p for p, _ in out]), np.stack([v for _, v in out])
+
+    monkeypatch.setattr(E, "imagine_on_rig", oracle)
+    rows = E.evaluate_simulator(model, clips, wcfg, mcfg.grid, town_fn=ds.town, batch_size=2)
+    F = clips[0].num_future
+    for mode in ("logged", "left", "right"):
+        r = rows[f"ViDAR, {mode}"]
+        assert r["frames"] == len(clips) and r["cd"] == [0.0] * F, (mode, r["cd"])
+        assert r["precision_all"] == 1.0 and r["recall_all"] == 1.0 and min(r["true_returns"]) > 0
+        for who in ("LiDAR copy", "Ground-plane prior"):
+            assert min(rows[f"{who}, {mode}"]["cd"]) > 0.1
+    # batching pairs every clip with its own actions, truth and baselines: the same rows clip by clip
+    alone = E.evaluate_simulator(model, clips, wcfg, mcfg.grid, town_fn=ds.town, batch_size=1)
+    for name, r in rows.items():
+        assert r["cd"] == pytest.approx(alone[name]["cd"]) and r["hits"] == alone[name]["hits"], name
+
+
+def test_simulator_table_with_the_model(tiny_setup, synthtown_clips):
+    _, mcfg, model, _ = tiny_setup
+    wcfg, ds, clips = synthtown_clips
+    rows = E.evaluate_simulator(model, clips[:1], wcfg, mcfg.grid, town_fn=ds.town)
+    assert set(rows) == {f"{who}, {m}" for m in ("logged", "left", "right") for who in ("ViDAR", "LiDAR copy", "Ground-plane prior")}
+    for r in rows.values():
+        assert r["frames"] == 1 and len(r["cd"]) == clips[0].num_future and r["truth_resampled_frames"] == 0
+        assert all(0 <= h <= min(p, g) for h, p, g in zip(r["hits"], r["predicted_returns"], r["true_returns"]))
+    # the static town moved by the known ego-motion beats a flat ground at 0.5 s, on the rig's rays too
+    assert rows["LiDAR copy, logged"]["cd"][0] < 0.5 * rows["Ground-plane prior, logged"]["cd"][0]
+    assert rows["Ground-plane prior, logged"]["precision_all"] > 0.5  # SynthTown's ground is flat at the mount height
+
+
+def test_simulator_rollout_is_the_envs(tiny_setup, synthtown_clips):
+    # evaluate's imagined sweep equals branch_rollout's (the planners' call) on the same rig and actions
+    from vidar_world.envs.imagine import branch_rollout, history_only
+
+    _, mcfg, model, _ = tiny_setup
+    wcfg, _, clips = synthtown_clips
+    rig = E.lidar_rig(wcfg)
+    c = clips[0]
+    acts = E.counterfactual_actions(c, "left")[None]
+    pts, val = E.imagine_on_rig(model, rig, [c], acts)
+    b = collate([history_only(c)])
+    b.images = b.images.contiguous()
+    with torch.no_grad():
+        ref = branch_rollout(model, model.encode_batch(b), acts, directions=rig.directions(), return_logits=False)
+    assert pts.shape == (1, c.num_future, rig.num_rays, 3)
+    assert np.array_equal(val, ref["valid"].numpy()) and val.any()
+    assert np.allclose(pts, ref["points"].numpy(), atol=1e-5)

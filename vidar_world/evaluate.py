@@ -191,24 +191,39 @@ def evaluate_models(models: dict, clips: list, grid, batch_size: int = 4, progre
     return {name: (r.summary() if (name not in models or models[name] is not None) else None) for name, r in rows.items()}
 
 
+def _town_getter(world_cfg, town_fn=None):
+    """-> `clip -> SynthTown` of its `meta["town_seed"]`: `town_fn(seed)` if given (e.g. `SynthTownDataset.town`),
+    else built here, one town alive at a time (bounds memory)."""
+    from vidar_world.world.synthtown import SynthTown
+
+    towns = {}
+
+    def town_of(clip):
+        seed = clip.meta.get("town_seed") if isinstance(clip.meta, dict) else None
+        if seed is None:
+            raise ValueError("counterfactual truth needs SynthTown clips (meta['town_seed']); "
+                             "other data sources score the logged actions only")
+        seed = int(seed)
+        if town_fn is not None:
+            return town_fn(seed)
+        if seed not in towns:
+            towns.clear()
+            towns[seed] = SynthTown(seed, world_cfg)
+        return towns[seed]
+
+    return town_of
+
+
 def evaluate_counterfactual(model, clips: list, world_cfg, grid, progress=None, town_fn=None) -> dict:
     """CD of the model (and LiDAR copy) under left/right turns against SynthTown.true_future.
 
     `town_fn(seed) -> SynthTown` reuses already-built towns (e.g. `SynthTownDataset.town`).
     """
-    from vidar_world.world.synthtown import SynthTown
-
     F = clips[0].num_future
     rows = {f"{who}, {turn} turn": _Scores(F) for turn in ("left", "right") for who in ("ViDAR", "LiDAR copy")}
-    towns = {}
+    town_of = _town_getter(world_cfg, town_fn)
     for c in clips:
-        seed = int(c.meta["town_seed"])
-        if town_fn is not None:
-            town = town_fn(seed)
-        else:
-            if seed not in towns:
-                towns = {seed: SynthTown(seed, world_cfg)}  # one town alive at a time bounds memory
-            town = towns[seed]
+        town = town_of(c)
         for turn in ("left", "right"):
             acts = counterfactual_actions(c, turn)
             pts, val = town.true_future(c, acts)
@@ -230,6 +245,175 @@ def evaluate_counterfactual(model, clips: list, world_cfg, grid, progress=None, 
     return {name: r.summary() for name, r in rows.items()}
 
 
+# ---------------------------------------------------------------------------- simulator table
+
+SIMULATOR_ACTIONS = ("logged", "left", "right")
+
+
+def lidar_rig(world_cfg):
+    """The env's LiDAR rig for a world config (`build_imagine` uses the same: `LidarRig(world_config.lidar)`)."""
+    from vidar_world.world.sensors import LidarRig
+
+    return LidarRig(world_cfg.lidar)
+
+
+def on_rig(points, valid, rig, tol: float = 1e-4) -> bool:
+    """True when a sweep `points [N, 3]`, `valid [N]` was cast by `rig`: N = the rig's rays, in rig order
+    (every valid return lies along its own rig ray), as SynthTown renders it (`sensors.lidar_scan`)."""
+    p = np.asarray(points, dtype=np.float64)
+    v = np.asarray(valid, dtype=bool)
+    if p.shape != (rig.num_rays, 3) or v.shape != (rig.num_rays,):
+        return False
+    r = np.linalg.norm(p[v], axis=1)
+    ok = r > 1e-6
+    cos = (p[v][ok] * rig.directions()[v][ok]).sum(1) / r[ok]
+    return bool(np.all(cos > 1 - tol))
+
+
+def truth_on_rig(points, valid, rig) -> tuple[np.ndarray, np.ndarray, bool]:
+    """A true sweep on the rig's rays -> `(points [N, 3] float32, valid [N] bool, resampled)`.
+
+    A sweep cast by the rig is used as is; any other (a clip rendered with another rig, a nuScenes
+    sweep, random test clips) is put onto the rig with the env's own `resample_to_rig`."""
+    from vidar_world.envs.imagine import resample_to_rig
+
+    if on_rig(points, valid, rig):
+        return np.asarray(points, np.float32), np.asarray(valid, bool), False
+    p, v = resample_to_rig(points, valid, rig)
+    return p, v, True
+
+
+@torch.no_grad()
+def imagine_on_rig(model, rig, clips: list, actions) -> tuple[np.ndarray, np.ndarray]:
+    """What `ViDAR-Imagine-v0` returns for `clips` driven by `actions [B, F, 3]` (physical ego-motions).
+
+    Runs the env's own `ImagineSimulator` with B rows (its reset encodes the histories, each step is one
+    decoder step, the occupancy head and the env's rig read-out with the model's return decision), so
+    evaluation and env cannot drift apart. Returns `(points [B, F, N, 3], valid [B, F, N])` numpy.
+    """
+    from vidar_world.envs.imagine import ImagineSimulator
+
+    a = np.asarray(actions, dtype=np.float32)
+    B, F = a.shape[:2]
+    if B != len(clips):
+        raise ValueError(f"imagine_on_rig: {len(clips)} clips but actions for {B}")
+    sim = ImagineSimulator(model, rig, B, rig.lidar_to_ego)
+    rows = np.arange(B)
+    sim.start(rows, [sim.prepare_history(c) for c in clips], [None] * B)
+    pts, val = [], []
+    for t in range(F):
+        frame = sim.advance(rows, a[:, t])
+        pts.append(frame.points)
+        val.append(frame.valid)
+    return np.stack(pts, 1), np.stack(val, 1)
+
+
+def ray_return_counts(pred_points, pred_valid, true_points, true_valid, grid) -> tuple[int, int, int]:
+    """Per-ray return decision on one sweep of N rig rays -> `(hits, predicted, true)`.
+
+    A ray "returns" on either side where it is valid and its point lies inside the forecast volume
+    (what the CD crop keeps); hits = rays returning on both sides. Precision = hits / predicted,
+    recall = hits / true.
+    """
+    pv, tv = _returns(pred_points, pred_valid, grid), _returns(true_points, true_valid, grid)
+    return int((pv & tv).sum()), int(pv.sum()), int(tv.sum())
+
+
+def _returns(points, valid, grid) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    v = np.asarray(valid, dtype=bool)
+    return v & np.all(np.isfinite(p), axis=-1) & grid.contains(p)
+
+
+class _SimScores:
+    """Accumulates per-horizon CD (mean over clips, as `_Scores`) and pooled return counts for one row."""
+
+    def __init__(self, F: int):
+        self.cd = [[] for _ in range(F)]
+        self.hits, self.pred, self.true = np.zeros(F, np.int64), np.zeros(F, np.int64), np.zeros(F, np.int64)
+        self.empty = 0
+        self.resampled = 0
+
+    def add(self, t: int, pred_points, pred_valid, true_points, true_valid, grid, resampled: bool = False):
+        pv, tv = _returns(pred_points, pred_valid, grid), _returns(true_points, true_valid, grid)
+        cd = chamfer_distance(np.asarray(pred_points, np.float64)[pv], np.asarray(true_points, np.float64)[tv], grid)
+        if np.isnan(cd):
+            self.empty += 1
+        self.cd[t].append(cd)
+        self.hits[t] += int((pv & tv).sum())
+        self.pred[t] += int(pv.sum())
+        self.true[t] += int(tv.sum())
+        self.resampled += int(resampled)
+
+    def summary(self) -> dict:
+        mean = lambda v: float(np.nanmean(v)) if len(v) and not np.all(np.isnan(v)) else float("nan")
+        ratio = lambda a, b: float(a / b) if b > 0 else float("nan")
+        out = {"cd": [mean(v) for v in self.cd], "frames": len(self.cd[0]), "empty_frames": self.empty,
+               "precision": [ratio(h, p) for h, p in zip(self.hits, self.pred)],
+               "recall": [ratio(h, g) for h, g in zip(self.hits, self.true)],
+               "precision_all": ratio(self.hits.sum(), self.pred.sum()),
+               "recall_all": ratio(self.hits.sum(), self.true.sum()),
+               "hits": self.hits.tolist(), "predicted_returns": self.pred.tolist(), "true_returns": self.true.tolist(),
+               "truth_resampled_frames": self.resampled}
+        out["cd_mean"] = mean(out["cd"])
+        return out
+
+
+def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_ACTIONS, progress=None, town_fn=None,
+                       batch_size: int = 4) -> dict:
+    """The simulator table: what `ViDAR-Imagine-v0` returns, scored against the true sweep on the rig's rays.
+
+    For each clip and each action mode ("logged": the clip's future actions; "left" / "right":
+    `counterfactual_actions`, truth from `SynthTown.true_future`, towns from `town_fn(seed)` if given):
+    the model's imagined sweep (`imagine_on_rig`: the env's simulator on the rig `LidarRig(world_cfg.lidar)`),
+    LiDAR copy (the current sweep moved by the ego-motion, `baselines.lidar_copy`, put onto the rig's rays
+    with the env's `resample_to_rig`: a ray returns where a copied point lands on it) and the ground-plane
+    prior (`baselines.ground_plane_depth` on the rig's directions), each against the same truth.
+    Returns rows `"<method>, <mode>"` -> CD per horizon (mean over clips), return precision / recall per
+    horizon and over all horizons (pooled over clips: ratios of summed ray counts), counts.
+    """
+    actions = tuple(actions)
+    bad = [m for m in actions if m not in SIMULATOR_ACTIONS]
+    if bad or not actions:
+        raise ValueError(f"evaluate_simulator: actions must be a non-empty subset of {SIMULATOR_ACTIONS}, got {actions}")
+    F = clips[0].num_future
+    rig = lidar_rig(world_cfg)
+    dirs = rig.directions()
+    methods = ("ViDAR", "LiDAR copy", "Ground-plane prior")
+    rows = {f"{who}, {mode}": _SimScores(F) for mode in actions for who in methods}
+    town_of = _town_getter(world_cfg, town_fn) if any(m != "logged" for m in actions) else None
+    from vidar_world.envs.imagine import resample_to_rig
+
+    for s in range(0, len(clips), batch_size):
+        chunk = clips[s : s + batch_size]
+        acts, truth = [], []  # per (mode, clip), mode-major: one batched model call for the whole chunk
+        for mode in actions:
+            for c in chunk:
+                if mode == "logged":
+                    a = np.asarray(c.future_actions, np.float32)
+                    fp, fv = c.future_points, c.future_valid
+                else:
+                    a = counterfactual_actions(c, mode)
+                    fp, fv = town_of(c).true_future(c, a)
+                acts.append(a)
+                truth.append([truth_on_rig(fp[t], fv[t], rig) for t in range(F)])
+        pred_pts, pred_val = imagine_on_rig(model, rig, list(chunk) * len(actions), np.stack(acts))
+        for k, (a, tr) in enumerate(zip(acts, truth)):
+            mode, c = actions[k // len(chunk)], chunk[k % len(chunk)]
+            copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], a, c.lidar_to_ego)
+            gd, ghit = baselines.ground_plane_depth(dirs, float(c.lidar_to_ego[2, 3]))
+            ground = dirs * gd[:, None]
+            for t in range(F):
+                tp, tv, res = tr[t]
+                rows[f"ViDAR, {mode}"].add(t, pred_pts[k, t], pred_val[k, t], tp, tv, grid, res)
+                cp, cv = resample_to_rig(copies[t], np.ones(len(copies[t]), bool), rig)
+                rows[f"LiDAR copy, {mode}"].add(t, cp, cv, tp, tv, grid, res)
+                rows[f"Ground-plane prior, {mode}"].add(t, ground, ghit, tp, tv, grid, res)
+        if progress:
+            progress.update(len(chunk))
+    return {name: r.summary() for name, r in rows.items()}
+
+
 # ---------------------------------------------------------------------------- report
 
 
@@ -240,7 +424,29 @@ def _fmt(v, nd=2):
 def markdown_table(results: dict) -> str:
     F = results["num_future"]
     hz = [f"{0.5 * (t + 1):.1f}s" for t in range(F)]
-    lines = [
+    lines = []
+    if results.get("simulator"):
+        lines += [
+            "## Simulator: what ViDAR-Imagine-v0 returns (leads)", "",
+            "The model's occupancy read out along the LiDAR rig's own rays (all beams x azimuths), with the model's "
+            "own decision of which rays return, scored against the true sweep on the same rays. Chamfer distance "
+            "(m^2, squared, lower is better; both clouds cropped to the forecast volume) per future horizon; return "
+            "precision / recall per rig ray (a ray returns where it is valid inside the forecast volume), pooled over "
+            f"clips and horizons. {results.get('simulator_clips', results['num_clips'])} test clips per history; "
+            "left / right: turns that were never driven, against the world's ray-cast truth for them.",
+            "",
+            "| History | Method | Actions | " + " | ".join(hz) + " | Precision | Recall |",
+            "|---|---|---|" + "---|" * F + "---|---|",
+        ]
+        for hist, rows in results["simulator"].items():
+            for name, r in rows.items():
+                who, acts = name.rsplit(", ", 1) if ", " in name else (name, "")
+                lines.append(f"| {hist} | {who} | {acts} | " + " | ".join(_fmt(v) for v in r["cd"])
+                             + f" | {_fmt(r.get('precision_all'), 3)} | {_fmt(r.get('recall_all'), 3)} |")
+        lines += ["", "## Paper protocol: read out along the true future rays", ""]
+    lines += [
+        "Every method forecasts along the ground-truth rays (it is told which rays return and where they point), "
+        "as in the paper; for comparison with the literature, not what a simulator can do. "
         f"Chamfer distance (m^2, squared, lower is better) per future horizon; ray depth L1 (m) and AbsRel "
         f"averaged over the horizons. {results['num_clips']} test clips per history, SynthTown test towns.",
         "",
@@ -265,29 +471,46 @@ def markdown_table(results: dict) -> str:
 
 
 def plot_results(results: dict, path) -> None:
+    """CD vs horizon: the simulator table's curves on the top row (if any), the paper protocol's below."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     tables = results["tables"]
-    fig, axes = plt.subplots(1, len(tables) + (1 if results.get("counterfactual") else 0), figsize=(5.2 * (len(tables) + 1), 4), squeeze=False)
+    sim = results.get("simulator") or {}
+    ncols = max(len(tables) + (1 if results.get("counterfactual") else 0), len(sim), 1)
+    nrows = 2 if sim else 1
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 4 * nrows), squeeze=False)
+    for ax in axes.flat:
+        ax.set_visible(False)
     F = results["num_future"]
     x = 0.5 * np.arange(1, F + 1)
-    for ax, (hist, rows) in zip(axes[0], tables.items()):
+
+    def panel(ax, title):
+        ax.set_visible(True)
+        ax.set(title=title, xlabel="horizon (s)", ylabel="Chamfer distance (m$^2$)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+
+    for ax, (hist, rows) in zip(axes[0], sim.items()):
+        colors, styles = {}, {"logged": "-", "left": "--", "right": ":"}
+        for name, r in rows.items():
+            who, acts = name.rsplit(", ", 1) if ", " in name else (name, "")
+            c = colors.setdefault(who, f"C{len(colors)}")
+            ax.plot(x, r["cd"], marker="o", ms=3, color=c, ls=styles.get(acts, "-"), label=name)
+        panel(ax, f"simulator (rig rays), {hist} history")
+    paper = axes[-1]
+    for ax, (hist, rows) in zip(paper, tables.items()):
         for name, r in rows.items():
             if r is not None and name != "Zero error":
                 ax.plot(x, r["cd"], marker="o", label=name)
-        ax.set(title=f"{hist} history", xlabel="horizon (s)", ylabel="Chamfer distance (m$^2$)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        panel(ax, f"paper protocol (true rays), {hist} history")
     if results.get("counterfactual"):
-        ax = axes[0][-1]
+        ax = paper[len(tables)]
         for name, r in results["counterfactual"]["rows"].items():
             ax.plot(x, r["cd"], marker="o", label=name)
-        ax.set(title="counterfactual vs SynthTown truth", xlabel="horizon (s)", ylabel="Chamfer distance (m$^2$)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        panel(ax, "paper protocol: counterfactual vs SynthTown truth")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -331,6 +554,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--num-clips", type=int, default=32, help="test clips per history length")
     parser.add_argument("--histories", type=int, nargs="+", default=[2, 6], help="history frames (2 = 1 s, 6 = 3 s)")
     parser.add_argument("--counterfactual-clips", type=int, default=None, help="clips for the counterfactual rows (default: --num-clips; 0: skip)")
+    parser.add_argument("--simulator-clips", type=int, default=None,
+                        help="clips per history for the simulator table, the first of the test clips (default and at most: --num-clips; 0: skip)")
     parser.add_argument("--cache-dir", default=None, help="clip cache for the test split (default: render on the fly)")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--threads", type=int, default=None)
@@ -352,7 +577,13 @@ def run(args) -> int:
     grid = model.config.grid
     results = {"checkpoint": str(ckpt), "dvr_checkpoint": args.dvr_checkpoint, "num_clips": args.num_clips, "data": args.data, "tables": {}}
     n_cf = args.num_clips if args.counterfactual_clips is None else args.counterfactual_clips
-    total = args.num_clips * len(args.histories) + (n_cf if args.data == "synthtown" else 0)
+    n_sim = args.num_clips if getattr(args, "simulator_clips", None) is None else args.simulator_clips
+    n_sim = max(0, min(n_sim, args.num_clips))  # the simulator scores the first clips of the test split
+    # left / right turns need the world's truth for actions never driven: SynthTown only
+    sim_actions = SIMULATOR_ACTIONS if args.data == "synthtown" else ("logged",)
+    if n_sim > 0:
+        results["simulator"], results["simulator_clips"] = {}, n_sim
+    total = (args.num_clips + n_sim) * len(args.histories) + (n_cf if args.data == "synthtown" else 0)
     bar = tqdm(total=total, desc="evaluate", unit="clip", file=sys.stderr, dynamic_ncols=True)
     base_world = _world_of_checkpoint(ckpt, model)
     for H in args.histories:
@@ -364,6 +595,9 @@ def run(args) -> int:
         # H frames at 2 Hz: the paper (after 4D-Occ) names 2 frames "1 s" and 6 frames "3 s".
         label = f"{0.5 * H:g} s"
         results["tables"][label] = rows
+        if n_sim > 0:
+            results["simulator"][label] = evaluate_simulator(model, clips[:n_sim], wcfg, grid, sim_actions, bar,
+                                                             town_fn=getattr(ds, "town", None), batch_size=args.batch_size)
         if H == args.histories[0] and args.data == "synthtown" and n_cf > 0:
             cf_clips = clips[:n_cf]
             logged = rows["ViDAR (ours)"] if n_cf == len(clips) else evaluate_models({"ViDAR (ours)": model}, cf_clips, grid, args.batch_size)["ViDAR (ours)"]
