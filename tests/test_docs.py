@@ -1,0 +1,83 @@
+"""The front page stays short and the links of README.md and docs/*.md resolve.
+
+A relative Markdown link (`[text](path)`, `![alt](path)`, `[ref]: path`) must name a file
+or folder that exists, relative to the page that holds it; http(s) / mailto links and pure
+`#anchor` links are not checked, and `#anchor` is stripped from file links. Links inside
+code (fenced blocks, `inline code`) are not links.
+
+docs/performance.md and docs/fidelity.md are written in parallel with the rest of the
+manual: while one of them is absent, a link to it skips the check of its page (with a
+message) instead of failing it; every other missing target fails.
+"""
+import re
+from pathlib import Path
+from urllib.parse import unquote
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+MAX_README_LINES = 250
+PENDING = {ROOT / "docs" / "performance.md", ROOT / "docs" / "fidelity.md"}
+
+PAGES = [README] + sorted((ROOT / "docs").glob("*.md"))
+
+FENCE = re.compile(r"^ {0,3}(```|~~~).*?^ {0,3}\1[^\n]*$", re.S | re.M)
+INLINE_CODE = re.compile(r"(`+)(?:(?!\1).)+?\1", re.S)
+INLINE_LINK = re.compile(r"!?\[(?:[^\[\]]|\[[^\]]*\])*\]\(\s*(<[^>]*>|[^\s)]+)(?:\s+(?:\"[^\"]*\"|'[^']*'|\([^)]*\)))?\s*\)")
+REF_LINK = re.compile(r"^ {0,3}\[[^\]]+\]:\s*(<[^>]*>|\S+)", re.M)
+EXTERNAL = re.compile(r"^(?:[a-z][a-z0-9+.-]*:|//)", re.I)  # http:, https:, mailto:, ...
+
+
+def _links(text: str) -> list:
+    text = FENCE.sub("", text)
+    text = INLINE_CODE.sub("", text)
+    targets = [m.group(1) for m in INLINE_LINK.finditer(text)] + [m.group(1) for m in REF_LINK.finditer(text)]
+    return [t[1:-1] if t.startswith("<") and t.endswith(">") else t for t in targets]
+
+
+def _local_target(page: Path, link: str):
+    """-> the path a relative link names, or None for external and pure-anchor links."""
+    if not link or link.startswith("#") or EXTERNAL.match(link):
+        return None
+    path = unquote(link.split("#", 1)[0].split("?", 1)[0])
+    if not path:
+        return None
+    return (ROOT / path.lstrip("/")) if path.startswith("/") else (page.parent / path)
+
+
+def test_readme_is_short():
+    n = len(README.read_text(encoding="utf-8").splitlines())
+    assert n <= MAX_README_LINES, f"README.md has {n} lines; keep it at most {MAX_README_LINES} and move detail into docs/"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=[str(p.relative_to(ROOT)) for p in PAGES])
+def test_relative_links_resolve(page):
+    broken, pending = [], []
+    for link in _links(page.read_text(encoding="utf-8")):
+        target = _local_target(page, link)
+        if target is None or target.exists():
+            continue
+        (pending if target.resolve() in PENDING else broken).append(link)
+    assert not broken, f"{page.relative_to(ROOT)}: links to files that do not exist: {broken}"
+    if pending:
+        pytest.skip(f"{page.relative_to(ROOT)}: links to pages not written yet: {sorted(set(pending))}")
+
+
+def test_every_docs_page_is_linked_from_the_readme():
+    linked = {_local_target(README, link) for link in _links(README.read_text(encoding="utf-8"))}
+    linked = {p.resolve() for p in linked if p is not None}
+    missing = [str(p.relative_to(ROOT)) for p in sorted((ROOT / "docs").glob("*.md")) if p.resolve() not in linked]
+    assert not missing, f"docs pages the README does not link to: {missing}"
+
+
+def test_link_checker_itself(tmp_path):
+    text = (
+        "[a](docs/x.md#sec) ![img](pic.png \"title\") [web](https://example.org) [anchor](#top)\n"
+        "`[not](a-link.md)`\n```\n[nor](this.md)\n```\n[ref]: <ref target.md>\n"
+    )
+    assert _links(text) == ["docs/x.md#sec", "pic.png", "https://example.org", "#top", "ref target.md"]
+    page = tmp_path / "README.md"
+    assert _local_target(page, "#top") is None
+    assert _local_target(page, "https://example.org") is None
+    assert _local_target(page, "docs/x.md#sec") == tmp_path / "docs" / "x.md"
