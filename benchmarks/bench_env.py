@@ -1,6 +1,11 @@
 """Env steps per second: ViDAR-Imagine-v0 (batched, N = 1, 8, 64) vs SynthTown-v0 (true world), as a table.
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_env.py [--sizes 1 8 64] [--model shipped|cpu|tiny]
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_env.py --sizes 1 8 32 --baseline   # fused vs plain PyTorch
+
+`--baseline` adds, for every N, a row with the project's fused CPU kernels switched off
+(`VIDAR_FUSED=0`: `grid_sample` attention, sparse-matrix latent rendering and read-out),
+timed in the same process right after the fused row.
 
 Model: the shipped checkpoint when it exists (`--model shipped`, the default),
 else a randomly initialised preset (same cost: timing does not depend on the
@@ -90,6 +95,7 @@ def main(argv=None) -> int:
     p.add_argument("--beams", type=int, default=None)
     p.add_argument("--azimuths", type=int, default=None)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--baseline", action="store_true", help="also time each N with the fused kernels off (VIDAR_FUSED=0)")
     args = p.parse_args(argv)
 
     import vidar_world  # noqa: F401
@@ -124,6 +130,14 @@ def main(argv=None) -> int:
         r = bench_vector("ViDAR-Imagine-v0", n, steps, model=model, world_config=wc)
         rows.append(("ViDAR-Imagine-v0", n, r))
         print(f"  imagine N={n}: {r['steps_per_s']:.1f} steps/s", file=sys.stderr)
+        if args.baseline:
+            before = os.environ.get("VIDAR_FUSED")
+            os.environ["VIDAR_FUSED"] = "0"  # read at every call by vidar_world.model.fused.kernel()
+            try:
+                r = bench_vector("ViDAR-Imagine-v0", n, steps, model=model, world_config=wc)
+            finally:
+                os.environ.pop("VIDAR_FUSED") if before is None else os.environ.__setitem__("VIDAR_FUSED", before)
+            rows.append(("ViDAR-Imagine-v0, plain PyTorch (VIDAR_FUSED=0)", n, r))
     for n in (1, 8):
         if n in args.sizes:
             r = bench_vector("SynthTown-v0", n, max(4, args.truth_steps // n), world_config=wc)

@@ -22,7 +22,7 @@ import torch
 from vidar_world.clip import Clip, collate
 from vidar_world.geometry import EGO_MOTION_HIGH, ForecastGrid, apply_action
 
-from .readout import model_readout
+from .readout import model_readout, occupancy_offset
 from .core import (DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingEnv, Frame, as_world_config,
                    default_world_config)
 from .rewards import EgoFootprint, StepContext, footprint_indices, footprint_occupancy
@@ -240,7 +240,7 @@ class ImagineSimulator:
             self.state = type(state).cat([self.state, state]).index_select(torch.as_tensor(idx, device=self.device))
         logits = self.model.occupancy(state)
         points, _, valid = self.readout(logits)
-        prob = footprint_occupancy(logits, self.footprint)
+        prob = footprint_occupancy(logits - occupancy_offset(self.model), self.footprint)
         return Frame(points.cpu().numpy().astype(np.float32), valid.cpu().numpy().astype(bool),
                      (prob > self.collision_threshold).cpu().numpy(), prob.cpu().numpy().astype(np.float64), logits)
 
@@ -304,7 +304,8 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
     actions: `[K, T, 3]` physical ego-motions `(dx, dy, dyaw)` (tensor or array);
     directions: `[N, 3]` rig rays (default: the default `WorldConfig` rig).
     Returns a dict of tensors on the model's device:
-      points `[K, T, N, 3]`, valid `[K, T, N]` bool, logits `[K, T, Z, H, W]` (if return_logits),
+      points `[K, T, N, 3]`, valid `[K, T, N]` bool, logits `[K, T, Z, H, W]` (if return_logits; minus the
+      model's `occupancy_offset`, so that 0 means "as likely as no return" for every model),
       rewards `[K, T]`, collision `[K, T]` bool, collision_prob `[K, T]`.
     Rewards: `reward_fn(StepContext)` per (k, t) if given (ego_pose relative to "now"),
     else the default `ProgressReward` computed in batch. The decoder and head run under the
@@ -340,6 +341,7 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
         p, _, v = readout(logits)
         pts.append(p)
         val.append(v)
+        logits = logits - occupancy_offset(model)
         probs.append(footprint_occupancy(logits, fp))
         if return_logits:
             logs.append(logits)

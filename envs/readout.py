@@ -128,6 +128,13 @@ def model_readout(model, directions) -> RigReadout:
     return rig_readout(directions, cfg.grid, cfg.ray_step, model.readout_threshold(), device, cfg.readout_window)
 
 
+def occupancy_offset(model) -> float:
+    """What a voxel's logit is compared with to call it occupied: the model's learned null logit
+    ("no return inside the volume", the competitor in every ray's softmax) where it has one, else 0
+    (v1: `sigmoid(logit) > 0.5`). The env's collision probability is `sigmoid(logit - offset)`."""
+    return float(model.null.detach()) if getattr(model.config, "null_logit", False) else 0.0
+
+
 def rig_readout(directions, grid: ForecastGrid, step: float = 1.0, min_logit: float | None = None,
                 device="cpu", window: int = 0) -> RigReadout:
     """A cached `RigReadout` (one per rig, grid, step, threshold, window and device in this process; LRU of 4)."""

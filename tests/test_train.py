@@ -104,3 +104,52 @@ def test_extend_schedule_on_resume(tmp_path):
     assert ck["extra"]["schedule_changes"] == [[2, 4, 6]]
     with pytest.raises(ValueError, match="steps"):  # never shorter than the step already reached
         T.train(tiny(steps=5), tmp_path, resume=True, extend_schedule=True, progress=False)
+
+
+def test_training_into_an_existing_run_without_resume_is_refused(tmp_path):
+    cfg = tiny(steps=2, ckpt_every=1)
+    T.train(cfg, tmp_path, progress=False)
+    before = (tmp_path / "log.jsonl").read_text(), (tmp_path / "last.pt").read_bytes()
+    with pytest.raises(FileExistsError, match="--resume"):
+        T.train(cfg, tmp_path, progress=False)
+    assert ((tmp_path / "log.jsonl").read_text(), (tmp_path / "last.pt").read_bytes()) == before  # nothing lost
+
+
+def test_divergence_stops_before_stepping_or_saving(tmp_path, monkeypatch):
+    cfg = tiny(steps=4, ckpt_every=1)
+    T.train(cfg, tmp_path, max_steps=2, progress=False)
+    good = torch.load(tmp_path / "last.pt", weights_only=True)
+    forward = T._LossModule.forward
+
+    def blow_up(self, *a, **k):  # a blow-up: the loss of step 3 is NaN
+        loss, stats = forward(self, *a, **k)
+        return loss * float("nan"), stats
+
+    monkeypatch.setattr(T._LossModule, "forward", blow_up)
+    with pytest.raises(T.TrainingDiverged, match="diverged at step 3"):
+        T.train(cfg, tmp_path, resume=True, progress=False)
+    after = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert after["step"] == good["step"] == 2
+    assert all(torch.equal(after["model"][k], good["model"][k]) for k in good["model"])
+
+
+def test_resume_drops_a_torn_last_log_line_and_names_a_bad_one(tmp_path):
+    cfg = tiny(steps=3, ckpt_every=1)
+    T.train(cfg, tmp_path, max_steps=2, progress=False)
+    log = tmp_path / "log.jsonl"
+    log.write_text(log.read_text() + '{"step": 3, "lo')  # killed mid-write
+    res = T.train(cfg, tmp_path, resume=True, progress=False)
+    assert res.finished
+    assert [json.loads(l)["step"] for l in log.read_text().splitlines()][-1] == 3
+    log.write_text('{"step": 1}\nnot json\n{"step": 2}\n')
+    with pytest.raises(ValueError, match=r"log.jsonl: line 2"):
+        T._truncate_log(log, 2)
+
+
+@pytest.mark.parametrize("pair, match", [("steps=abc", "steps must be an integer"),
+                                         ("batch_size=1.5", "batch_size must be an integer"),
+                                         ("lr=Infinity", "lr must be a positive finite"),
+                                         ("stepz=3", "not a TrainConfig field")])
+def test_bad_overrides_name_the_field(pair, match):
+    with pytest.raises(ValueError, match=match):
+        T.apply_overrides(T.get_preset("tiny"), [pair])

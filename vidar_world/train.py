@@ -72,12 +72,18 @@ class TrainConfig:
     min_history: int = 0
 
     def __post_init__(self):
+        for name in ("train_clips", "val_clips", "batch_size", "steps", "num_train_futures", "ckpt_every", "log_every",
+                     "warmup_steps", "val_every", "num_workers", "seed", "min_history"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ValueError(f"TrainConfig.{name} must be an integer, got {v!r}")
         for name in ("train_clips", "val_clips", "batch_size", "steps", "num_train_futures", "ckpt_every", "log_every"):
-            if int(getattr(self, name)) <= 0:
+            if getattr(self, name) <= 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
         for name in ("lr", "grad_clip"):
-            if not float(getattr(self, name)) > 0:
-                raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not v > 0:
+                raise ValueError(f"TrainConfig.{name} must be a positive finite number, got {v!r}")
         if self.min_history < 0:
             raise ValueError(f"TrainConfig.min_history must be >= 0, got {self.min_history}")
         if self.precision not in PRECISIONS:
@@ -103,6 +109,13 @@ PRESETS: dict[str, TrainConfig] = {
     "cpu-dvr": TrainConfig(name="cpu-dvr", model="cpu", model_overrides={"loss": "dvr"}, train_clips=1536,
                            val_clips=8, batch_size=2, steps=1000, warmup_steps=15, val_every=0, ckpt_every=25,
                            num_workers=1),
+    # The v2 shipped checkpoint (docs/fidelity.md): the v1 model with the recipe the matched short runs
+    # kept, trained on random 2-6-frame histories of 6-frame clips, soft-argmax read-out (window 2).
+    "cpu-v2": TrainConfig(name="cpu-v2", model="cpu", cache_dir="cache/synthtown",
+                          model_overrides={"null_logit": True, "ray_sampling": "voxel", "current_frame_weight": 1.0,
+                                           "decoder_residual": True, "readout_window": 2},
+                          world_overrides={"num_history": 6}, min_history=2, train_clips=1536, val_clips=8,
+                          batch_size=2, steps=3600, warmup_steps=100, val_every=0, ckpt_every=50, num_workers=1),
     # One GPU (or torchrun over several): larger model, more data, paper-like schedule.
     "gpu": TrainConfig(name="gpu", model="gpu", cache_dir="cache/synthtown-gpu", train_clips=24000, val_clips=64,
                        batch_size=8, steps=60000, warmup_steps=500, val_every=2000, ckpt_every=500, log_every=50,
@@ -340,6 +353,8 @@ def train(
         device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
     dev = torch.device(device)
     if dev.type == "cuda":
+        if dev.index is None:  # "--device cuda": the current CUDA device
+            dev = torch.device("cuda", torch.cuda.current_device())
         torch.cuda.set_device(dev)
 
     mcfg = model_config(cfg)
@@ -372,6 +387,10 @@ def train(
             schedule_changes.append([start, int(old.get("steps")), int(cfg.steps)])
     elif resume and rank == 0:
         print(f"--resume: no checkpoint at {ckpt_path}, starting from step 0", file=sys.stderr)
+    if not resume and rank == 0 and (ckpt_path.exists() or (out / "log.jsonl").exists()):
+        # Starting over would empty log.jsonl now and overwrite last.pt at the first checkpoint.
+        raise FileExistsError(f"{out} already holds a run (last.pt / log.jsonl): add --resume to continue it, "
+                              f"or pass another --out (or move {out} aside) to start a new one")
 
     amp_dtype = resolve_precision(cfg.precision, dev)
     net = _LossModule(model, cfg.num_train_futures)
@@ -424,6 +443,12 @@ def train(
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            if not (torch.isfinite(loss.detach()) and torch.isfinite(gnorm)):
+                # Diverged: the optimizer step would write NaNs into the weights and the next checkpoint
+                # over last.pt. Stop before either; last.pt keeps the last good step.
+                raise TrainingDiverged(f"training diverged at step {step + 1}: loss {float(loss.detach())}, "
+                                       f"grad norm {float(gnorm)}; {ckpt_path} still holds the last checkpoint "
+                                       f"(lower lr, then --resume)")
             opt.step()
             sched.step()
             step += 1
@@ -480,11 +505,29 @@ def train(
     return RunResult(step=step, finished=step >= cfg.steps, losses=losses, wall_s=time.time() - t_start, out=out)
 
 
+class TrainingDiverged(FloatingPointError):
+    """Non-finite loss or gradient norm: training stopped without stepping or saving."""
+
+
 def _truncate_log(path: Path, start: int) -> None:
-    """On resume, drop log lines of steps after the checkpoint (they will be recomputed)."""
+    """On resume, drop log lines of steps after the checkpoint (they will be recomputed).
+
+    A torn last line (a kill during a write) is dropped with a note; a bad line elsewhere is an
+    error that names the file and the line."""
     if not path.is_file():
         return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= start]
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    keep = []
+    for i, ln in enumerate(lines):
+        try:
+            rec = json.loads(ln)
+        except json.JSONDecodeError as e:
+            if i == len(lines) - 1:
+                print(f"note: {path}: dropped a torn last line (a write was interrupted)", file=sys.stderr)
+                break
+            raise ValueError(f"{path}: line {i + 1} is not JSON ({e.msg}); fix or remove it to resume") from None
+        if rec.get("step", 0) <= start:
+            keep.append(ln)
     path.write_text("".join(ln + "\n" for ln in keep))
 
 
@@ -532,6 +575,8 @@ def apply_overrides(cfg: TrainConfig, pairs: list[str]) -> TrainConfig:
         if "=" not in p:
             raise ValueError(f"--set expects KEY=VALUE, got {p!r}")
         k, v = p.split("=", 1)
+        if k.strip() not in d:
+            raise ValueError(f"--set {k.strip()}: not a TrainConfig field; known: {', '.join(sorted(d))}")
         d[k.strip()] = _parse_value(v)
     return from_dict(TrainConfig, d)
 
@@ -555,6 +600,8 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
     cfg = get_preset(args.config)
     if args.data:
         cfg = dataclasses.replace(cfg, data=args.data)
@@ -566,8 +613,13 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out or f"runs/{cfg.name}")
-    res = train(cfg, out, resume=args.resume, max_minutes=args.max_minutes, max_steps=args.max_steps,
-                device=args.device, progress=not args.no_progress, snapshot_at=tuple(args.snapshot_at), extend_schedule=args.extend_schedule)
+    try:
+        res = train(cfg, out, resume=args.resume, max_minutes=args.max_minutes, max_steps=args.max_steps,
+                    device=args.device, progress=not args.no_progress, snapshot_at=tuple(args.snapshot_at),
+                    extend_schedule=args.extend_schedule)
+    except (TrainingDiverged, FileExistsError) as e:
+        print(f"vidar-world train: {e}", file=sys.stderr)
+        return 1
     if int(os.environ.get("RANK", "0")) == 0:
         state = "finished" if res.finished else "stopped (resume with --resume)"
         last = f", last loss {res.losses[-1][1]:.4f}" if res.losses else ""
