@@ -206,10 +206,13 @@ def test_simulator_perfect_stand_in_scores_zero(tiny_setup, synthtown_clips, mon
     wcfg, ds, clips = synthtown_clips
     towns = {}
 
-    def oracle(model, rig, cl, actions):
+    def oracle(model, rig, cl, actions, return_collisions=False):
         out = [towns.setdefault(c.meta["town_seed"], SynthTown(c.meta["town_seed"], wcfg)).true_future(c, a)
                for c, a in zip(cl, actions)]
-        return np.stack([p for p, _ in out]), np.stack([v for _, v in out])
+        pts, val = np.stack([p for p, _ in out]), np.stack([v for _, v in out])
+        col = np.zeros(pts.shape[:2], bool)
+        col[0, -1] = True  # the first rollout "collides" at its last step
+        return (pts, val, col) if return_collisions else (pts, val)
 
     monkeypatch.setattr(E, "imagine_on_rig", oracle)
     rows = E.evaluate_simulator(model, clips, wcfg, mcfg.grid, town_fn=ds.town, batch_size=2)
@@ -218,6 +221,7 @@ def test_simulator_perfect_stand_in_scores_zero(tiny_setup, synthtown_clips, mon
         r = rows[f"ViDAR, {mode}"]
         assert r["frames"] == len(clips) and r["cd"] == [0.0] * F, (mode, r["cd"])
         assert r["precision_all"] == 1.0 and r["recall_all"] == 1.0 and min(r["true_returns"]) > 0
+        assert r["episodes"] == len(clips) and r["predicted_collision_episodes"] == (1 if mode == "logged" else 0)
         for who in ("LiDAR copy", "Ground-plane prior"):
             assert min(rows[f"{who}, {mode}"]["cd"]) > 0.1
     # batching pairs every clip with its own actions, truth and baselines: the same rows clip by clip

@@ -284,12 +284,13 @@ def truth_on_rig(points, valid, rig) -> tuple[np.ndarray, np.ndarray, bool]:
 
 
 @torch.no_grad()
-def imagine_on_rig(model, rig, clips: list, actions) -> tuple[np.ndarray, np.ndarray]:
+def imagine_on_rig(model, rig, clips: list, actions, return_collisions: bool = False):
     """What `ViDAR-Imagine-v0` returns for `clips` driven by `actions [B, F, 3]` (physical ego-motions).
 
     Runs the env's own `ImagineSimulator` with B rows (its reset encodes the histories, each step is one
     decoder step, the occupancy head and the env's rig read-out with the model's return decision), so
-    evaluation and env cannot drift apart. Returns `(points [B, F, N, 3], valid [B, F, N])` numpy.
+    evaluation and env cannot drift apart. Returns `(points [B, F, N, 3], valid [B, F, N])` numpy, and
+    the env's predicted collisions `[B, F]` bool as a third item with `return_collisions`.
     """
     from vidar_world.envs.imagine import ImagineSimulator
 
@@ -300,12 +301,14 @@ def imagine_on_rig(model, rig, clips: list, actions) -> tuple[np.ndarray, np.nda
     sim = ImagineSimulator(model, rig, B, rig.lidar_to_ego)
     rows = np.arange(B)
     sim.start(rows, [sim.prepare_history(c) for c in clips], [None] * B)
-    pts, val = [], []
+    pts, val, col = [], [], []
     for t in range(F):
         frame = sim.advance(rows, a[:, t])
         pts.append(frame.points)
         val.append(frame.valid)
-    return np.stack(pts, 1), np.stack(val, 1)
+        col.append(np.asarray(frame.collision, bool))
+    out = (np.stack(pts, 1), np.stack(val, 1))
+    return out + (np.stack(col, 1),) if return_collisions else out
 
 
 def ray_return_counts(pred_points, pred_valid, true_points, true_valid, grid) -> tuple[int, int, int]:
@@ -333,6 +336,7 @@ class _SimScores:
         self.hits, self.pred, self.true = np.zeros(F, np.int64), np.zeros(F, np.int64), np.zeros(F, np.int64)
         self.empty = 0
         self.resampled = 0
+        self.episodes = self.collided = 0  # rollouts, and those with a predicted collision (model rows only)
 
     def add(self, t: int, pred_points, pred_valid, true_points, true_valid, grid, resampled: bool = False):
         pv, tv = _returns(pred_points, pred_valid, grid), _returns(true_points, true_valid, grid)
@@ -354,7 +358,8 @@ class _SimScores:
                "precision_all": ratio(self.hits.sum(), self.pred.sum()),
                "recall_all": ratio(self.hits.sum(), self.true.sum()),
                "hits": self.hits.tolist(), "predicted_returns": self.pred.tolist(), "true_returns": self.true.tolist(),
-               "truth_resampled_frames": self.resampled}
+               "truth_resampled_frames": self.resampled,
+               "predicted_collision_episodes": self.collided, "episodes": self.episodes}
         out["cd_mean"] = mean(out["cd"])
         return out
 
@@ -397,9 +402,12 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
                     fp, fv = town_of(c).true_future(c, a)
                 acts.append(a)
                 truth.append([truth_on_rig(fp[t], fv[t], rig) for t in range(F)])
-        pred_pts, pred_val = imagine_on_rig(model, rig, list(chunk) * len(actions), np.stack(acts))
+        pred_pts, pred_val, pred_col = imagine_on_rig(model, rig, list(chunk) * len(actions), np.stack(acts),
+                                                      return_collisions=True)
         for k, (a, tr) in enumerate(zip(acts, truth)):
             mode, c = actions[k // len(chunk)], chunk[k % len(chunk)]
+            rows[f"ViDAR, {mode}"].episodes += 1
+            rows[f"ViDAR, {mode}"].collided += int(pred_col[k].any())  # the env would end this episode
             copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], a, c.lidar_to_ego)
             gd, ghit = baselines.ground_plane_depth(dirs, float(c.lidar_to_ego[2, 3]))
             ground = dirs * gd[:, None]
@@ -433,16 +441,19 @@ def markdown_table(results: dict) -> str:
             "(m^2, squared, lower is better; both clouds cropped to the forecast volume) per future horizon; return "
             "precision / recall per rig ray (a ray returns where it is valid inside the forecast volume), pooled over "
             f"clips and horizons. {results.get('simulator_clips', results['num_clips'])} test clips per history; "
-            "left / right: turns that were never driven, against the world's ray-cast truth for them.",
+            "left / right: turns that were never driven, against the world's ray-cast truth for them. Predicted "
+            "collisions: rollouts in which the env's collision check (occupancy in the ego footprint) fires, which "
+            "would end an imagined episode; the logged drives themselves do not collide.",
             "",
-            "| History | Method | Actions | " + " | ".join(hz) + " | Precision | Recall |",
-            "|---|---|---|" + "---|" * F + "---|---|",
+            "| History | Method | Actions | " + " | ".join(hz) + " | Precision | Recall | Predicted collisions |",
+            "|---|---|---|" + "---|" * F + "---|---|---|",
         ]
         for hist, rows in results["simulator"].items():
             for name, r in rows.items():
                 who, acts = name.rsplit(", ", 1) if ", " in name else (name, "")
+                col = f"{r['predicted_collision_episodes']} / {r['episodes']}" if r.get("episodes") else "-"
                 lines.append(f"| {hist} | {who} | {acts} | " + " | ".join(_fmt(v) for v in r["cd"])
-                             + f" | {_fmt(r.get('precision_all'), 3)} | {_fmt(r.get('recall_all'), 3)} |")
+                             + f" | {_fmt(r.get('precision_all'), 3)} | {_fmt(r.get('recall_all'), 3)} | {col} |")
         lines += ["", "## Paper protocol: read out along the true future rays", ""]
     lines += [
         "Every method forecasts along the ground-truth rays (it is told which rays return and where they point), "
