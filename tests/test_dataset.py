@@ -109,8 +109,13 @@ def test_make_cache_and_world_demo_commands(tmp_path, capsys):
     for name in ("synthtown_seed1_clip0.png", "synthtown_seed1_map.png"):
         png = tmp_path / "d" / name
         assert png.exists() and png.read_bytes()[:4] == b"\x89PNG"
+    capsys.readouterr()
+    # a bad config: one line on stderr and exit 2 (cli.py); the traceback with --debug
+    assert cli.main(["make-cache", "--num-clips", "1", "--cache-dir", str(tmp_path), "--config", '{"camera": {"hight": 3}}']) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("vidar-world: error:") and "unknown" in err and "hight" in err and len(err.strip().splitlines()) == 1
     with pytest.raises(ValueError, match="unknown"):
-        cli.main(["make-cache", "--num-clips", "1", "--cache-dir", str(tmp_path), "--config", '{"camera": {"hight": 3}}'])
+        cli.main(["--debug", "make-cache", "--num-clips", "1", "--cache-dir", str(tmp_path), "--config", '{"camera": {"hight": 3}}'])
 
 
 def test_benchmark_script_runs(tmp_path):

@@ -20,20 +20,26 @@ from __future__ import annotations
 import dataclasses
 import os
 import random
+import re
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from vidar_world.atomic import make_temp
 from vidar_world.config_utils import from_dict, to_dict
 
 FORMAT = "vidar-world-checkpoint"
 VERSION = 1
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "vidar_default.pt"
 _REQUIRED = ("format", "version", "step", "model_config", "model")
+# ModelConfig keys added after the v1 checkpoints (vidar_world/assets/*.pt were written without them) whose
+# defaults reproduce v1 behaviour: a checkpoint may lack these. Any other missing key is an error, never a
+# silent default. A new ModelConfig field belongs here only if its default keeps the old checkpoints' model.
+POST_V1_MODEL_KEYS = frozenset({"null_logit", "ray_sampling", "ray_voxel", "current_frame_weight", "decoder_residual",
+                                "readout_window"})
 
 
 def rng_state() -> dict[str, Any]:
@@ -101,7 +107,8 @@ def save_checkpoint(
         "rng": rng_state() if rng else None,
         "extra": dict(extra or {}),
     }
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    # temp file `.<name>.<pid>.<random>.tmp`, umask mode; orphans of killed writes of this target are removed
+    fd, tmp = make_temp(path, ".tmp", legacy=(rf"\.{re.escape(path.name)}\.[a-z0-9_]{{8}}\.tmp",))
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(payload, f)
@@ -121,12 +128,41 @@ def _model_config_cls():
     return ModelConfig
 
 
-def load_checkpoint(path, *, config_cls=None, map_location="cpu") -> dict[str, Any]:
+def _missing_config_keys(cls, data: dict, optional=frozenset(), where: str = "") -> list[str]:
+    """Fields of dataclass `cls` (recursing into nested dataclass fields given as dicts) absent from `data`."""
+    missing = []
+    for f in dataclasses.fields(cls):
+        name = f"{where}{f.name}"
+        if f.name not in data:
+            if f.name not in optional:
+                missing.append(name)
+            continue
+        sub = f.type if dataclasses.is_dataclass(f.type) else (
+            type(f.default_factory()) if f.default_factory is not dataclasses.MISSING else None)
+        if isinstance(data[f.name], dict) and sub is not None and dataclasses.is_dataclass(sub):
+            missing += _missing_config_keys(sub, data[f.name], frozenset(), f"{name}.")
+    return missing
+
+
+def check_finite_weights(state: dict, where: str) -> None:
+    """`ValueError` naming the first floating tensor of `state` with a NaN or infinite value."""
+    for name, t in state.items():
+        if isinstance(t, torch.Tensor) and (t.is_floating_point() or t.is_complex()) and not torch.isfinite(t).all():
+            bad = int((~torch.isfinite(t)).sum())
+            kinds = [k for k, m in (("NaN", torch.isnan(t)), ("inf", torch.isinf(t))) if bool(m.any())]
+            raise ValueError(
+                f"{where}: non-finite weights: {name!r} has {bad} of {t.numel()} values {' and '.join(kinds)} "
+                "(a diverged training run?); load an earlier checkpoint (e.g. a step<N>.pt snapshot) or retrain")
+
+
+def load_checkpoint(path, *, config_cls=None, map_location="cpu", allow_nonfinite: bool = False) -> dict[str, Any]:
     """Read and validate a checkpoint. Returns the dict of the module docstring with
     `"model_config"` rebuilt as a `config_cls` dataclass (default `ModelConfig`).
 
     Raises `FileNotFoundError` if missing, `ValueError` if the file is corrupt, not a
-    vidar-world checkpoint, from a newer format, or its config does not fit `config_cls`.
+    vidar-world checkpoint, from a newer format, has no model_config or one that lacks keys
+    (other than `POST_V1_MODEL_KEYS`) or does not fit `config_cls`, or (unless
+    `allow_nonfinite`) holds NaN / infinite model weights.
     """
     path = Path(path)
     if not path.is_file():
@@ -143,10 +179,23 @@ def load_checkpoint(path, *, config_cls=None, map_location="cpu") -> dict[str, A
     if int(ckpt["version"]) > VERSION:
         raise ValueError(f"checkpoint {path} has format version {ckpt['version']}; this vidar-world reads up to {VERSION}")
     cls = config_cls or _model_config_cls()
+    mc = ckpt["model_config"]
+    if mc is None:
+        raise ValueError(f"checkpoint {path} has no model_config (None): the model it holds cannot be rebuilt")
+    if not isinstance(mc, dict):
+        raise ValueError(f"checkpoint {path}: model_config must be a dict, got {type(mc).__name__}")
+    missing = _missing_config_keys(cls, mc, POST_V1_MODEL_KEYS if cls is _model_config_cls() else frozenset())
+    if missing:
+        raise ValueError(f"checkpoint {path}: model_config is missing key(s) {missing}; refusing to fill them with "
+                         f"this version's defaults (they may not be the ones the weights were trained with); a key added "
+                         f"to ModelConfig after this checkpoint, whose default keeps the old model, belongs in "
+                         f"vidar_world.checkpoints.POST_V1_MODEL_KEYS")
     try:
-        ckpt["model_config"] = from_dict(cls, ckpt["model_config"])
+        ckpt["model_config"] = from_dict(cls, mc)
     except (ValueError, TypeError) as e:
         raise ValueError(f"checkpoint {path}: its model config does not fit this version's {cls.__name__}: {e}") from e
+    if not allow_nonfinite:
+        check_finite_weights(ckpt["model"], f"checkpoint {path}")
     return ckpt
 
 
@@ -186,8 +235,24 @@ def load_pretrained(path=None, device="cpu"):
     return load_model(path, device)
 
 
+def _same_file(a: Path, b: Path) -> bool:
+    if os.path.exists(a) and os.path.exists(b):
+        return os.path.samefile(a, b)
+    return a.resolve() == b.resolve()
+
+
 def export_weights(src, dst, half: bool = True) -> Path:
-    """Strip a training checkpoint down to config + weights (fp16 by default) for shipping."""
+    """Strip a training checkpoint down to config + weights (fp16 by default) for shipping.
+
+    `ValueError` when `dst` is `src` (same path, another spelling, a link to it): the export
+    would replace the training checkpoint and lose its optimizer, scheduler and RNG state.
+    """
+    src, dst = Path(src), Path(dst)
+    if _same_file(src, dst):
+        other = src.with_name(f"{src.stem}-weights{src.suffix or '.pt'}")
+        raise ValueError(f"export: {dst} is the same file as {src}; exporting over it would replace the training "
+                         f"checkpoint (optimizer, scheduler and RNG state lost). Write to another file: "
+                         f"python -m vidar_world.checkpoints export {src} {other}")
     ckpt = load_checkpoint(src)
     return save_checkpoint(
         dst,
@@ -205,7 +270,11 @@ def _main(argv: list[str]) -> int:
     if len(argv) != 3 or argv[0] != "export":
         print("usage: python -m vidar_world.checkpoints export SRC.pt DST.pt", file=sys.stderr)
         return 2
-    out = export_weights(argv[1], argv[2])
+    try:
+        out = export_weights(argv[1], argv[2])
+    except (ValueError, FileNotFoundError) as e:
+        print(f"vidar_world.checkpoints: error: {e}", file=sys.stderr)
+        return 2
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
     return 0
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 import zipfile
 from pathlib import Path
@@ -22,6 +21,7 @@ from typing import Callable
 
 import numpy as np
 
+from vidar_world.atomic import make_temp
 from vidar_world.clip import Clip
 from vidar_world.config_utils import from_dict, to_dict
 from vidar_world.world.config import WorldConfig
@@ -48,7 +48,9 @@ def save_clip(path: str | os.PathLike, clip: Clip, stamp: dict) -> None:
     arrays = {k: getattr(clip, k) for k in _ARRAYS}
     arrays["meta_json"] = np.array(json.dumps(clip.meta, sort_keys=True))
     arrays["stamp_json"] = np.array(json.dumps(stamp, sort_keys=True))
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
+    # `.<name>.<pid>.<random>.tmp.npz` with the umask's mode; orphans of killed writes of this clip (and of
+    # the older naming `tmp<random>.tmp.npz`, after an hour) are removed first (vidar_world.atomic)
+    fd, tmp = make_temp(path, ".tmp.npz", legacy=(r"tmp[a-z0-9_]{8}\.tmp\.npz",))
     os.close(fd)
     try:
         np.savez_compressed(tmp, **arrays)

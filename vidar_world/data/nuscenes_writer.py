@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import time
 from dataclasses import dataclass
 
@@ -29,12 +28,33 @@ from PIL import Image
 
 from vidar_world.clip import CAMERA_NAMES, NUM_CAMERAS, Clip
 from vidar_world.data.nuscenes import LIDAR_CHANNEL, NUSCENES_LIDAR_AXES, PIXEL_CENTER_SHIFT, matrix_to_quaternion
+from vidar_world.data.sources import VERSION_RE
 from vidar_world.geometry import KEYFRAME_DT
 
 DEFAULT_VERSION = "v1.0-synthtown-mini"
 BASE_TIMESTAMP_US = 1_600_000_000_000_000  # 2020-09-13: nuScenes-like Unix microseconds
 DEFAULT_FRAMES = 16  # keyframes per exported scene (8 s): room for 6 history + 6 future frames, as evaluate's longest
 EMPTY_TABLES = ("category", "attribute", "visibility", "instance", "sample_annotation")
+TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log", "map")  # with records
+
+
+def version_files() -> list[str]:
+    """The files the writer puts in `<root>/<version>/`: all `--overwrite` ever removes there."""
+    return [f"{n}.json" for n in TABLES + EMPTY_TABLES] + ["splits.json"]
+
+
+def check_version(version) -> str:
+    """A version folder name like `v1.0-mini` (`sources.VERSION_RE`), else ValueError.
+
+    One plain folder name: no path separator, no `.` / `..`, not empty, so that
+    `<root>/<version>` is always a child of the root (and `nuscenes:/root:<version>` can name it).
+    """
+    ok = isinstance(version, str) and VERSION_RE.fullmatch(version) is not None and \
+        "/" not in version and (os.altsep is None or os.altsep not in version) and ".." not in version
+    if not ok:
+        raise ValueError(f"--version must be one folder name like 'v1.0-mini' or {DEFAULT_VERSION!r} "
+                         f"(v<major>.<minor>-<name>; letters, digits, '_', '-', '.'; no path), got {version!r}")
+    return version
 
 
 def token(*parts) -> str:
@@ -115,21 +135,30 @@ def _transform_record(T: np.ndarray) -> dict:
 class NuScenesWriter:
     """Accumulates scenes under `root`; `close()` writes the tables. Use as a context manager.
 
-    Refuses to write into an existing `<root>/<version>` unless `overwrite=True`
-    (then that folder is replaced; files under `samples/` of scenes with the
-    same names and timestamps are overwritten, any others are left in place).
+    `version` must be a plain version folder name (`check_version`). Refuses to
+    write into an existing `<root>/<version>` unless `overwrite=True`; then the
+    writer's own tables there (`version_files()`) are replaced, each atomically
+    by `close()`, and nothing else is removed:
+    other files in that folder, other versions, `maps/` and the `samples/` of
+    other scenes are left in place (files under `samples/` of scenes with the
+    same names and timestamps are overwritten).
     """
 
     def __init__(self, root: str, version: str = DEFAULT_VERSION, jpeg_quality: int = 95, overwrite: bool = False):
         if not 1 <= int(jpeg_quality) <= 100:
             raise ValueError(f"NuScenesWriter: jpeg_quality must be in [1, 100], got {jpeg_quality}")
+        check_version(version)
         self.root, self.version, self.quality = os.path.abspath(root), version, int(jpeg_quality)
         self.vdir = os.path.join(self.root, version)
-        if os.path.exists(self.vdir):
+        if os.path.lexists(self.vdir):
+            if not os.path.isdir(self.vdir) or os.path.islink(self.vdir):
+                raise FileExistsError(f"NuScenesWriter: {self.vdir} exists and is not a folder (or is a link); "
+                                      "move it away or pick another --version")
             if not overwrite:
                 raise FileExistsError(f"NuScenesWriter: {self.vdir} already exists; pass overwrite=True (--overwrite) to replace it")
-            shutil.rmtree(self.vdir)
-        self.tables: dict[str, list] = {n: [] for n in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log", "map")}
+            # nothing is removed: close() replaces each of version_files() atomically, so until then the old
+            # version stays readable, and files there that are not the writer's are never touched
+        self.tables: dict[str, list] = {n: [] for n in TABLES}
         self.splits: dict[str, list[str]] = {}
         self._calibs: set[str] = set()
         for ch in CAMERA_NAMES + (LIDAR_CHANNEL,):
@@ -226,14 +255,14 @@ class NuScenesWriter:
             "token": token("map", self.version), "log_tokens": [r["token"] for r in self.tables["log"]],
             "category": "semantic_prior", "filename": map_file,
         }]
-        out = dict(self.tables, **{n: [] for n in EMPTY_TABLES})
+        out = {f"{n}.json": r for n, r in dict(self.tables, **{n: [] for n in EMPTY_TABLES}).items()}
+        out["splits.json"] = self.splits
+        assert sorted(out) == sorted(version_files())
         for name, records in out.items():
-            path = os.path.join(self.vdir, f"{name}.json")
+            path = os.path.join(self.vdir, name)
             with open(path + ".tmp", "w") as f:
                 json.dump(records, f, indent=1)
             os.replace(path + ".tmp", path)
-        with open(os.path.join(self.vdir, "splits.json"), "w") as f:
-            json.dump(self.splits, f, indent=1)
         self._closed = True
         return self.vdir
 
@@ -256,6 +285,7 @@ def export_synthtown(root: str, splits: dict[str, int], version: str = DEFAULT_V
     from vidar_world.data.dataset import SynthTownDataset
     from vidar_world.world.config import WorldConfig
 
+    check_version(version)  # before anything touches the disk
     config = WorldConfig() if config is None else config
     H = config.num_history
     T = max(DEFAULT_FRAMES, H + config.num_future) if frames is None else int(frames)
@@ -299,11 +329,13 @@ def add_arguments(parser) -> None:
                         help=f"keyframes per scene (default max({DEFAULT_FRAMES}, num_history + num_future))")
     parser.add_argument("--config", default=None, help="WorldConfig as a JSON file (default: the CPU default world)")
     parser.add_argument("--jpeg-quality", type=int, default=95)
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing <out>/<version>")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the tables of an existing <out>/<version> (nothing else there is removed)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args) -> int:
+    check_version(args.version)
     config = None
     if args.config:
         from vidar_world.config_utils import from_dict
