@@ -107,6 +107,20 @@ def check_history(clip, where: str = "options['history']") -> Clip:
     return clip
 
 
+def check_town_seeds(town_seeds) -> tuple[int, ...]:
+    """`town_seeds` as a non-empty tuple of non-negative ints, else ValueError naming the bad entry."""
+    if isinstance(town_seeds, (str, bytes, dict)) or not hasattr(town_seeds, "__iter__"):
+        raise ValueError(f"town_seeds must be a sequence of integer town seeds, e.g. (1_000_000, 1_000_001), "
+                         f"got {type(town_seeds).__name__} {town_seeds!r:.80}")
+    seeds = tuple(town_seeds)
+    if not seeds:
+        raise ValueError("town_seeds must not be empty")
+    for i, s in enumerate(seeds):
+        if isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)) or s < 0:
+            raise ValueError(f"town_seeds[{i}] must be a non-negative integer town seed, got {type(s).__name__} {s!r:.80}")
+    return tuple(int(s) for s in seeds)
+
+
 def frame_time(start_time: float, k: int) -> float:
     """Time of frame k of a clip starting at `start_time`: SynthTown's formula, so replays are exact."""
     return float(start_time) + k * KEYFRAME_DT
@@ -126,9 +140,7 @@ class DrivingCore:
         S.check_action_mode(action_mode)
         if not isinstance(horizon, (int, np.integer)) or horizon < 1:
             raise ValueError(f"horizon must be a positive integer (steps of 0.5 s), got {horizon!r}")
-        town_seeds = tuple(int(s) for s in town_seeds)
-        if not town_seeds:
-            raise ValueError("town_seeds must not be empty")
+        town_seeds = check_town_seeds(town_seeds)
         if int(num_scenes) < 1:
             raise ValueError(f"num_scenes must be positive, got {num_scenes}")
         for name, fn in (("reward_fn", reward_fn), ("termination_fn", termination_fn)):
@@ -153,6 +165,7 @@ class DrivingCore:
         self.frame0 = np.zeros(B, np.int64)  # index H-1 of "now" in the clip
         self.worlds: list[Any] = [None] * B
         self.started = np.zeros(B, bool)
+        self.ended = np.zeros(B, bool)  # the row's episode terminated or truncated at its last step
         self.last_obs: list[dict | None] = [None] * B
         self.last_info: list[dict] = [{} for _ in range(B)]
         self.last_reward = np.zeros(B)
@@ -211,6 +224,7 @@ class DrivingCore:
             self.times[r] = now_time(c)
             self.worlds[r] = worlds[k]
             self.started[r] = True
+            self.ended[r] = False
             info = {
                 "town_seed": int(c.meta.get("town_seed", -1)),
                 "scene_index": int(c.meta.get("index", -1)),
@@ -258,6 +272,7 @@ class DrivingCore:
             rewards[k] = float(reward)
             terminated[k] = bool(self.termination_fn(ctx))
             truncated[k] = (not terminated[k]) and self.t[r] >= self.horizon
+            self.ended[r] = terminated[k] or truncated[k]
             info = {
                 "step": int(self.t[r]),
                 "ego_motion": motion[k].copy(),
@@ -310,7 +325,30 @@ def parse_options(options, num: int) -> tuple[list, np.ndarray | None]:
     return hists, mask
 
 
-class DrivingEnv:
+class NotCopyable:
+    """Mixin: pickling or copying an env raises a `TypeError` that says what to do instead.
+
+    An env holds a live simulator (the world model and its BEV state, or embree scenes)
+    that neither pickles nor copies; build another env instead.
+    """
+
+    def _not_copyable(self, *_):
+        name = type(self).__name__
+        spec = getattr(self, "spec", None)
+        env_id = getattr(spec, "id", None) or "..."
+        how = (f"gym.make_vec({env_id!r}, num_envs=N, ...)" if hasattr(self, "num_envs") else f"gym.make({env_id!r}, ...)")
+        raise TypeError(
+            f"{name} cannot be pickled or copied: it holds a live simulator (world model state or ray-casting scenes). "
+            f"Build another env with {how}; for subprocess vector envs pass the env id or a constructor "
+            f"(gym.make_vec(..., vectorization_mode='async')), not an env object")
+
+    __reduce_ex__ = _not_copyable
+    __reduce__ = _not_copyable
+    __deepcopy__ = _not_copyable
+    __copy__ = _not_copyable
+
+
+class DrivingEnv(NotCopyable):
     """Mixin body of `ImagineEnv` and `SynthTownEnv` (both `gymnasium.Env`): one row of a `DrivingCore`."""
 
     metadata = {"render_modes": ["rgb_array", "rerun"], "render_fps": 2}
@@ -351,6 +389,9 @@ class DrivingEnv:
     def step(self, action):
         if not self.core.started[0]:
             raise RuntimeError("step() before reset(): call reset() first")
+        if self.core.ended[0]:
+            raise RuntimeError(f"step() after the episode ended (terminated or truncated at step {int(self.core.t[0])}, "
+                               f"horizon {self.horizon}): call reset() first")
         motion, clipped, requested = S.process_action(action, self.action_mode)
         checked = (motion[None], np.array([clipped]), requested[None])
         obs, rewards, terminated, truncated, infos = self.core.step_rows([0], None, checked=checked)

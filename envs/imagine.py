@@ -306,21 +306,30 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
     Returns a dict of tensors on the model's device:
       points `[K, T, N, 3]`, valid `[K, T, N]` bool, logits `[K, T, Z, H, W]` (if return_logits; minus the
       model's `occupancy_offset`, so that 0 means "as likely as no return" for every model),
-      rewards `[K, T]`, collision `[K, T]` bool, collision_prob `[K, T]`.
+      rewards `[K, T]`, collision `[K, T]` bool, collision_prob `[K, T]`,
+      action_clipped `[K, T]` bool.
+    Actions are clipped to the physical bounds the envs clip to (`spaces.clip_ego_motion`), so
+    a branch scores what stepping the env with the same actions scores.
     Rewards: `reward_fn(StepContext)` per (k, t) if given (ego_pose relative to "now"),
     else the default `ProgressReward` computed in batch. The decoder and head run under the
     caller's grad mode; the read-out (argmax, `envs.readout`) has no gradient.
     """
     from .rewards import ProgressReward
+    from .spaces import check_action_dtype, clip_ego_motion
 
     cfg = model_config(model)
     device = next(model.parameters()).device
+    check_action_dtype(actions.dtype if isinstance(actions, torch.Tensor) else np.asarray(actions).dtype,
+                       "branch_rollout: actions")
     a = torch.as_tensor(actions, dtype=torch.float32, device=device)
     if a.dim() != 3 or a.shape[-1] != 3:
         raise ValueError(f"branch_rollout: actions must be [K, T, 3], got {tuple(a.shape)}")
     if not torch.isfinite(a).all():
         raise ValueError("branch_rollout: actions contain NaN or infinite values")
     K, T = a.shape[:2]
+    if K == 0 or T == 0:
+        raise ValueError(f"branch_rollout: actions [K, T, 3] need at least one branch and one step, got K={K}, T={T}")
+    a, clipped = clip_ego_motion(a)  # the env's own bounds
     if state.batch_size == 1 and K != 1:
         state = state.repeat_interleave(K)
     elif state.batch_size != K:
@@ -345,7 +354,8 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
         probs.append(footprint_occupancy(logits, fp))
         if return_logits:
             logs.append(logits)
-    out = {"points": torch.stack(pts, 1), "valid": torch.stack(val, 1), "collision_prob": torch.stack(probs, 1)}
+    out = {"points": torch.stack(pts, 1), "valid": torch.stack(val, 1), "collision_prob": torch.stack(probs, 1),
+           "action_clipped": clipped}
     out["collision"] = out["collision_prob"] > collision_threshold
     if return_logits:
         out["logits"] = torch.stack(logs, 1)

@@ -19,12 +19,13 @@ Action modes
 
 Out-of-bounds policy
 --------------------
-An action of the wrong shape, or with NaN or infinite entries, raises
-``ValueError``. A finite action outside the box is *clipped* to the box (each
+An action of the wrong shape, with NaN or infinite entries, or of a complex or
+bool dtype, raises ``ValueError``. A finite action outside the box is *clipped* to the box (each
 component independently) and the step's ``info`` reports it:
 ``info["action_clipped"] = True`` and ``info["action_requested"]`` holds the
 action as given. The physical motion that was applied is always in
-``info["ego_motion"]``.
+``info["ego_motion"]``; it always lies in the physical bounds
+(`clip_ego_motion`, which `imagine.branch_rollout` applies too).
 
 Observation
 -----------
@@ -42,6 +43,7 @@ A flat ``Dict`` of fixed-size arrays (stable-baselines3 refuses nested Dicts):
 from __future__ import annotations
 
 import numpy as np
+import torch
 from gymnasium import spaces
 
 from vidar_world.geometry import EGO_MOTION_HIGH, EGO_MOTION_LOW
@@ -80,11 +82,42 @@ def ego_motion_to_normalized(m) -> np.ndarray:
     return 2.0 * (m - EGO_MOTION_LOW) / (EGO_MOTION_HIGH - EGO_MOTION_LOW) - 1.0
 
 
-def _as_float(x) -> np.ndarray:
+def check_action_dtype(dtype, where: str = "action") -> None:
+    """Complex and bool actions are refused (a cast would drop the imaginary part / turn flags into 0 and 1)."""
+    kind = np.dtype(dtype).kind if not isinstance(dtype, torch.dtype) else (
+        "c" if dtype.is_complex else "b" if dtype == torch.bool else "f")
+    if kind == "c":
+        raise ValueError(f"{where}: complex values are not actions (got dtype {dtype}); pass real numbers (dx, dy, dyaw)")
+    if kind == "b":
+        raise ValueError(f"{where}: bool values are not actions (got dtype {dtype}); pass real numbers (dx, dy, dyaw)")
+
+
+def _as_float(x, where: str = "action") -> np.ndarray:
     try:
-        return np.asarray(x, dtype=np.float64)
+        a = np.asarray(x)
     except (TypeError, ValueError) as e:
-        raise ValueError(f"action: cannot convert {type(x).__name__} to a float array: {e}") from None
+        raise ValueError(f"{where}: cannot convert {type(x).__name__} to a float array: {e}") from None
+    check_action_dtype(a.dtype, where)
+    try:
+        return a.astype(np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: cannot convert {type(x).__name__} to a float array: {e}") from None
+
+
+def clip_ego_motion(motion):
+    """Physical ego-motions `[..., 3]` clipped to the envs' bounds `[EGO_MOTION_LOW, EGO_MOTION_HIGH]`.
+
+    -> `(clipped, out_of_bounds [...] bool)`; numpy in, numpy out (float64); a torch tensor in,
+    tensors out (its dtype and device; gradients pass through the in-bounds entries).
+    """
+    lo, hi = EGO_MOTION_LOW, EGO_MOTION_HIGH
+    tol = 1e-6 * np.maximum(1.0, np.abs(hi - lo))  # float32 rounding of a bound is not out of bounds
+    if isinstance(motion, torch.Tensor):
+        tlo, thi, ttol = (torch.as_tensor(v, dtype=motion.dtype, device=motion.device) for v in (lo, hi, tol))
+        out = ((motion < tlo - ttol) | (motion > thi + ttol)).any(-1)
+        return torch.maximum(torch.minimum(motion, thi), tlo), out
+    m = np.asarray(motion, dtype=np.float64)
+    return np.clip(m, lo, hi), np.any((m < lo - tol) | (m > hi + tol), axis=-1)
 
 
 def process_actions(actions, action_mode: str, num: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -107,7 +140,7 @@ def process_actions(actions, action_mode: str, num: int) -> tuple[np.ndarray, np
     clipped = np.any((a < lo - tol) | (a > hi + tol), axis=1)
     a_c = np.clip(a, lo, hi)
     motion = normalized_to_ego_motion(a_c) if action_mode == "normalized" else a_c
-    motion = np.clip(motion, EGO_MOTION_LOW, EGO_MOTION_HIGH)
+    motion, _ = clip_ego_motion(motion)
     return motion, clipped, a
 
 

@@ -22,10 +22,34 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .imagine import SharesModelInSpec
-from .core import DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingCore, parse_options, stack_obs
+from .core import DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingCore, NotCopyable, parse_options, stack_obs
 
 
-class DrivingVectorEnv(SharesModelInSpec, VectorEnv):
+def _is_int(x) -> bool:
+    return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def parse_seeds(seed, num: int) -> list[int | None]:
+    """`reset(seed=...)` of a vector env -> one seed (int or None) per row, as gymnasium's sync / async vector envs:
+    None -> all None; an int s -> s, s + 1, ..., s + num - 1; a list / tuple / array of `num` ints or None."""
+    if seed is None:
+        return [None] * num
+    if _is_int(seed):
+        if seed < 0:
+            raise ValueError(f"reset: seed must be a non-negative integer, got {seed}")
+        return [int(seed) + i for i in range(num)]
+    if isinstance(seed, (str, bytes, dict)) or not hasattr(seed, "__len__"):
+        raise ValueError(f"reset: seed must be None, an int or a list of {num} ints / None, got {type(seed).__name__} {seed!r:.80}")
+    seeds = list(seed)
+    if len(seeds) != num:
+        raise ValueError(f"reset: expected {num} seeds (one per env), got {len(seeds)}")
+    for i, s in enumerate(seeds):
+        if s is not None and not (_is_int(s) and s >= 0):
+            raise ValueError(f"reset: seed[{i}] must be a non-negative integer or None, got {type(s).__name__} {s!r:.80}")
+    return [None if s is None else int(s) for s in seeds]
+
+
+class DrivingVectorEnv(NotCopyable, SharesModelInSpec, VectorEnv):
     """N rows of one simulator (an `ImagineSimulator` or a `TruthSimulator`)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 2, "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -86,18 +110,15 @@ class DrivingVectorEnv(SharesModelInSpec, VectorEnv):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
         N = self.num_envs
+        seeds = parse_seeds(seed, N)
+        # the base class seeds the vector env's own np_random from an int only (a list raised there)
+        super().reset(seed=int(seed) if _is_int(seed) else None)
         hists, mask = parse_options(options, N)
-        if seed is None:
-            seeds = [None] * N
-        elif isinstance(seed, (int, np.integer)):
-            seeds = [int(seed) + i for i in range(N)]
-        else:
-            seeds = list(seed)
-            if len(seeds) != N:
-                raise ValueError(f"reset: expected {N} seeds, got {len(seeds)}")
         rows = np.arange(N) if mask is None else np.flatnonzero(mask)
+        if mask is not None and not mask.any():
+            raise ValueError(f"reset: options['reset_mask'] must contain at least one True value (the envs to reset), "
+                             f"got all False {mask.tolist()}; to reset nothing, do not call reset")
         if mask is not None and not self.core.started.all() and not mask.all():
             raise ValueError("reset: the first reset must reset every env (no reset_mask)")
         _, infos = self.reset_rows(rows, [seeds[r] for r in rows], [hists[r] for r in rows])

@@ -215,7 +215,7 @@ def test_wrappers_kinematic_and_discrete():
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.array([0.0, 0.0]))  # 10 m/s, no steering
     np.testing.assert_allclose(info["ego_motion"], [5.0, 0.0, 0.0], atol=1e-6)
-    env = DiscreteAction(make_truth())  # normalised base env: the wrapper converts
+    env = DiscreteAction(make_truth(horizon=3))  # normalised base env: the wrapper converts; 3 steps in one episode
     env.reset(seed=0)
     dyaw = [env.step(a)[4]["ego_motion"][2] for a in (0, 1, 2)]
     assert dyaw[0] == pytest.approx(0.25, abs=1e-6) and dyaw[1] == pytest.approx(0, abs=1e-6) and dyaw[2] == pytest.approx(-0.25, abs=1e-6)
