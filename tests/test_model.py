@@ -258,3 +258,17 @@ def test_v2_recipe_options_train_and_read_out():
         state = model.encode_batch(batch)
         _, _, valid = model.read_out(model.occupancy(state), torch.nn.functional.normalize(torch.randn(50, 3), dim=-1))
     assert model.readout_threshold() == 1e6 and not valid.any()
+
+
+def test_supervise_all_futures_is_the_mean_of_every_futures_loss():
+    from vidar_world.model import ViDAR, preset
+    from vidar_world.model.synthetic import synthetic_batch
+
+    torch.manual_seed(0)
+    model = ViDAR(preset("tiny", supervise_all_futures=True))
+    batch = synthetic_batch(model.config, 1, num_future=3, num_points=200)
+    loss, stats = model.loss(batch, 3, torch.Generator().manual_seed(0))
+    per = [stats[f"loss_t{t}"] for t in (1, 2, 3)]
+    assert loss.item() == pytest.approx(sum(per) / 3, rel=1e-5)
+    loss.backward()
+    assert model.decoder.queries.grad.abs().sum() > 0

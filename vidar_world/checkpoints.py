@@ -39,7 +39,7 @@ _REQUIRED = ("format", "version", "step", "model_config", "model")
 # defaults reproduce v1 behaviour: a checkpoint may lack these. Any other missing key is an error, never a
 # silent default. A new ModelConfig field belongs here only if its default keeps the old checkpoints' model.
 POST_V1_MODEL_KEYS = frozenset({"null_logit", "ray_sampling", "ray_voxel", "current_frame_weight", "decoder_residual",
-                                "readout_window"})
+                                "readout_window", "supervise_all_futures"})
 
 
 def rng_state() -> dict[str, Any]:

@@ -49,6 +49,7 @@ class ModelConfig:
     ray_voxel: float = 1.0  # metres (the official code voxel-downsamples the truth at 1 m)
     current_frame_weight: float = 0.0  # ray CE on the encoder's BEV of the current sweep (official: always on)
     decoder_residual: bool = False  # F_t = LN(Dec(F_{t-1}, a_t) + warp(F_{t-1}, a_t)): the ego-warped state carries on
+    supervise_all_futures: bool = False  # the paper's ablation: every training future supervised (mean), all with graph
     readout_chunk: int = 65536  # (batch x rays) per chunk in read_out: bounds memory at batch 64 x 16384 rays
     # encode()/step() without grad run the batch in chunks of this size: bounds memory at batch 64 and
     # keeps the working set in cache (measured, decoder step at batch 64: chunk 64 -> 4.1 s, chunk 2 -> ~1.7 s).

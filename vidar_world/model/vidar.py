@@ -210,14 +210,20 @@ class ViDAR(nn.Module):
             rays, mask, inside = draw(batch.history_points[:, -1], batch.history_valid[:, -1])
             aux = loss_fn(self.occupancy(state), rays, mask, cfg.grid, cfg.ray_step, null, inside)
             stats["loss_t0"] = float(aux.detach())
+        if cfg.supervise_all_futures:
+            s = T - 1  # every future keeps its graph and joins the loss (the paper's costlier alternative)
+            stats["supervised_future"] = 0.0
+        terms = []
         for t in range(T if log_futures else s + 1):
             with torch.set_grad_enabled(torch.is_grad_enabled() and t <= s):
                 state = self.step(state, batch.future_actions[:, t])
             rays, mask, inside = gt[t]
-            if t == s:
-                loss = loss_fn(self.occupancy(state), rays, mask, cfg.grid, cfg.ray_step, null, inside)
-                stats[f"loss_t{t + 1}"] = float(loss.detach())
+            if t == s or cfg.supervise_all_futures:
+                term = loss_fn(self.occupancy(state), rays, mask, cfg.grid, cfg.ray_step, null, inside)
+                terms.append(term)
+                stats[f"loss_t{t + 1}"] = float(term.detach())
                 stats["rays"] = float(mask.sum())
+                loss = torch.stack(terms).mean()
             elif log_futures:
                 with torch.no_grad():
                     stats[f"loss_t{t + 1}"] = float(loss_fn(self.occupancy(state.detach()), rays, mask, cfg.grid,
