@@ -109,13 +109,14 @@ PRESETS: dict[str, TrainConfig] = {
     "cpu-dvr": TrainConfig(name="cpu-dvr", model="cpu", model_overrides={"loss": "dvr"}, train_clips=1536,
                            val_clips=8, batch_size=2, steps=1000, warmup_steps=15, val_every=0, ckpt_every=25,
                            num_workers=1),
-    # The v2 shipped checkpoint (docs/fidelity.md): the v1 model with the recipe the matched short runs
-    # kept, trained on random 2-6-frame histories of 6-frame clips, soft-argmax read-out (window 2).
+    # The v2 shipped checkpoint (docs/fidelity.md): the v1 model with what the matched 400-step runs kept
+    # (null logit, voxel ray sampling, decoder residual; current-frame supervision did not pay), trained on
+    # random 2-6-frame histories of 6-frame clips; soft-argmax read-out (window 2). Sized to ~65 min on one thread.
     "cpu-v2": TrainConfig(name="cpu-v2", model="cpu", cache_dir="cache/synthtown",
-                          model_overrides={"null_logit": True, "ray_sampling": "voxel", "current_frame_weight": 1.0,
-                                           "decoder_residual": True, "readout_window": 2},
+                          model_overrides={"null_logit": True, "ray_sampling": "voxel", "decoder_residual": True,
+                                           "readout_window": 2},
                           world_overrides={"num_history": 6}, min_history=2, train_clips=1536, val_clips=8,
-                          batch_size=2, steps=3600, warmup_steps=100, val_every=0, ckpt_every=50, num_workers=1),
+                          batch_size=2, steps=3200, warmup_steps=100, val_every=0, ckpt_every=50, num_workers=1),
     # One GPU (or torchrun over several): larger model, more data, paper-like schedule.
     "gpu": TrainConfig(name="gpu", model="gpu", cache_dir="cache/synthtown-gpu", train_clips=24000, val_clips=64,
                        batch_size=8, steps=60000, warmup_steps=500, val_every=2000, ckpt_every=500, log_every=50,
