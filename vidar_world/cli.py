@@ -22,7 +22,7 @@ USER_ERRORS = (ValueError, FileNotFoundError, FileExistsError, NotADirectoryErro
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("vidar_world.demo", "the main job: left/straight/right imagined futures on the embedded default"),
     "world-demo": ("vidar_world.world.demo", "render a SynthTown clip and write a PNG contact sheet"),
-    "make-cache": ("vidar_world.data.cache", "pre-render SynthTown clips into the on-disk cache"),
+    "make-cache": ("vidar_world.data.make_cache", "pre-render SynthTown clips into the on-disk cache"),
     "train": ("vidar_world.train", "train a ViDAR model (CPU, or torchrun for DDP)"),
     "evaluate": ("vidar_world.evaluate", "Table-1 style Chamfer evaluation against baselines"),
     "export-nuscenes": ("vidar_world.data.nuscenes_writer", "export SynthTown clips in the nuScenes folder layout"),

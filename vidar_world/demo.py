@@ -374,7 +374,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="a checkpoint to use instead of the shipped default")
 
 
-def world_config_of_checkpoint(path) -> "WorldConfig | None":
+def world_config_of_checkpoint(path):
     """The WorldConfig a checkpoint was trained on (from its stored train config), or None if it has none."""
     from vidar_world.checkpoints import load_checkpoint
     from vidar_world.config_utils import from_dict

@@ -541,7 +541,7 @@ def _val_batches(cfg: TrainConfig, wcfg, batch_size: int = 4):
 @torch.no_grad()
 def validate(model, batches, grid) -> dict:
     """Mean Chamfer distance per future horizon on logged actions, `{"cd": [F], "cd_mean": float}`."""
-    from vidar_world.evaluate import forecast_batch
+    from vidar_world.forecast import forecast_batch
     from vidar_world.metrics import chamfer_distance
 
     model.eval()

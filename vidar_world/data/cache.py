@@ -23,7 +23,7 @@ import numpy as np
 
 from vidar_world.atomic import make_temp
 from vidar_world.clip import Clip
-from vidar_world.config_utils import from_dict, to_dict
+from vidar_world.config_utils import to_dict
 from vidar_world.world.config import WorldConfig
 
 CACHE_VERSION = 6  # 2: shadows; 3: cars follow; 4: L-shapes; 5: longer routes; 6: collision-free ego clips
@@ -107,37 +107,3 @@ class ClipCache:
         if not self.dir.joinpath("config.json").exists():
             self.dir.joinpath("config.json").write_text(json.dumps(to_dict(self.config), indent=1, default=list))
         return clip
-
-
-# ----------------------------------------------------------------------------- the make-cache command
-
-
-def add_arguments(parser) -> None:
-    parser.add_argument("--split", default="train", choices=["train", "val", "test"])
-    parser.add_argument("--num-clips", type=int, default=64, help="clips 0..N-1 of the split")
-    parser.add_argument("--cache-dir", default="cache", help="cache root folder")
-    parser.add_argument("--config", default=None, help="JSON file or inline JSON of WorldConfig overrides")
-
-
-def load_world_config(spec: str | None) -> WorldConfig:
-    """`None` -> defaults; a JSON file path or an inline JSON object -> `from_dict(WorldConfig, ...)`."""
-    if spec is None:
-        return WorldConfig()
-    text = Path(spec).read_text() if not spec.lstrip().startswith("{") else spec
-    return from_dict(WorldConfig, json.loads(text))
-
-
-def run(args) -> int:
-    from tqdm import tqdm
-
-    from vidar_world.data.dataset import SynthTownDataset
-
-    if args.num_clips < 0:
-        raise ValueError(f"--num-clips must be >= 0, got {args.num_clips}")
-    cfg = load_world_config(args.config)
-    ds = SynthTownDataset(args.split, args.num_clips, cfg, cache_dir=args.cache_dir)
-    for i in tqdm(range(len(ds)), desc=f"make-cache {args.split}", unit="clip"):
-        ds[i]
-    size = sum(f.stat().st_size for f in ds.cache.dir.glob("*.npz"))
-    print(f"{len(ds)} clips of split {args.split!r} in {ds.cache.dir} ({size / 1e6:.1f} MB in that folder)")
-    return 0

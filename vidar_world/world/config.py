@@ -6,7 +6,11 @@ raise `ValueError` naming the field.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
+
+from vidar_world.config_utils import from_dict
 
 
 def _positive(where: str, **values) -> None:
@@ -127,3 +131,11 @@ class WorldConfig:
         _positive_int("WorldConfig", num_history=self.num_history, clips_per_town=self.clips_per_town)
         if not isinstance(self.num_future, int) or self.num_future < 0:
             raise ValueError(f"WorldConfig.num_future must be an integer >= 0, got {self.num_future!r}")
+
+
+def load_world_config(spec: str | None) -> WorldConfig:
+    """`None` -> defaults; a JSON file path or an inline JSON object -> `from_dict(WorldConfig, ...)`."""
+    if spec is None:
+        return WorldConfig()
+    text = Path(spec).read_text() if not spec.lstrip().startswith("{") else spec
+    return from_dict(WorldConfig, json.loads(text))

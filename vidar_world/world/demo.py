@@ -128,7 +128,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from vidar_world.data.cache import load_world_config
+    from vidar_world.world.config import load_world_config
     from vidar_world.world.synthtown import SynthTown
 
     if args.num_clips < 1:
