@@ -315,6 +315,87 @@ def _dist_info():
     return rank, world, local
 
 
+def _device(device: str | None, local: int) -> torch.device:
+    """`None` -> this rank's GPU if there is one, else the CPU; `"cuda"` -> the current CUDA device."""
+    if device is None:
+        device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        if dev.index is None:
+            dev = torch.device("cuda", torch.cuda.current_device())
+        torch.cuda.set_device(dev)
+    return dev
+
+
+def _restore(cfg: TrainConfig, ckpt_path: Path, model, opt, sched, dev, extend_schedule: bool) -> tuple[int, list]:
+    """Load `ckpt_path` into model / optimizer / scheduler / RNGs after checking that it was trained
+    with the same config (up to `_RESUME_FREE`). Returns `(start step, schedule_changes)`."""
+    from vidar_world.checkpoints import load_checkpoint, load_state_into, set_rng_state
+
+    ck = load_checkpoint(ckpt_path, map_location=dev)
+    old = ck.get("train_config") or {}
+    free = _RESUME_FREE | ({"steps"} if extend_schedule and cfg.steps >= int(ck["step"]) else set())
+    diff = sorted(k for k, v in to_dict(cfg).items() if k not in free and old.get(k) != v)
+    if diff:
+        raise ValueError(
+            f"--resume: {ckpt_path} was trained with a different config in {diff}: "
+            + ", ".join(f"{k}={old.get(k)!r} (now {getattr(cfg, k)!r})" for k in diff)
+        )
+    load_state_into(model, ck["model"], where=f"checkpoint {ckpt_path}")
+    opt.load_state_dict(ck["optimizer"])
+    sched.load_state_dict(ck["scheduler"])
+    if ck.get("rng"):
+        set_rng_state(ck["rng"])
+    start = int(ck["step"])
+    changes = list((ck.get("extra") or {}).get("schedule_changes", []))
+    if old.get("steps") != cfg.steps:
+        changes.append([start, int(old.get("steps")), int(cfg.steps)])
+    return start, changes
+
+
+def _loader(cfg: TrainConfig, wcfg, start: int, rank: int, world: int, fixed_batch: bool):
+    """The DataLoader of steps `start .. cfg.steps - 1` for this rank (`StepBatchSampler`)."""
+    ds = make_dataset(cfg.data, "train", cfg.train_clips, wcfg, cfg.cache_dir, cfg.seed)
+    sampler = StepBatchSampler(len(ds), cfg.batch_size, cfg.steps, start, cfg.seed, rank, world)
+    if fixed_batch:
+        first = sampler.batch(0)
+        sampler.batch = lambda s: first
+    return torch.utils.data.DataLoader(
+        ds, batch_sampler=sampler, collate_fn=collate, num_workers=cfg.num_workers,
+        persistent_workers=False, prefetch_factor=2 if cfg.num_workers else None,
+    )
+
+
+def _step_batch(batch, cfg: TrainConfig, step: int, rank: int, dev):
+    """The batch as step `step` trains on it: on the device, with its random history length."""
+    batch = batch.to(dev)
+    if cfg.min_history:
+        H = int(batch.images.shape[1])
+        h = int(np.random.default_rng([cfg.seed + 2, step, rank]).integers(min(cfg.min_history, H), H + 1))
+        batch = batch.last_history(h)
+    batch.images = batch.images.contiguous()  # collate's permute leaves them channels-last in memory
+    return batch
+
+
+def _optimizer_step(net, model, opt, sched, batch, gen, cfg: TrainConfig, amp_dtype, log_futures: bool, step: int,
+                    ckpt_path: Path):
+    """Loss, backward, clipping and one optimizer + scheduler step -> `(loss, stats, grad norm)`.
+    A non-finite loss or gradient norm raises `TrainingDiverged` before the weights change."""
+    with autocast(batch.images.device, amp_dtype):
+        loss, stats = net(batch, gen, log_futures)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+    if not (torch.isfinite(loss.detach()) and torch.isfinite(gnorm)):
+        # The optimizer step would write NaNs into the weights and the next checkpoint over last.pt.
+        raise TrainingDiverged(f"training diverged at step {step + 1}: loss {float(loss.detach())}, "
+                               f"grad norm {float(gnorm)}; {ckpt_path} still holds the last checkpoint "
+                               f"(lower lr, then --resume)")
+    opt.step()
+    sched.step()
+    return loss, stats, gnorm
+
+
 def train(
     cfg: TrainConfig,
     out,
@@ -339,8 +420,9 @@ def train(
     """
     from tqdm import tqdm
 
-    from vidar_world.checkpoints import load_checkpoint, load_state_into, save_checkpoint, set_rng_state
+    from vidar_world.checkpoints import save_checkpoint
 
+    # ---- setup: ranks, device, model, optimizer, schedule
     t_start = time.time()
     out = Path(out)
     rank, world, local = _dist_info()
@@ -350,14 +432,7 @@ def train(
 
         if not dist.is_initialized():
             dist.init_process_group(backend="nccl" if torch.cuda.is_available() and device != "cpu" else "gloo")
-    if device is None:
-        device = f"cuda:{local}" if torch.cuda.is_available() else "cpu"
-    dev = torch.device(device)
-    if dev.type == "cuda":
-        if dev.index is None:  # "--device cuda": the current CUDA device
-            dev = torch.device("cuda", torch.cuda.current_device())
-        torch.cuda.set_device(dev)
-
+    dev = _device(device, local)
     mcfg = model_config(cfg)
     wcfg = world_config(cfg, mcfg)
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank (DDP also broadcasts rank 0's)
@@ -365,48 +440,24 @@ def train(
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg))
 
+    # ---- resume, or refuse to start over a run that is already there
     start, schedule_changes = 0, []
     ckpt_path = out / "last.pt"
     if resume and ckpt_path.is_file():
-        ck = load_checkpoint(ckpt_path, map_location=dev)
-        old = ck.get("train_config") or {}
-        free = _RESUME_FREE | ({"steps"} if extend_schedule and cfg.steps >= int(ck["step"]) else set())
-        diff = sorted(k for k, v in to_dict(cfg).items() if k not in free and old.get(k) != v)
-        if diff:
-            raise ValueError(
-                f"--resume: {ckpt_path} was trained with a different config in {diff}: "
-                + ", ".join(f"{k}={old.get(k)!r} (now {getattr(cfg, k)!r})" for k in diff)
-            )
-        load_state_into(model, ck["model"], where=f"checkpoint {ckpt_path}")
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        if ck.get("rng"):
-            set_rng_state(ck["rng"])
-        start = int(ck["step"])
-        schedule_changes = list((ck.get("extra") or {}).get("schedule_changes", []))
-        if old.get("steps") != cfg.steps:
-            schedule_changes.append([start, int(old.get("steps")), int(cfg.steps)])
+        start, schedule_changes = _restore(cfg, ckpt_path, model, opt, sched, dev, extend_schedule)
     elif resume and rank == 0:
         print(f"--resume: no checkpoint at {ckpt_path}, starting from step 0", file=sys.stderr)
     if not resume and rank == 0 and (ckpt_path.exists() or (out / "log.jsonl").exists()):
         # Starting over would empty log.jsonl now and overwrite last.pt at the first checkpoint.
         raise FileExistsError(f"{out} already holds a run (last.pt / log.jsonl): add --resume to continue it, "
                               f"or pass another --out (or move {out} aside) to start a new one")
-
     amp_dtype = resolve_precision(cfg.precision, dev)
     net = _LossModule(model, cfg.num_train_futures)
     if ddp:
         net = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
 
-    ds = make_dataset(cfg.data, "train", cfg.train_clips, wcfg, cfg.cache_dir, cfg.seed)
-    sampler = StepBatchSampler(len(ds), cfg.batch_size, cfg.steps, start, cfg.seed, rank, world)
-    if fixed_batch:
-        first = sampler.batch(0)
-        sampler.batch = lambda s: first
-    loader = torch.utils.data.DataLoader(
-        ds, batch_sampler=sampler, collate_fn=collate, num_workers=cfg.num_workers,
-        persistent_workers=False, prefetch_factor=2 if cfg.num_workers else None,
-    )
+    # ---- data and the run folder
+    loader = _loader(cfg, wcfg, start, rank, world, fixed_batch)
     val_batches = None
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
@@ -417,8 +468,9 @@ def train(
         if rank == 0:
             save_checkpoint(ckpt_path, model=model, model_config=mcfg, step=step, optimizer=opt, scheduler=sched,
                             train_config=cfg, extra={"wall_s": time.time() - t_start,
-                                                                "schedule_changes": schedule_changes})
+                                                     "schedule_changes": schedule_changes})
 
+    # ---- the loop: step, log, validate, checkpoint
     deadline = t_start + 60.0 * max_minutes if max_minutes is not None else None
     stop_at = min(cfg.steps, max_steps) if max_steps else cfg.steps
     losses, step, t_last = [], start, time.time()
@@ -432,26 +484,10 @@ def train(
                 break
             torch.manual_seed(_step_seed(cfg.seed, step, rank))  # dropout etc.: a function of the step
             gen = torch.Generator().manual_seed(_step_seed(cfg.seed + 1, step, rank))
-            batch = batch.to(dev)
-            if cfg.min_history:
-                H = int(batch.images.shape[1])
-                h = int(np.random.default_rng([cfg.seed + 2, step, rank]).integers(min(cfg.min_history, H), H + 1))
-                batch = batch.last_history(h)
-            batch.images = batch.images.contiguous()  # collate's permute leaves them channels-last in memory
+            batch = _step_batch(batch, cfg, step, rank, dev)
             logging = (step + 1) % cfg.log_every == 0 or step == 0  # the record written after this step
-            with autocast(dev, amp_dtype):
-                loss, stats = net(batch, gen, logging)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            if not (torch.isfinite(loss.detach()) and torch.isfinite(gnorm)):
-                # Diverged: the optimizer step would write NaNs into the weights and the next checkpoint
-                # over last.pt. Stop before either; last.pt keeps the last good step.
-                raise TrainingDiverged(f"training diverged at step {step + 1}: loss {float(loss.detach())}, "
-                                       f"grad norm {float(gnorm)}; {ckpt_path} still holds the last checkpoint "
-                                       f"(lower lr, then --resume)")
-            opt.step()
-            sched.step()
+            loss, stats, gnorm = _optimizer_step(net, model, opt, sched, batch, gen, cfg, amp_dtype, logging, step,
+                                                 ckpt_path)
             step += 1
             lval = float(loss.detach())
             if ddp:  # log the mean over ranks
