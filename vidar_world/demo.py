@@ -8,8 +8,11 @@ under the same actions (`SynthTown.true_future`), and we write:
 - `counterfactual.png`: BEV of the three branches side by side (imagined on top,
   truth below), in the LiDAR frame of "now": x up the page, y (left) to the left,
   the ego path of each branch drawn over the 3 s cloud;
-- `counterfactual.rrd`: the same in Rerun (history cameras, every step's
-  imagined and true cloud, per-branch paths, rewards and CD);
+- `counterfactual.rrd`: the same in Rerun (every step's imagined and true
+  cloud, per-branch paths, rewards and CD, the cameras of "now"), with a default
+  layout that reads like the PNG (`vidar_world.viz.rerun_log.counterfactual_blueprint`);
+  a live viewer (`--rerun spawn` / `grpc`) that cannot be reached costs one warning
+  line, not the other outputs;
 - `cd.md`: the squared Chamfer distance (m^2) of each branch against its
   true future per step, also printed.
 
@@ -274,11 +277,18 @@ def write_png(result: CounterfactualResult, path: str | Path, title: str = "", e
 
 
 def log_to_rerun(result: CounterfactualResult, logger, history: bool = True) -> None:
-    """History (cameras, LiDAR, poses) once, then every branch's steps under /world/branch/<name>."""
-    if history and result.clip is not None:
-        logger.log_clip_history(result.clip)
+    """History (LiDAR and poses, the cameras of "now") once, then every branch's steps under
+    /world/branch/<name>. Step 0 of each branch carries the observed sweep of "now" as its `true`
+    cloud (every branch starts there), so a branch's views need nothing outside its own subtree."""
+    now = None
+    if result.clip is not None:
+        H = result.clip.num_history
+        now = (result.clip.history_points[H - 1], result.clip.history_valid[H - 1])
+        if history:
+            logger.log_clip_history(result.clip)
     for k, name in enumerate(result.names):
-        logger.log_step(0, branch=name, ego_pose=result.poses[k, 0])
+        logger.log_step(0, branch=name, ego_pose=result.poses[k, 0], true_points=None if now is None else now[0],
+                        true_valid=None if now is None else now[1])
         for t in range(result.num_steps):
             logits = None if result.logits is None else result.logits[k, t]
             logger.log_step(
@@ -308,13 +318,6 @@ def run_counterfactual(model, world, clip, out_dir, *, yaw_step: float = 0.12, s
     actions = branch_actions(v, steps=T, yaw_step=yaw_step)
     result = imagine_and_compare(model, world, clip, actions, keep_logits=log_occupancy)
     write_png(result, out_dir / "counterfactual.png", title=title)
-    if rerun_sink not in (None, "none"):
-        from vidar_world.viz.rerun_log import RerunLogger
-
-        logger = RerunLogger.open(rerun_sink, path=out_dir / "counterfactual.rrd", url=rerun_url, branches=result.names,
-                                  color_by=color_by, grid=getattr(getattr(model, "config", None), "grid", None))
-        log_to_rerun(result, logger)
-        logger.close()
     table = cd_table(result)
     meta = getattr(clip, "meta", {}) or {}
     header = (f"Counterfactual CD (squared Chamfer, m^2, both clouds cropped to the forecast volume) of each imagined "
@@ -324,11 +327,24 @@ def run_counterfactual(model, world, clip, out_dir, *, yaw_step: float = 0.12, s
     if title:
         header = f"{title.split(';')[0]}\n\n" + header
     (out_dir / "cd.md").write_text(header + table + "\n")
+    rrd = None
+    if rerun_sink not in (None, "none"):  # after the PNG and cd.md: a viewer that is not there costs a warning line only
+        from vidar_world.viz.rerun_log import RerunLogger, counterfactual_blueprint
+
+        top = float(np.nanmax(result.cd)) if np.isfinite(result.cd).any() else 1.0
+        layout = counterfactual_blueprint(result.names, y_range=(0.0, float(np.ceil(top * 1.1 + 1e-9))))  # from 0, as the PNG
+        logger = RerunLogger.open(rerun_sink, path=out_dir / "counterfactual.rrd", url=rerun_url, blueprint=layout,
+                                  color_by=color_by, grid=getattr(getattr(model, "config", None), "grid", None),
+                                  lidar_to_ego=result.lidar_to_ego, png_style=True, point_radius=-1.5)
+        log_to_rerun(result, logger)
+        logger.seek(1)  # a live viewer: the `step` timeline at the first future step, paused
+        logger.close()
+        if rerun_sink == "file" and logger.enabled:
+            rrd = out_dir / "counterfactual.rrd"
     if verbose:
         print(table)
         print(f"imagine {result.timings['imagine_s']:.2f} s, true future {result.timings['true_future_s']:.2f} s; "
-              f"wrote {out_dir / 'counterfactual.png'}" + (f", {out_dir / 'counterfactual.rrd'}" if rerun_sink == "file" else "")
-              + f", {out_dir / 'cd.md'}")
+              f"wrote {out_dir / 'counterfactual.png'}, {out_dir / 'cd.md'}" + (f", {rrd}" if rrd else ""))
     return result
 
 
