@@ -1,7 +1,7 @@
 """Rank training-recipe options from matched short runs: simulator and paper-protocol CD on val clips.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/ablate_recipe.py runs/ab/a_v1 runs/ab/b_v2 ... \\
-        --clips 8 --windows 0 2 --out docs/ablation.md
+        --clips 16 --windows 2 --out docs/results/ablation_400steps.md
 
 Each run folder holds a `last.pt` trained with the same data, steps and seeds (see
 docs/fidelity.md for the commands). Every checkpoint is scored on the same validation

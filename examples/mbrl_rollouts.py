@@ -161,7 +161,11 @@ def world_config_for(spec: str, model):
     if wc is None:
         return default_world_config(model.config.image_size)
     h, w = model.config.image_size
-    return dataclasses.replace(wc, camera=dataclasses.replace(wc.camera, height=int(h), width=int(w)))
+    # The episodes are those of the env's default history (2 frames), whatever history the checkpoint
+    # trained on (v2: random 2-6 of 6-frame clips): the same seeds then give the same drives for every
+    # checkpoint, so their rows compare.
+    return dataclasses.replace(wc, num_history=default_world_config(model.config.image_size).num_history,
+                               camera=dataclasses.replace(wc.camera, height=int(h), width=int(w)))
 
 
 def make_policies(names, model, args, world_config):

@@ -81,3 +81,18 @@ def test_link_checker_itself(tmp_path):
     assert _local_target(page, "#top") is None
     assert _local_target(page, "https://example.org") is None
     assert _local_target(page, "docs/x.md#sec") == tmp_path / "docs" / "x.md"
+
+
+def test_readme_results_table_is_generated_from_the_evaluation_files():
+    """The front page's fidelity table is `benchmarks/results_table.py` over docs/results/eval_v*.json."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("results_table", ROOT / "benchmarks" / "results_table.py")
+    rt = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rt)
+    files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in ("v1", "v2")]
+    lines = rt.table(files, ["v1", "v2"])
+    readme = README.read_text(encoding="utf-8").splitlines()
+    missing = [ln for ln in lines if ln not in readme]
+    assert not missing, f"README results table differs from the evaluation files (regenerate it): {missing}"
+    assert len(lines) == 6  # header, rule, 2 models x 2 histories
