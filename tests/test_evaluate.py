@@ -260,3 +260,30 @@ def test_simulator_rollout_is_the_envs(tiny_setup, synthtown_clips):
     assert pts.shape == (1, c.num_future, rig.num_rays, 3)
     assert np.array_equal(val, ref["valid"].numpy()) and val.any()
     assert np.allclose(pts, ref["points"].numpy(), atol=1e-5)
+
+
+@pytest.mark.parametrize("argv, match", [(["--batch-size", "0"], "--batch-size must be >= 1"),
+                                         (["--num-clips", "-1"], "--num-clips must be >= 0"),
+                                         (["--histories", "0"], "--histories")])
+def test_bad_evaluate_arguments_fail_before_any_work(argv, match, tmp_path, monkeypatch):
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    E.add_arguments(parser)
+    args = parser.parse_args(argv + ["--out", str(tmp_path / "o")])
+    monkeypatch.setattr("vidar_world.checkpoints.load_model", lambda *a, **k: pytest.fail("evaluation started"))
+    with pytest.raises(ValueError, match=match):
+        E.run(args)
+
+
+def test_unwritable_out_fails_before_any_work(tmp_path, monkeypatch):
+    import argparse
+
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    parser = argparse.ArgumentParser()
+    E.add_arguments(parser)
+    args = parser.parse_args(["--out", str(blocker / "sub")])
+    monkeypatch.setattr("vidar_world.checkpoints.load_model", lambda *a, **k: pytest.fail("evaluation started"))
+    with pytest.raises(ValueError, match="cannot write there"):
+        E.run(args)

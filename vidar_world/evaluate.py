@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -510,12 +511,35 @@ def add_arguments(parser) -> None:
     parser.add_argument("--out", default="out/eval")
 
 
+def _check_args(args) -> None:
+    """Bad arguments fail before minutes of evaluation, not after (an unwritable --out, a zero batch)."""
+    for name in ("batch_size", "threads"):
+        v = getattr(args, name, None)
+        if v is not None and v < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+    for name in ("num_clips", "counterfactual_clips", "simulator_clips"):
+        v = getattr(args, name, None)
+        if v is not None and v < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {v}")
+    if any(h < 1 for h in args.histories):
+        raise ValueError(f"--histories must be >= 1 frame each, got {args.histories}")
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"--out {out}: cannot write there ({e.strerror or e})") from None
+
+
 def run(args) -> int:
     from tqdm import tqdm
 
     from vidar_world.checkpoints import DEFAULT_CHECKPOINT, load_model
     from vidar_world.train import make_dataset
 
+    _check_args(args)
     if args.threads:
         torch.set_num_threads(args.threads)
     t0 = time.time()
