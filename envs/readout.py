@@ -50,6 +50,32 @@ class RigReadout:
         wp, depth, inside = raycast.ray_waypoints(d, grid, step)  # [N, M, 3], [N, M], [N, M]
         N, M = depth.shape
         gc = raycast.volume_grid_coords(wp, grid)  # grid_sample coords: x <-> W (y), y <-> H (x), z <-> Z
+        self.grid, self.N, self.M = grid, N, M
+        self.depth = depth.float().to(device)  # [N, M]
+        self.inside = inside.to(device)  # [N, M]
+        self.last = inside.long().cumsum(-1).argmax(-1).to(device)  # [N] index of the last in-volume waypoint
+        self.dirs = d.float().to(device)  # [N, 3]
+        self.min_logit = min_logit
+        self.batch_chunk = int(batch_chunk)
+        self.window = int(window)  # soft-argmax refinement (raycast.soft_offset)
+        # For the fused kernel (vidar_world.model.fused): waypoints are evenly spaced and the in-volume
+        # ones a prefix of each ray (the volume is convex and holds the origin), so a ray is its first
+        # waypoint and step in voxel-index coordinates (row, column, bin) and an in-volume count.
+        pix = torch.stack([((gc[..., a] + 1) * size - 1) / 2
+                           for a, size in ((1, grid.bev_size), (0, grid.bev_size), (2, grid.z_bins))], -1)  # [N, M, 3]
+        self.count = inside.sum(-1)
+        prefix = torch.arange(M)[None] < self.count[:, None]
+        self.kernel_ok = bool((prefix == inside).all()) and M > 1
+        self.start = pix[:, 0].float().contiguous()
+        self.delta = (pix[:, 1] - pix[:, 0]).float().contiguous()
+        self._gc, self._device, self._A = gc, device, None  # the sparse matrix is built on first use
+
+    def _matrix(self) -> torch.Tensor:
+        """The trilinear reads of every waypoint as a sparse CSR `[N * M, Z * H * W]` (the path without
+        the kernel; about 0.35 s to build for the default rig, so only where it is used)."""
+        if self._A is not None:
+            return self._A
+        gc, grid, device, N, M = self._gc, self.grid, self._device, self.N, self.M
         corners = []
         for a, size in enumerate((grid.bev_size, grid.bev_size, grid.z_bins)):
             # grid_sample, align_corners=False, padding "border": pixel = ((g + 1) * size - 1) / 2, clamped
@@ -70,27 +96,10 @@ class RigReadout:
         vals = torch.stack(vals, 1).gather(1, order)
         crow = torch.arange(0, 8 * N * M + 1, 8)
         with _quiet_sparse():
-            self.A = torch.sparse_csr_tensor(crow, cols.reshape(-1), vals.reshape(-1).float(),
+            self._A = torch.sparse_csr_tensor(crow, cols.reshape(-1), vals.reshape(-1).float(),
                                              (N * M, grid.z_bins * grid.bev_size * grid.bev_size),
                                              check_invariants=False).to(device)
-        self.grid, self.N, self.M = grid, N, M
-        self.depth = depth.float().to(device)  # [N, M]
-        self.inside = inside.to(device)  # [N, M]
-        self.last = inside.long().cumsum(-1).argmax(-1).to(device)  # [N] index of the last in-volume waypoint
-        self.dirs = d.float().to(device)  # [N, 3]
-        self.min_logit = min_logit
-        self.batch_chunk = int(batch_chunk)
-        self.window = int(window)  # soft-argmax refinement (raycast.soft_offset)
-        # For the fused kernel (vidar_world.model.fused): waypoints are evenly spaced and the in-volume
-        # ones a prefix of each ray (the volume is convex and holds the origin), so a ray is its first
-        # waypoint and step in voxel-index coordinates (row, column, bin) and an in-volume count.
-        pix = torch.stack([((gc[..., a] + 1) * size - 1) / 2
-                           for a, size in ((1, grid.bev_size), (0, grid.bev_size), (2, grid.z_bins))], -1)  # [N, M, 3]
-        self.count = inside.sum(-1)
-        prefix = torch.arange(M)[None] < self.count[:, None]
-        self.kernel_ok = bool((prefix == inside).all()) and M > 1
-        self.start = pix[:, 0].float().contiguous()
-        self.delta = (pix[:, 1] - pix[:, 0]).float().contiguous()
+        return self._A
 
     @torch.no_grad()
     def __call__(self, logits: torch.Tensor):
@@ -106,7 +115,7 @@ class RigReadout:
                 idx, best, offset = k.ray_argmax(lg.contiguous(), self.start, self.delta, self.count, self.window)
             else:
                 with _quiet_sparse():
-                    lw = (self.A @ lg.reshape(b, -1).T).T.reshape(b, self.N, self.M)
+                    lw = (self._matrix() @ lg.reshape(b, -1).T).T.reshape(b, self.N, self.M)
                 lw = lw.masked_fill(~self.inside, float("-inf"))
                 best, idx = lw.max(-1)
                 offset = raycast.soft_offset(lw, idx, self.window)

@@ -66,10 +66,15 @@ def warp_reference_points(centres: torch.Tensor, action: torch.Tensor, lidar_to_
 
 def warp_bev(bev: torch.Tensor, action: torch.Tensor, lidar_to_ego: torch.Tensor, grid: ForecastGrid) -> torch.Tensor:
     """Resample frame t-1's BEV `[B, C, H, W]` into frame t (bilinear, zeros outside) -> `[B, C, H, W]`."""
-    B, C, H, W = bev.shape
     ref = warp_reference_points(bev_cell_centres(grid).to(bev.device), action, lidar_to_ego, grid)
-    out = F.grid_sample(bev, ref.view(B, H, W, 2), mode="bilinear", padding_mode="zeros", align_corners=False)
-    return out
+    return resample_bev(bev, ref)
+
+
+def resample_bev(bev: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """Read `bev [B, C, H, W]` at one `grid_sample` point per cell, `ref [B, H*W, 2]` (bilinear, zeros
+    outside) -> `[B, C, H, W]`."""
+    B, C, H, W = bev.shape
+    return F.grid_sample(bev, ref.view(B, H, W, 2), mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
 class DeformableAttention(nn.Module):

@@ -10,12 +10,11 @@ The last layer's output is the next BEV state, in frame t's LiDAR coordinates.
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from vidar_world.geometry import EGO_MOTION_HIGH
 from vidar_world.model.attention import (FFN, BEVPositionalEmbedding, DeformableAttention, bev_cell_centres,
-                                         metric_to_bev_grid, warp_reference_points)
+                                         metric_to_bev_grid, resample_bev, warp_reference_points)
 from vidar_world.model.config import ModelConfig
 
 
@@ -74,7 +73,5 @@ class FutureDecoder(nn.Module):
             # The previous state moved by the ego-motion carries on (what makes the LiDAR copy strong
             # on a mostly static street); the decoder learns what changes. Normalised so that the
             # state's scale does not grow along a rollout.
-            warped = F.grid_sample(prev, warp_ref.view(B, S, S, 2), mode="bilinear", padding_mode="zeros",
-                                   align_corners=False)
-            q = self.residual_norm(q + warped.flatten(2).transpose(1, 2))
+            q = self.residual_norm(q + resample_bev(prev, warp_ref).flatten(2).transpose(1, 2))
         return q.transpose(1, 2).reshape(B, C, S, S)

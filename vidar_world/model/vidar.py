@@ -203,7 +203,7 @@ class ViDAR(nn.Module):
         state = self.encode_batch(batch)
         loss_fn = ray_ce_loss if cfg.loss == "ray_ce" else dvr_loss
         null = self.null if cfg.null_logit else None
-        stats, loss, aux = {"supervised_future": float(s + 1)}, None, None
+        stats, aux = {"supervised_future": float(s + 1)}, None
         if cfg.current_frame_weight > 0:
             # The official recipe's auxiliary supervision on the current frame: the encoder's BEV read
             # out against the current sweep, so geometry reaches the encoder directly.
@@ -223,11 +223,11 @@ class ViDAR(nn.Module):
                 terms.append(term)
                 stats[f"loss_t{t + 1}"] = float(term.detach())
                 stats["rays"] = float(mask.sum())
-                loss = torch.stack(terms).mean()
             elif log_futures:
                 with torch.no_grad():
                     stats[f"loss_t{t + 1}"] = float(loss_fn(self.occupancy(state.detach()), rays, mask, cfg.grid,
                                                             cfg.ray_step, null, inside))
+        loss = terms[0] if len(terms) == 1 else torch.stack(terms).mean()
         if aux is not None:
             loss = loss + cfg.current_frame_weight * aux
         stats["loss"] = float(loss.detach())
