@@ -29,6 +29,17 @@ Cost of one sequence (lower is better), per step t with discount `gamma^t`:
                            + w_lat |dy_t| + w_yaw |dyaw_t| - w_prog alive_t dx_t ]
 An exact collision flag from a simulator (`collision [K, T]`) is or-ed into
 collision_t.
+
+Risk-aware variant, for calibrated probabilities `p` (policies/calibration.py):
+    collision_t = 1 - prod over footprint cells of (1 - p)    (`footprint_union`: cells independent)
+    P_crash     = 1 - prod_t (1 - collision_t)                 (the sequence ever collides)
+    risk="cvar": the collision terms become one charge w_col * min(1, P_crash / alpha).
+For a crash loss that is w_col with probability P_crash and 0 otherwise, that is
+its CVaR at level alpha (the mean of the worst alpha share of outcomes): alpha = 1
+is the expected loss, a small alpha charges a 2% risk like a certain crash once
+P_crash > alpha. `chance_delta` adds the chance constraint P_crash <= delta as a
+penalty `chance_penalty` on sequences that break it (a planner whose samples all
+break it still picks the least risky one).
 """
 from __future__ import annotations
 
@@ -74,6 +85,11 @@ class CostConfig:
     logit_temperature: float = 0.0  # 0: hard threshold; > 0: sigmoid((logit - threshold) / temperature)
     min_points: int = 1  # points in a cell for it to be occupied (occupancy_from_points)
     swept: bool = True  # collision over the area swept since the previous step, not just the end pose
+    footprint_union: bool = False  # collision_t = 1 - prod(1 - p) over the footprint (calibrated p), not the max
+    risk: str = "expected"  # "expected": sum_t gamma^t w_col collision_t; "cvar": w_col * min(1, P_crash / cvar_alpha)
+    cvar_alpha: float = 0.1
+    chance_delta: float | None = None  # P_crash above this costs chance_penalty more (None: no constraint)
+    chance_penalty: float = 1000.0
 
     def __post_init__(self):
         for name in ("collision", "clearance", "progress", "lateral", "yaw", "logit_temperature"):
@@ -87,6 +103,12 @@ class CostConfig:
             raise ValueError(f"CostConfig.obstacle_z must be (low, high) with low < high, got {self.obstacle_z}")
         if not 0 <= self.min_overlap <= 1:
             raise ValueError(f"CostConfig.min_overlap must be in [0, 1], got {self.min_overlap}")
+        if self.risk not in ("expected", "cvar"):
+            raise ValueError(f"CostConfig.risk must be 'expected' or 'cvar', got {self.risk!r}")
+        if not 0 < self.cvar_alpha <= 1:
+            raise ValueError(f"CostConfig.cvar_alpha must be in (0, 1], got {self.cvar_alpha}")
+        if self.chance_delta is not None and not 0 <= self.chance_delta < 1:
+            raise ValueError(f"CostConfig.chance_delta must be in [0, 1) or None, got {self.chance_delta}")
         if self.min_points < 1:
             raise ValueError(f"CostConfig.min_points must be >= 1, got {self.min_points}")
 
@@ -216,7 +238,10 @@ class OccupancyCost:
             raise ValueError(f"OccupancyCost: expected occupancy [K, T, {C}, {C}], got {tuple(occ.shape)}")
         occ = occ.float()
         mask = self.swept_masks(actions) if (actions is not None and self.cfg.swept) else self.collision_mask
-        coll = (occ * mask).amax(dim=(-2, -1))
+        if self.cfg.footprint_union:
+            coll = 1.0 - torch.exp((torch.log1p(-occ.clamp(0.0, 1.0 - 1e-6)) * mask).sum(dim=(-2, -1)))
+        else:
+            coll = (occ * mask).amax(dim=(-2, -1))
         clear = (occ * self.clearance_weight).amax(dim=(-2, -1))
         if collision is not None:
             coll = torch.maximum(coll, torch.as_tensor(collision, dtype=coll.dtype))
@@ -234,9 +259,17 @@ class OccupancyCost:
         dx = actions[..., 0]
         progress = alive * dx
         control = cfg.lateral * actions[..., 1].abs() + cfg.yaw * actions[..., 2].abs()
-        per_step = cfg.collision * coll + cfg.clearance * clear + control - cfg.progress * progress
+        p_crash = 1.0 - alive[:, -1]
+        per_step = cfg.clearance * clear + control - cfg.progress * progress
+        if cfg.risk == "expected":
+            per_step = per_step + cfg.collision * coll
         costs = (disc * per_step).sum(dim=1)
+        if cfg.risk == "cvar":
+            costs = costs + cfg.collision * (p_crash / cfg.cvar_alpha).clamp(max=1.0)
+        if cfg.chance_delta is not None:
+            costs = costs + cfg.chance_penalty * (p_crash > cfg.chance_delta).float()
         terms = {
+            "crash_prob": p_crash,
             "collision": coll.sum(1),
             "clearance": clear.sum(1),
             "progress": progress.sum(1),

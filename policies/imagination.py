@@ -73,9 +73,9 @@ class ImaginationObjective:
     """`make_objective(obs, env)` for `RecedingHorizon`: plan in the ViDAR model's imagination."""
 
     def __init__(self, model, cost_cfg: CostConfig | None = None, footprint: Footprint | None = None, num_history: int = 2,
-                 source: str = "points"):
+                 source: str = "points", calibration=None):
         cfg = getattr(model, "config", None) or getattr(model, "cfg")
-        self.model, self.grid, self.source = model, cfg.grid, source
+        self.model, self.grid, self.source, self.calibration = model, cfg.grid, source, calibration
         self.cost_cfg, self.footprint = cost_cfg or CostConfig(), footprint or Footprint()
         self.history = CameraHistory(model, num_history)
         self.cost = None
@@ -90,7 +90,7 @@ class ImaginationObjective:
     def __call__(self, obs, env):
         self.history.observe(env)
         state = self.history.encode(env)
-        return make_objective(imagination_rollout(self.model, state, self.source), self.cost)
+        return make_objective(imagination_rollout(self.model, state, self.source, calibration=self.calibration), self.cost)
 
 
 class TruthObjective:

@@ -85,7 +85,7 @@ def planning_fan(elevations_deg=(0.0, -3.0, -6.0), azimuths: int = 256) -> np.nd
     return d.reshape(-1, 3).astype(np.float32)
 
 
-def imagination_rollout(model, state, source: str = "points", directions=None) -> RolloutFn:
+def imagination_rollout(model, state, source: str = "points", directions=None, calibration=None) -> RolloutFn:
     """Plan inside the ViDAR model: one batched `branch_rollout` per call.
 
     `state` is the encoded BEVState of the current history (batch 1).
@@ -94,11 +94,17 @@ def imagination_rollout(model, state, source: str = "points", directions=None) -
     cross-entropy only makes the *argmax along a ray* meaningful, not the logits' level.
     `source="logits"`: the logits, thresholded by the cost (`CostConfig.logit_threshold`);
     the read-out is then skipped (one ray). `source="both"`: the union of the two maps.
+    `source="calibrated"`: `calibration` (an `OccupancyCalibration`) turns the logits into
+    obstacle probabilities, returned as "occupancy" (for the risk-aware cost).
     """
     from vidar_world.envs.imagine import branch_rollout
 
-    if source not in ("points", "logits", "both"):
-        raise ValueError(f"imagination_rollout: source must be 'points', 'logits' or 'both', got {source!r}")
+    from .calibration import column_scores
+
+    if source not in ("points", "logits", "both", "calibrated"):
+        raise ValueError(f"imagination_rollout: source must be 'points', 'logits', 'both' or 'calibrated', got {source!r}")
+    if source == "calibrated" and calibration is None:
+        raise ValueError("imagination_rollout: source='calibrated' needs an OccupancyCalibration (calibration=...)")
     if source in ("points", "both"):
         directions = planning_fan() if directions is None else directions
     else:
@@ -108,6 +114,10 @@ def imagination_rollout(model, state, source: str = "points", directions=None) -
         with torch.no_grad():
             out = branch_rollout(model, state, torch.as_tensor(actions, dtype=torch.float32), directions=directions,
                                  return_logits=source != "points")
+        if source == "calibrated":
+            L = state.lidar_to_ego[0].detach().cpu().numpy()
+            scores = column_scores(out["logits"], model.config.grid, L, calibration.cost_config())
+            return {"occupancy": calibration.probability(scores, model.config.grid)}
         res = {"logits": out["logits"]} if source != "points" else {}
         if source != "logits":
             res["points"], res["valid"] = out["points"], out["valid"]

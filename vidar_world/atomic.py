@@ -98,3 +98,20 @@ def make_temp(target: Path, suffix: str = ".tmp", legacy: tuple[str, ...] = ()) 
         os.unlink(tmp)
         raise
     return fd, tmp
+
+
+def atomic_write_text(target: Path, text: str) -> None:
+    """Write `text` to `target` through a temp file and `os.replace`: readers see the old file or the new one."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = make_temp(target, ".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

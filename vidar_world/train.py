@@ -117,6 +117,13 @@ PRESETS: dict[str, TrainConfig] = {
                                            "readout_window": 2},
                           world_overrides={"num_history": 6}, min_history=2, train_clips=1536, val_clips=8,
                           batch_size=2, steps=3200, warmup_steps=100, val_every=0, ckpt_every=50, num_workers=1),
+    # v3: v2 with every training future supervised (the paper's ablation; the matched 400-step runs had it
+    # 0.21 m^2 better in mean CD than one random future). Same data, steps and seed as cpu-v2.
+    "cpu-v3": TrainConfig(name="cpu-v3", model="cpu", cache_dir="cache/synthtown",
+                          model_overrides={"null_logit": True, "ray_sampling": "voxel", "decoder_residual": True,
+                                           "readout_window": 2, "supervise_all_futures": True},
+                          world_overrides={"num_history": 6}, min_history=2, train_clips=1536, val_clips=8,
+                          batch_size=2, steps=3200, warmup_steps=100, val_every=0, ckpt_every=50, num_workers=1),
     # One GPU (or torchrun over several): larger model, more data, paper-like schedule.
     "gpu": TrainConfig(name="gpu", model="gpu", cache_dir="cache/synthtown-gpu", train_clips=24000, val_clips=64,
                        batch_size=8, steps=60000, warmup_steps=500, val_every=2000, ckpt_every=500, log_every=50,
