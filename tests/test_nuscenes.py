@@ -54,6 +54,9 @@ def synthetic_clip(seed=0, H=2, F=3, N=300, h=24, w=40):
     for a in acts:
         poses.append(g.apply_action(poses[-1], a))
     pts = rng.normal(0, 15, (H + F, N, 3)).astype(np.float32)
+    # |x| >= 1 m: outside the reader's near-return box (|x|, |y| < 1 m are marked invalid, test_near_returns_*),
+    # so that every written point comes back valid.
+    pts[..., 0] += np.where(pts[..., 0] >= 0, 1.0, -1.0).astype(np.float32)
     valid = rng.random((H + F, N)) < 0.7
     pts[~valid] = 0
     L = np.eye(4, dtype=np.float32)
@@ -467,3 +470,147 @@ def test_nuscenes_devkit_reads_the_export(synthtown_export):
     np.testing.assert_allclose(ego_devkit, ours, atol=1e-5)
     ep = nusc.get("ego_pose", sd["ego_pose_token"])
     np.testing.assert_allclose(nu.pose_matrix(ep["translation"], ep["rotation"]), clip.ego_poses[0], atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- real-world table variants and errors
+
+
+def _edit_table(root, name, fn, version=VERSION):
+    path = os.path.join(root, version, f"{name}.json")
+    records = json.load(open(path))
+    fn(records)
+    json.dump(records, open(path, "w"))
+    return records
+
+
+def _camera_calibration(root, channel="CAM_FRONT_LEFT", version=VERSION):
+    sensors = {r["token"]: r["channel"] for r in json.load(open(os.path.join(root, version, "sensor.json")))}
+    cs = json.load(open(os.path.join(root, version, "calibrated_sensor.json")))
+    return next(r for r in cs if sensors[r["sensor_token"]] == channel)
+
+
+def test_rotation_stored_as_3x3_matrix_is_accepted(written):
+    want = nu.NuScenesDataset(written, VERSION, num_history=2, num_future=3)[0]
+    tok = _camera_calibration(written)["token"]
+
+    def to_matrix(records):
+        for r in records:
+            if r["token"] == tok:
+                r["rotation"] = nu.quaternion_to_matrix(r["rotation"]).tolist()  # row-major nested lists
+
+    _edit_table(written, "calibrated_sensor", to_matrix)
+    got = nu.NuScenesDataset(written, VERSION, num_history=2, num_future=3)[0]
+    np.testing.assert_allclose(got.cam_to_ego, want.cam_to_ego, atol=1e-6)
+    # a 3x3 that is not a rotation (scaled) fails, naming the file, the token and the key
+    _edit_table(written, "calibrated_sensor",
+                lambda rs: [r.update(rotation=(1.1 * np.asarray(r["rotation"])).tolist()) for r in rs if r["token"] == tok])
+    with pytest.raises(ValueError, match=r"calibrated_sensor\.json: record " + tok + r".*key 'rotation'.*not a rotation"):
+        nu.NuScenesDataset(written, VERSION)
+    with pytest.raises(ValueError, match="quaternion .* or a 3x3"):
+        nu.rotation_matrix([[1, 0], [0, 1]], "here")
+
+
+@pytest.mark.parametrize("table, key", [("sample_data", "filename"), ("sample_data", "ego_pose_token"),
+                                        ("ego_pose", "rotation"), ("calibrated_sensor", "camera_intrinsic"),
+                                        ("sample", "next"), ("scene", "first_sample_token")])
+def test_record_missing_a_key_names_file_token_and_key(written, table, key):
+    cam = _camera_calibration(written)["token"]
+    sd = json.load(open(os.path.join(written, VERSION, "sample_data.json")))
+    pose = next(r["ego_pose_token"] for r in sd if r["filename"].endswith(".jpg"))
+    pick = {"sample_data": lambda r: r["filename"].endswith(".pcd.bin"), "ego_pose": lambda r: r["token"] == pose,
+            "calibrated_sensor": lambda r: r["token"] == cam, "sample": lambda r: True, "scene": lambda r: True}[table]
+    victim = []
+
+    def drop(records):
+        r = next(r for r in records if pick(r))
+        victim.append(r["token"])
+        del r[key]
+
+    _edit_table(written, table, drop)
+    with pytest.raises(ValueError) as e:
+        nu.NuScenesDataset(written, VERSION, num_history=2, num_future=3)[0]
+    msg = str(e.value)
+    assert f"{table}.json" in msg and victim[0] in msg and repr(key) in msg, msg
+
+
+def test_malformed_splits_json_names_the_path(written):
+    path = os.path.join(written, VERSION, "splits.json")
+    open(path, "w").write('{"train": ["synth-train-000"')
+    with pytest.raises(ValueError, match=r"splits\.json is not valid JSON") as e:
+        nu.NuScenesDataset(written, VERSION, "train")
+    assert path in str(e.value)
+    json.dump({"train": "synth-train-000"}, open(path, "w"))
+    with pytest.raises(ValueError, match=r"splits\.json: expected \{split name: \[scene names\]\}") as e:
+        nu.NuScenesDataset(written, VERSION, "train")
+    assert path in str(e.value)
+
+
+def test_split_lists_say_where_they_came_from(tmp_path):
+    # A version that merely ends in "mini" gets no official lists: the error says why.
+    clip, fut = synthetic_clip(9)
+    with NuScenesWriter(str(tmp_path / "a"), "v1.0-custom-mini") as wr:
+        wr.add_scene(scene_from_clip(clip, "scene-9001", fut), "train")
+    os.remove(tmp_path / "a" / "v1.0-custom-mini" / "splits.json")
+    with pytest.raises(ValueError, match=r"unknown split 'val'.*no .*splits\.json; only v1\.0-mini"):
+        nu.NuScenesDataset(str(tmp_path / "a"), "v1.0-custom-mini", "val", 2, 3)
+    assert len(nu.NuScenesDataset(str(tmp_path / "a"), "v1.0-custom-mini", "all", 2, 3)) == 1
+    # A folder named v1.0-mini gets nuScenes' official mini lists; when they name none of its scenes, it says so.
+    with NuScenesWriter(str(tmp_path / "b"), "v1.0-mini") as wr:
+        wr.add_scene(scene_from_clip(clip, "scene-9001", fut), "train")
+        wr.add_scene(scene_from_clip(synthetic_clip(10)[0], "scene-0103", synthetic_clip(10)[1]), "val")
+    os.remove(tmp_path / "b" / "v1.0-mini" / "splits.json")
+    with pytest.raises(ValueError, match=r"split 'train' names no scene.*official v1\.0-mini split.*splits\.json"):
+        nu.NuScenesDataset(str(tmp_path / "b"), "v1.0-mini", "train", 2, 3)
+    for split in ("val", "mini_val"):  # the reader's names for the official mini_val
+        assert nu.NuScenesDataset(str(tmp_path / "b"), "v1.0-mini", split, 2, 3).scene_names == ["scene-0103"]
+    assert nu.default_eval_split(str(tmp_path / "b"), "v1.0-mini") == "val"  # v1.0-mini has no test split
+    assert nu.default_eval_split(str(tmp_path / "a"), "v1.0-custom-mini") == "all"
+
+
+# ----------------------------------------------------------------------------- index cache: data, not code
+
+
+class _Payload:
+    """Unpickling this creates `marker`: what a planted pickle cache would do to the old reader."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_index_cache_is_json_and_a_planted_or_truncated_file_is_rebuilt(tmp_path):
+    import pickle
+
+    root = write_synthetic(tmp_path / "ns", [synthetic_clip(8)])
+    cache = tmp_path / "cache"
+    a = nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3, cache_dir=str(cache))
+    (path,) = cache.iterdir()
+    assert path.name.startswith(f"nuscenes-index-{VERSION}-") and path.suffix == ".json"
+    assert json.loads(path.read_text())["format"] == nu.INDEX_CACHE_FORMAT  # plain data
+
+    marker = tmp_path / "pwned"
+    for damage in ("pickle", "truncated", "other tables", "wrong shape"):
+        good = path.read_bytes()
+        if damage == "pickle":
+            path.write_bytes(pickle.dumps(_Payload(str(marker))))
+        elif damage == "truncated":
+            path.write_bytes(good[: len(good) // 2])
+        elif damage == "other tables":
+            d = json.loads(good)
+            d["stamp"][0] = "/elsewhere"
+            path.write_text(json.dumps(d))
+        else:
+            d = json.loads(good)
+            next(iter(d["calibrations"].values()))["sensor_to_ego"] = [[1.0]]
+            path.write_text(json.dumps(d))
+        with pytest.warns(RuntimeWarning, match=r"index cache .* is unreadable.*rebuilding"):
+            b = nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3, cache_dir=str(cache))
+        assert not marker.exists(), damage
+        assert b.index.keyframe_data == a.index.keyframe_data and b.index.calibrations == a.index.calibrations
+        assert path.read_bytes() == good, damage  # rewritten whole
+    # An old pickle cache beside it is never opened.
+    (cache / path.name.replace(".json", ".pkl")).write_bytes(pickle.dumps(_Payload(str(marker))))
+    nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3, cache_dir=str(cache))
+    assert not marker.exists()

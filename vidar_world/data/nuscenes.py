@@ -10,18 +10,33 @@ Layout (what nuScenes ships, and what `nuscenes_writer` writes)::
 The tables are read directly (no nuscenes-devkit). Only keyframes (`sample`s,
 2 Hz) are used: a clip is `num_history + num_future` consecutive keyframes of
 one scene; the history frames carry the six camera images, every frame its
-LIDAR_TOP sweep.
+LIDAR_TOP sweep. Not read: the sweeps between keyframes (`is_key_frame` false),
+radar, intensity and ring, annotations, CAN bus, maps.
 
 Conventions (see `vidar_world.geometry` and `vidar_world.clip`):
 
-- nuScenes quaternions are `(w, x, y, z)`; `calibrated_sensor` maps sensor ->
-  ego, `ego_pose` maps ego -> global. Both are used as given.
+- nuScenes rotations are `(w, x, y, z)` quaternions; a 3x3 rotation matrix (as
+  some nuScenes-layout datasets of other rigs store it) is accepted too
+  (`rotation_matrix`). `calibrated_sensor` maps sensor -> ego, `ego_pose` maps
+  ego -> global.
 - Cameras: the nuScenes camera frame is OpenCV's (x right, y down, z forward),
-  like ours, so `cam_to_ego` is the calibrated_sensor transform and
-  `intrinsics` its `camera_intrinsic`, with one shift: nuScenes (OpenCV) puts
-  pixel centres at integer coordinates, this project at `j + 0.5` (pixel j
-  covers `[j, j + 1)`, see `resize`), so `cx, cy` gain 0.5 (`PIXEL_CENTER_SHIFT`);
-  then scaled if images are resized.
+  like ours; `intrinsics` is its `camera_intrinsic` with one shift: nuScenes
+  (OpenCV) puts pixel centres at integer coordinates, this project at `j + 0.5`
+  (pixel j covers `[j, j + 1)`, see `resize`), so `cx, cy` gain 0.5
+  (`PIXEL_CENTER_SHIFT`); then scaled if images are resized.
+- Camera extrinsics use each camera's own ego pose. The six cameras fire at
+  their own times, up to ~45 ms before the LiDAR keyframe, and the car moves
+  (~0.4 m at 9 m/s). As nuscenes-devkit's `map_pointcloud_to_image` and
+  BEVFormer / ViDAR's `obtain_sensor2top` do, the chain is
+  camera -> ego at the camera's time -> global -> ego at the LiDAR's time:
+  `cam_to_ego = inv(E_lidar) @ E_cam @ C_cam`. So `Clip.cam_to_ego` is the
+  camera's pose in the ego frame *of the current LiDAR sweep*, and
+  `inv(cam_to_ego) @ lidar_to_ego` (what the model projects with) is the
+  devkit's lidar -> camera transform. The Clip has one `cam_to_ego` per camera,
+  taken at the current frame and used for every history frame; on a car at
+  steady speed the earlier frames' chains are the same (the trigger offsets are
+  fixed), a speed change of dv between frames moves a camera by dv * dt
+  (1 m/s x 45 ms = 4.5 cm).
 - LiDAR: nuScenes' LIDAR_TOP frame has x right, y forward, z up, mounted with
   a small calibration tilt. Our Clip promises LiDAR axes equal to the ego's
   (x forward, y left, z up). We therefore rotate every sweep by the *full*
@@ -29,28 +44,34 @@ Conventions (see `vidar_world.geometry` and `vidar_world.clip`):
   in `lidar_to_ego`: points stay centred at the sensor, their axes are exactly
   the ego's, and `lidar_to_ego` is a pure translation. The axis swap itself
   (`NUSCENES_LIDAR_AXES`) is part of that rotation; the writer puts it back.
-- Ego pose of a frame: the ego_pose of its LIDAR_TOP sample_data (the cameras
-  fire at slightly different times on a real car; we ignore that, as BEVFormer
-  and ViDAR do).
+- Ego pose of a frame: the ego_pose of its LIDAR_TOP sample_data.
 - Calibration of a clip: that of the current frame (`num_history - 1`);
   nuScenes calibrations are constant within a scene.
 - Actions: `geometry.actions_from_poses` on the keyframe ego poses.
-- LiDAR sweeps hold returns only, so every read point is valid; frames are
-  padded to the clip's largest sweep with `valid = False`.
+- Points keep the file's order (point i of a frame is row i of its `.pcd.bin`);
+  frames are padded to the clip's largest sweep with `valid = False`. Returns
+  within the devkit's `remove_close(1.0)` box of the sensor (|x| < 1 m and
+  |y| < 1 m in the LIDAR_TOP frame: the car's own roof and body, 24% of a real
+  sweep) are `valid = False` too, so they reach neither the loss nor the env.
 
 Splits: `split="all"` takes every scene. Other names come from
 `<root>/<version>/splits.json` (`{"train": [scene names], ...}`, which the
-writer writes) or, for the official versions, from nuscenes-devkit's
-`create_splits_scenes()` if that package is installed (the official lists are
-not copied here); for `v1.0-mini`, "train"/"val" mean "mini_train"/"mini_val".
+writer writes); without one, only the official versions have lists: v1.0-mini
+its 10-scene mini_train / mini_val (built in, also as "train" / "val"),
+v1.0-trainval nuscenes-devkit's `create_splits_scenes()` when that package is
+installed (those lists are not copied here), v1.0-test "test" = every scene.
+`default_eval_split` picks what `vidar-world evaluate` scores by default.
+
+The parsed index can be cached (`NuScenesIndex.load(cache_dir=...)`) as JSON,
+which cannot run code; a damaged cache file is rebuilt with a warning.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import os
-import pickle
-from dataclasses import dataclass
+import warnings
+from dataclasses import astuple, dataclass
 
 import numpy as np
 import torch
@@ -68,6 +89,20 @@ REQUIRED_TABLES = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sen
 NUSCENES_LIDAR_AXES = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
 # cx, cy (ours) = cx, cy (nuScenes) + 0.5: integer pixel centres -> centres at j + 0.5.
 PIXEL_CENTER_SHIFT = 0.5
+# nuscenes-devkit's LidarPointCloud.remove_close(radius): |x| < r and |y| < r in the sensor frame
+# (a box, not a ball), with r = 1.0 m as the devkit's from_file_multisweep default.
+NEAR_RETURN_RADIUS = 1.0
+# A 3x3 `rotation` is accepted when max |R^T R - I| is below this (then snapped to the nearest rotation);
+# about what the quaternion path accepts (|q|^2 within 1e-3 of 1).
+ROTATION_TOLERANCE = 1e-3
+OFFICIAL_VERSIONS = ("v1.0-mini", "v1.0-trainval", "v1.0-test")
+# nuScenes' own v1.0-mini split, as nuscenes-devkit 1.2.0's create_splits_scenes() (Apache-2.0) lists it.
+MINI_SPLITS = {
+    "mini_train": ["scene-0061", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-1077", "scene-1094", "scene-1100"],
+    "mini_val": ["scene-0103", "scene-0916"],
+}
+INDEX_CACHE_FORMAT = "vidar-world nuscenes index"
+INDEX_CACHE_VERSION = 2  # 1 was a pickle (nuscenes-index-*.pkl; never read any more)
 
 
 # ----------------------------------------------------------------------------- rotations
@@ -110,12 +145,67 @@ def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
     return -q if q[0] < 0 else q
 
 
-def pose_matrix(translation, rotation) -> np.ndarray:
-    """nuScenes `translation [3]` + `rotation (w, x, y, z)` -> SE(3) `[4, 4]` float64."""
+def rotation_matrix(value, where: str = "rotation") -> np.ndarray:
+    """A nuScenes `rotation` field -> `[3, 3]` float64.
+
+    Accepts a unit quaternion `(w, x, y, z)` (what nuScenes stores) or a 3x3
+    rotation matrix as nested lists, row-major (what some nuScenes-layout datasets
+    of other rigs store); a matrix within `ROTATION_TOLERANCE` of orthonormal with
+    det > 0 is snapped to the nearest rotation. Anything else raises `ValueError`
+    naming `where` (the file, record token and key).
+    """
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape not in ((4,), (3, 3)):
+        raise ValueError(f"{where}: expected a quaternion (w, x, y, z) or a 3x3 rotation matrix, got {value!r}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{where}: rotation has NaN or infinite entries: {value!r}")
+    if a.shape == (4,):
+        try:
+            return quaternion_to_matrix(a)
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
+    err = float(np.abs(a.T @ a - np.eye(3)).max())
+    det = float(np.linalg.det(a))
+    if err > ROTATION_TOLERANCE or det <= 0:
+        raise ValueError(f"{where}: 3x3 rotation is not a rotation matrix (max |R^T R - I| = {err:.3g}, "
+                         f"det = {det:.4g}; need orthonormal rows within {ROTATION_TOLERANCE:g} and det = +1): {value!r}")
+    U, _, Vt = np.linalg.svd(a)
+    return U @ Vt  # the nearest rotation (det stays +1 this close to one)
+
+
+def pose_matrix(translation, rotation, where: str = "pose") -> np.ndarray:
+    """nuScenes `translation [3]` + `rotation` (see `rotation_matrix`) -> SE(3) `[4, 4]` float64.
+
+    `where` names the record for errors (", key 'rotation'" / ", key 'translation'" is appended)."""
+    try:
+        t = np.asarray(translation, dtype=np.float64)
+    except (TypeError, ValueError):
+        t = None
+    if t is None or t.shape != (3,) or not np.all(np.isfinite(t)):
+        raise ValueError(f"{where}, key 'translation': expected 3 finite numbers, got {translation!r}")
     m = np.eye(4)
-    m[:3, :3] = quaternion_to_matrix(rotation)
-    m[:3, 3] = np.asarray(translation, dtype=np.float64)
+    m[:3, :3] = rotation_matrix(rotation, f"{where}, key 'rotation'")
+    m[:3, 3] = t
     return m
+
+
+def rigid_inverse(T: np.ndarray) -> np.ndarray:
+    """Inverse of an SE(3) `[4, 4]` as `(R^T, -R^T t)`: exact to float64 even for global poses ~1 km out."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def near_sensor_mask(points: np.ndarray, radius: float = NEAR_RETURN_RADIUS) -> np.ndarray:
+    """`[N, >=2]` points in the LIDAR_TOP sensor frame -> `[N]` bool: within the devkit's
+    `remove_close(radius)` box (|x| < radius and |y| < radius). `radius <= 0` marks none."""
+    if radius <= 0:
+        return np.zeros(len(points), bool)
+    return (np.abs(points[:, 0]) < radius) & (np.abs(points[:, 1]) < radius)
 
 
 # ----------------------------------------------------------------------------- files
@@ -172,7 +262,7 @@ def read_jpeg(path: str, size: tuple[int, int] | None = None, where: str = "") -
                 return np.asarray(img.convert("RGB")), (H, W)
             h, w = size
             img.draft("RGB", (w, h))
-            dw, dh = img.size
+            dw, _ = img.size
             # draft reduces by 2^k and rounds the size up: the decoded image covers W / s of it exactly.
             scale = W / dw if dw else 1.0
             box = (0.0, 0.0, W / scale, H / scale)
@@ -201,23 +291,83 @@ def resolve_version(root: str, version: str | None) -> str:
     return version
 
 
-def scene_splits(root: str, version: str) -> dict[str, list[str]]:
-    """Split name -> scene names: `<version>/splits.json` if present, else nuscenes-devkit's lists."""
+
+def _record_error(path: str, i: int, record, exc: Exception) -> ValueError:
+    """A `ValueError` naming the table file, the record (token, or position without one) and the missing key."""
+    if not isinstance(record, dict):
+        return ValueError(f"{path}: record #{i} is not a JSON object (got {type(record).__name__})")
+    tok = record.get("token")
+    who = f"record {tok}" if isinstance(tok, str) else f"record #{i} (no token)"
+    if isinstance(exc, KeyError):
+        return ValueError(f"{path}: {who} has no key {exc.args[0]!r}")
+    return ValueError(f"{path}: {who}: {exc}")
+
+
+def _scene_names(vdir: str) -> list[str]:
+    path = os.path.join(vdir, "scene.json")
+    names = []
+    for i, r in enumerate(load_table(vdir, "scene")):
+        try:
+            names.append(r["name"])
+        except (KeyError, TypeError) as e:
+            raise _record_error(path, i, r, e) from None
+    return names
+
+
+def scene_splits(root: str, version: str, scene_names=()) -> tuple[dict[str, list[str]], str]:
+    """(split name -> scene names, where those lists came from) for `<root>/<version>`.
+
+    In order: `<version>/splits.json` if present; for v1.0-mini the built-in
+    official mini split (`MINI_SPLITS`, also as "train" / "val"); for
+    v1.0-trainval and v1.0-test nuscenes-devkit's `create_splits_scenes()` if
+    installed, else for v1.0-test "test" = `scene_names` (every scene of it is a
+    test scene). Other versions have no lists (a name that merely ends in "mini"
+    gets none): only "all", or a splits.json of your own.
+    """
     path = os.path.join(root, version, "splits.json")
     if os.path.isfile(path):
-        with open(path) as f:
-            splits = json.load(f)
-        if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
-            raise ValueError(f"{path}: expected {{split name: [scene names]}}")
-        return splits
-    try:
-        from nuscenes.utils.splits import create_splits_scenes  # optional: pip install nuscenes-devkit
-    except ImportError:
-        return {}
-    splits = dict(create_splits_scenes(verbose=False))
-    if version.endswith("mini"):
-        splits.update(train=splits["mini_train"], val=splits["mini_val"])
-    return splits
+        try:
+            with open(path, "rb") as f:
+                splits = json.load(f)
+        except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+            raise ValueError(f"{path} is not valid JSON ({e}); expected {{split name: [scene names]}}") from None
+        ok = isinstance(splits, dict) and all(isinstance(v, list) and all(isinstance(n, str) for n in v) for v in splits.values())
+        if not ok:
+            raise ValueError(f"{path}: expected {{split name: [scene names]}}, got {json.dumps(splits)[:200]}")
+        return splits, path
+    if version == "v1.0-mini":
+        return ({"train": MINI_SPLITS["mini_train"], "val": MINI_SPLITS["mini_val"], **MINI_SPLITS},
+                "nuScenes' official v1.0-mini split (mini_train / mini_val, built into vidar_world.data.nuscenes)")
+    if version in ("v1.0-trainval", "v1.0-test"):
+        try:
+            from nuscenes.utils.splits import (
+                create_splits_scenes,  # optional: pip install nuscenes-devkit
+            )
+        except ImportError:
+            create_splits_scenes = None
+        if create_splits_scenes is not None:
+            lists = create_splits_scenes(verbose=False)
+            return ({k: list(v) for k, v in lists.items() if not k.startswith("mini")},
+                    f"nuscenes-devkit's official lists (create_splits_scenes()) for {version}")
+        if version == "v1.0-test":
+            return {"test": list(scene_names)}, "v1.0-test: every scene of it is a test scene"
+        return {}, f"no {path}, and nuscenes-devkit (which holds the official {version} lists) is not installed"
+    return {}, (f"no {path}; only {', '.join(OFFICIAL_VERSIONS)} fall back to nuScenes' own lists "
+                f"(not a version that is merely named like one)")
+
+
+def default_eval_split(root: str, version: str | None = None) -> str:
+    """The split `vidar-world evaluate` scores by default: "test" where the version's test list names
+    one of its scenes (v1.0-test, an export with test scenes), else "val" (v1.0-mini, v1.0-trainval),
+    else "all"."""
+    root = os.path.abspath(root)
+    version = resolve_version(root, version)
+    names = _scene_names(os.path.join(root, version))
+    splits, _ = scene_splits(root, version, names)
+    for split in ("test", "val"):
+        if set(names) & set(splits.get(split, ())):
+            return split
+    return "all"
 
 
 # ----------------------------------------------------------------------------- index
@@ -231,6 +381,7 @@ class SensorFile:
     filename: str  # relative to the root
     calibrated_sensor_token: str
     ego_pose_token: str
+    timestamp: int  # microseconds; each camera's differs from the LiDAR's by tens of ms
 
 
 @dataclass(frozen=True)
@@ -245,76 +396,172 @@ class NuScenesIndex:
 
     Real trainval tables hold millions of sweep records; only keyframe
     sample_data and the ego poses / calibrations they reference are kept.
+    Everything in it is plain JSON data (`to_json` / `from_json`), which is what
+    the cache stores. Records missing a key, references to unknown records and
+    malformed rotations raise `ValueError` naming the table file, the token and
+    the key.
     """
 
     def __init__(self, root: str, version: str | None = None):
         self.root = os.path.abspath(root)
         self.version = resolve_version(self.root, version)
-        vdir = os.path.join(self.root, self.version)
+        vdir = self.vdir = os.path.join(self.root, self.version)
         tables = {name: load_table(vdir, name) for name in REQUIRED_TABLES}
-        self.vdir = vdir
+        paths = {name: os.path.join(vdir, f"{name}.json") for name in REQUIRED_TABLES}
 
-        sensors = {r["token"]: r for r in tables["sensor"]}
-        self.calibrations: dict[str, dict] = {}
-        for r in tables["calibrated_sensor"]:
-            if r.get("sensor_token") not in sensors:
-                raise ValueError(f"{vdir}/calibrated_sensor.json: record {r.get('token')} points at unknown sensor {r.get('sensor_token')}")
-            self.calibrations[r["token"]] = dict(r, channel=sensors[r["sensor_token"]]["channel"])
+        channels = {}  # sensor token -> channel
+        for i, r in enumerate(tables["sensor"]):
+            try:
+                channels[r["token"]] = r["channel"]
+            except (KeyError, TypeError) as e:
+                raise _record_error(paths["sensor"], i, r, e) from None
+        cal_records = {}  # calibrated_sensor token -> (record, channel)
+        for i, r in enumerate(tables["calibrated_sensor"]):
+            try:
+                if r["sensor_token"] not in channels:
+                    raise ValueError(f"{paths['calibrated_sensor']}: record {r['token']} points at unknown sensor "
+                                     f"{r['sensor_token']} (not in sensor.json)")
+                cal_records[r["token"]] = (r, channels[r["sensor_token"]])
+            except (KeyError, TypeError) as e:
+                raise _record_error(paths["calibrated_sensor"], i, r, e) from None
 
         wanted = set(CAMERA_NAMES) | {LIDAR_CHANNEL}
-        # (sample token, channel) -> keyframe sample_data
+        # (sample token, channel) -> keyframe sample_data. The fast path indexes directly (v1.0-trainval
+        # has 2.6 M records); a missing key lands in the except and is named there.
         self.keyframe_data: dict[tuple[str, str], SensorFile] = {}
-        for r in tables["sample_data"]:
-            if not r.get("is_key_frame", False):
-                continue
-            cal = self.calibrations.get(r["calibrated_sensor_token"])
-            if cal is None:
-                raise ValueError(f"{vdir}/sample_data.json: record {r['token']} points at unknown calibrated_sensor {r['calibrated_sensor_token']}")
-            if cal["channel"] in wanted:
-                self.keyframe_data[(r["sample_token"], cal["channel"])] = SensorFile(
-                    r["token"], r["filename"], r["calibrated_sensor_token"], r["ego_pose_token"]
-                )
-        needed_poses = {f.ego_pose_token for f in self.keyframe_data.values()}
-        self.ego_poses = {r["token"]: r for r in tables["ego_pose"] if r["token"] in needed_poses}
+        for i, r in enumerate(tables["sample_data"]):
+            try:
+                if not r["is_key_frame"]:
+                    continue
+                cal = cal_records.get(r["calibrated_sensor_token"])
+                if cal is None:
+                    raise ValueError(f"{paths['sample_data']}: record {r['token']} points at unknown calibrated_sensor "
+                                     f"{r['calibrated_sensor_token']} (not in calibrated_sensor.json)")
+                if cal[1] in wanted:
+                    self.keyframe_data[(r["sample_token"], cal[1])] = SensorFile(
+                        r["token"], r["filename"], r["calibrated_sensor_token"], r["ego_pose_token"], int(r["timestamp"]))
+            except (KeyError, TypeError) as e:
+                raise _record_error(paths["sample_data"], i, r, e) from None
 
-        samples = {r["token"]: r for r in tables["sample"]}
-        self.sample_timestamps = {t: int(r["timestamp"]) for t, r in samples.items()}
+        # Calibrations the keyframes use, parsed now so that a bad one fails at load, naming its record.
+        self.calibrations: dict[str, dict] = {}  # token -> {"channel", "sensor_to_ego" [4][4], "camera_intrinsic" [3][3] or []}
+        for tok in sorted({f.calibrated_sensor_token for f in self.keyframe_data.values()}):
+            r, ch = cal_records[tok]
+            where = f"{paths['calibrated_sensor']}: record {tok} ({ch})"
+            try:
+                T = pose_matrix(r["translation"], r["rotation"], where)
+                K = []
+                if ch != LIDAR_CHANNEL:
+                    K = _intrinsic(r["camera_intrinsic"], where)
+            except KeyError as e:
+                raise ValueError(f"{where} has no key {e.args[0]!r}") from None
+            self.calibrations[tok] = {"channel": ch, "sensor_to_ego": T.tolist(), "camera_intrinsic": K}
+
+        needed_poses = {f.ego_pose_token for f in self.keyframe_data.values()}
+        self.ego_poses: dict[str, dict] = {}  # token -> {"translation", "rotation"} as stored (parsed on use)
+        for i, r in enumerate(tables["ego_pose"]):
+            try:
+                if r["token"] in needed_poses:
+                    self.ego_poses[r["token"]] = {"translation": r["translation"], "rotation": r["rotation"]}
+            except (KeyError, TypeError) as e:
+                raise _record_error(paths["ego_pose"], i, r, e) from None
+
+        samples = {}  # token -> (timestamp, next token)
+        for i, r in enumerate(tables["sample"]):
+            try:
+                samples[r["token"]] = (int(r["timestamp"]), r["next"])
+            except (KeyError, TypeError, ValueError) as e:
+                raise _record_error(paths["sample"], i, r, e) from None
+        self.sample_timestamps = {t: ts for t, (ts, _) in samples.items()}
         self.scenes: dict[str, Scene] = {}
-        for s in tables["scene"]:
-            chain, tok = [], s["first_sample_token"]
-            while tok:
-                if tok not in samples:
-                    raise ValueError(f"{vdir}/sample.json: scene {s['name']} (token {s['token']}) links to missing sample {tok}")
-                if len(chain) > len(samples):
-                    raise ValueError(f"{vdir}/sample.json: scene {s['name']} (token {s['token']}) has a cycle in its sample chain")
-                chain.append(tok)
-                tok = samples[tok]["next"]
-            self.scenes[s["name"]] = Scene(s["token"], s["name"], tuple(chain))
+        for i, s in enumerate(tables["scene"]):
+            try:
+                name, tok, chain = s["name"], s["first_sample_token"], []
+                while tok:
+                    if tok not in samples:
+                        raise ValueError(f"{paths['sample']}: scene {name} (token {s['token']}) links to missing sample {tok}")
+                    if len(chain) > len(samples):
+                        raise ValueError(f"{paths['sample']}: scene {name} (token {s['token']}) has a cycle in its sample chain")
+                    chain.append(tok)
+                    tok = samples[tok][1]
+                self.scenes[name] = Scene(s["token"], name, tuple(chain))
+            except (KeyError, TypeError) as e:
+                raise _record_error(paths["scene"], i, s, e) from None
+
+    # ---------------------------------------------------------------- the cache (JSON: data only, never code)
+
+    def to_json(self) -> dict:
+        """The index as plain JSON data (`from_json` reads it back)."""
+        return {
+            "format": INDEX_CACHE_FORMAT, "format_version": INDEX_CACHE_VERSION,
+            "root": self.root, "version": self.version,
+            "calibrations": self.calibrations,
+            "keyframe_data": [[s, ch, *astuple(f)] for (s, ch), f in self.keyframe_data.items()],
+            "ego_poses": self.ego_poses,
+            "sample_timestamps": self.sample_timestamps,
+            "scenes": [[sc.token, sc.name, list(sc.samples)] for sc in self.scenes.values()],
+        }
 
     @classmethod
-    def load(cls, root: str, version: str | None = None, cache_dir: str | None = None) -> "NuScenesIndex":
+    def from_json(cls, d) -> NuScenesIndex:
+        """`to_json`'s output -> the index; anything malformed raises `ValueError`."""
+        try:
+            if d.get("format") != INDEX_CACHE_FORMAT or d.get("format_version") != INDEX_CACHE_VERSION:
+                raise ValueError(f"not a {INDEX_CACHE_FORMAT!r} version {INDEX_CACHE_VERSION}")
+            self = cls.__new__(cls)
+            self.root, self.version = str(d["root"]), str(d["version"])
+            self.vdir = os.path.join(self.root, self.version)
+            self.calibrations = {}
+            for tok, c in d["calibrations"].items():
+                T, K = np.asarray(c["sensor_to_ego"], np.float64), np.asarray(c["camera_intrinsic"], np.float64)
+                if T.shape != (4, 4) or K.shape not in ((0,), (3, 3)):
+                    raise ValueError(f"calibration {tok} has the wrong shapes {T.shape}, {K.shape}")
+                self.calibrations[str(tok)] = {"channel": str(c["channel"]), "sensor_to_ego": T.tolist(), "camera_intrinsic": K.tolist()}
+            self.keyframe_data = {(str(s), str(ch)): SensorFile(str(tok), str(fn), str(ct), str(et), int(ts))
+                                  for s, ch, tok, fn, ct, et, ts in d["keyframe_data"]}
+            self.ego_poses = {str(t): {"translation": p["translation"], "rotation": p["rotation"]} for t, p in d["ego_poses"].items()}
+            self.sample_timestamps = {str(t): int(ts) for t, ts in d["sample_timestamps"].items()}
+            self.scenes = {str(name): Scene(str(tok), str(name), tuple(str(s) for s in samples)) for tok, name, samples in d["scenes"]}
+        except (AttributeError, KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"malformed index: {type(e).__name__}: {e}") from None
+        return self
+
+    @classmethod
+    def load(cls, root: str, version: str | None = None, cache_dir: str | None = None) -> NuScenesIndex:
         """The index, from `cache_dir` when a copy built from the same table files (path, size, mtime) is there.
 
         Parsing v1.0-trainval's tables takes about a minute and several GB; the
-        reduced index is a few tens of MB and loads in a second.
+        reduced index is a JSON file of some tens of MB. The cache holds data
+        only (JSON cannot run code); a file that is damaged, truncated or built
+        from other tables is rebuilt, with a `RuntimeWarning`.
         """
         if cache_dir is None:
             return cls(root, version)
         root = os.path.abspath(root)
         vdir = os.path.join(root, resolve_version(root, version))
-        stamp = [vdir] + [(n, os.stat(os.path.join(vdir, f"{n}.json")).st_size, os.stat(os.path.join(vdir, f"{n}.json")).st_mtime_ns)
-                          for n in REQUIRED_TABLES if os.path.isfile(os.path.join(vdir, f"{n}.json"))]
-        key = hashlib.md5(repr(stamp).encode()).hexdigest()[:16]
-        path = os.path.join(cache_dir, f"nuscenes-index-{os.path.basename(vdir)}-{key}.pkl")
+        stamp = [vdir] + [[n, os.stat(p).st_size, os.stat(p).st_mtime_ns] for n in REQUIRED_TABLES
+                          if os.path.isfile(p := os.path.join(vdir, f"{n}.json"))]
+        key = hashlib.md5(json.dumps(stamp).encode()).hexdigest()[:16]
+        path = os.path.join(cache_dir, f"nuscenes-index-{os.path.basename(vdir)}-{key}.json")
         if os.path.isfile(path):
-            with open(path, "rb") as f:
-                return pickle.load(f)  # our own cache file, written below
+            try:
+                with open(path, "rb") as f:
+                    d = json.load(f)
+                if not isinstance(d, dict) or d.get("stamp") != stamp:
+                    raise ValueError("it was not built from these table files")
+                return cls.from_json(d)
+            except (OSError, ValueError, RecursionError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+                warnings.warn(f"nuScenes index cache {path} is unreadable ({e}); rebuilding it from the tables in {vdir}",
+                              RuntimeWarning, stacklevel=2)
         index = cls(root, version)
         os.makedirs(cache_dir, exist_ok=True)
-        with open(path + ".tmp", "wb") as f:
-            pickle.dump(index, f, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(path + ".tmp", path)
+        tmp = f"{path}.tmp-{os.getpid()}"
+        with open(tmp, "w") as f:
+            json.dump(dict(index.to_json(), stamp=stamp), f, separators=(",", ":"))
+        os.replace(tmp, path)  # atomic: a reader never sees a half-written cache
         return index
+
+    # ---------------------------------------------------------------- lookups
 
     def sensor_file(self, sample_token: str, channel: str, scene: Scene) -> SensorFile:
         f = self.keyframe_data.get((sample_token, channel))
@@ -327,23 +574,44 @@ class NuScenesIndex:
     def calibration(self, f: SensorFile) -> dict:
         return self.calibrations[f.calibrated_sensor_token]
 
+    def sensor_to_ego(self, f: SensorFile) -> np.ndarray:
+        """The sensor's calibrated pose on the ego, `[4, 4]` float64."""
+        return np.asarray(self.calibrations[f.calibrated_sensor_token]["sensor_to_ego"], np.float64)
+
+    def intrinsic(self, f: SensorFile) -> np.ndarray:
+        """A camera's `camera_intrinsic` `[3, 3]` float64, as stored (pixel centres at integers)."""
+        return np.asarray(self.calibrations[f.calibrated_sensor_token]["camera_intrinsic"], np.float64)
+
     def ego_pose(self, f: SensorFile) -> np.ndarray:
+        """World-from-ego `[4, 4]` float64 at the sample_data's own timestamp."""
         r = self.ego_poses.get(f.ego_pose_token)
         if r is None:
             raise ValueError(f"{self.vdir}/ego_pose.json: no record {f.ego_pose_token} (needed by sample_data {f.token})")
-        return pose_matrix(r["translation"], r["rotation"])
+        return pose_matrix(r["translation"], r["rotation"], f"{self.vdir}/ego_pose.json: record {f.ego_pose_token}")
+
+
+def _intrinsic(value, where: str) -> list:
+    """A `camera_intrinsic` field -> 3x3 nested list, or `ValueError` naming `where`."""
+    try:
+        K = np.asarray(value, np.float64)
+    except (TypeError, ValueError):
+        K = None
+    if K is None or K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[2, 2] == 0:
+        raise ValueError(f"{where}, key 'camera_intrinsic': expected a finite 3x3 camera matrix, got {value!r}")
+    return K.tolist()
 
 
 # ----------------------------------------------------------------------------- dataset
 
 
-def _pad(clouds: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def _pad(clouds: list[np.ndarray], valids: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Frames of `[N_k, 3]` points and `[N_k]` validity -> `[K, max N_k, 3]`, `[K, max N_k]` (padding invalid)."""
     n = max(len(c) for c in clouds)
     pts = np.zeros((len(clouds), n, 3), np.float32)
     valid = np.zeros((len(clouds), n), bool)
-    for i, c in enumerate(clouds):
+    for i, (c, v) in enumerate(zip(clouds, valids)):
         pts[i, : len(c)] = c
-        valid[i, : len(c)] = True
+        valid[i, : len(c)] = v
     return pts, valid
 
 
@@ -360,6 +628,8 @@ class NuScenesDataset(torch.utils.data.Dataset):
         skip_short: skip scenes with fewer than `num_history + num_future` keyframes
             instead of raising `ValueError`.
         cache_dir: keep the parsed table index there (`NuScenesIndex.load`), None = parse every time.
+        near_radius: returns with |x| and |y| below this in the LIDAR_TOP frame are marked invalid
+            (`near_sensor_mask`, the devkit's `remove_close`); 0 keeps them.
 
     Item `i` is the `i`-th window over the split's scenes in table order.
     Missing or broken files raise when the clip that needs them is read, naming
@@ -377,30 +647,37 @@ class NuScenesDataset(torch.utils.data.Dataset):
         image_size: tuple[int, int] | None = None,
         skip_short: bool = False,
         cache_dir: str | None = None,
+        near_radius: float = NEAR_RETURN_RADIUS,
     ):
         if num_history < 1 or num_future < 0 or stride < 1:
             raise ValueError(f"NuScenesDataset: need num_history >= 1, num_future >= 0, stride >= 1; got {num_history}, {num_future}, {stride}")
         if image_size is not None and (len(image_size) != 2 or min(image_size) <= 0):
             raise ValueError(f"NuScenesDataset: image_size must be (h, w) > 0, got {image_size}")
+        if not np.isfinite(near_radius) or near_radius < 0:
+            raise ValueError(f"NuScenesDataset: near_radius must be a finite number >= 0, got {near_radius}")
         self.index = NuScenesIndex.load(root, version, cache_dir)
         self.root, self.version = self.index.root, self.index.version
         self.num_history, self.num_future, self.stride = num_history, num_future, stride
         self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
+        self.near_radius = float(near_radius)
         self.split = split
 
         if split == "all":
             names = list(self.index.scenes)
         else:
-            splits = scene_splits(self.root, self.version)
+            splits, source = scene_splits(self.root, self.version, list(self.index.scenes))
             if split not in splits:
-                raise ValueError(
-                    f"NuScenesDataset: unknown split {split!r} for {self.index.vdir}; known: {sorted(splits) + ['all']}"
-                    + ("" if splits else " (no splits.json there, and nuscenes-devkit is not installed for the official lists)")
-                )
+                raise ValueError(f"NuScenesDataset: unknown split {split!r} for {self.index.vdir}; known: "
+                                 f"{sorted(splits) + ['all']} (split lists: {source})")
             wanted = set(splits[split])
             names = [n for n in self.index.scenes if n in wanted]
             if not names:
-                raise ValueError(f"NuScenesDataset: split {split!r} names no scene of {self.index.vdir}")
+                have = list(self.index.scenes)
+                raise ValueError(
+                    f"NuScenesDataset: split {split!r} names no scene of {self.index.vdir} (split lists: {source}; "
+                    f"the folder's scenes: {have[:5]}{' ...' if len(have) > 5 else ''}); "
+                    f"write {os.path.join(self.index.vdir, 'splits.json')} to choose them, or use split 'all'"
+                )
         need = num_history + num_future
         self.windows: list[tuple[str, int]] = []
         self.skipped: list[str] = []
@@ -442,19 +719,21 @@ class NuScenesDataset(torch.utils.data.Dataset):
         def where(f: SensorFile, tok: str, ch: str) -> str:
             return f"sample_data {f.token}, sample {tok}, {ch}, scene {scene_name}"
 
-        # Calibration of the current frame.
+        # Calibration of the current frame. Each camera's extrinsic goes through its own ego pose
+        # (module docstring): camera -> ego at the camera's time -> global -> ego at the LiDAR's time.
+        lidar_now = idx.sensor_file(now, LIDAR_CHANNEL, scene)
+        ego_at_lidar_from_global = rigid_inverse(idx.ego_pose(lidar_now))
         intrinsics = np.zeros((NUM_CAMERAS, 3, 3), np.float64)
         cam_to_ego = np.zeros((NUM_CAMERAS, 4, 4), np.float64)
+        cam_offsets_us = []
         for c, ch in enumerate(CAMERA_NAMES):
-            cal = idx.calibration(idx.sensor_file(now, ch, scene))
-            K = np.asarray(cal.get("camera_intrinsic") or [], dtype=np.float64)
-            if K.shape != (3, 3):
-                raise ValueError(f"{idx.vdir}/calibrated_sensor.json: {ch} record {cal['token']} has no 3x3 camera_intrinsic")
+            f = idx.sensor_file(now, ch, scene)
+            K = idx.intrinsic(f)
             intrinsics[c] = K
             intrinsics[c, :2, 2] += PIXEL_CENTER_SHIFT * K[2, 2]
-            cam_to_ego[c] = pose_matrix(cal["translation"], cal["rotation"])
-        lidar_now = idx.calibration(idx.sensor_file(now, LIDAR_CHANNEL, scene))
-        lidar_t = np.asarray(lidar_now["translation"], dtype=np.float64)
+            cam_to_ego[c] = ego_at_lidar_from_global @ idx.ego_pose(f) @ idx.sensor_to_ego(f)
+            cam_offsets_us.append(f.timestamp - lidar_now.timestamp)
+        lidar_t = idx.sensor_to_ego(lidar_now)[:3, 3]
         lidar_to_ego = np.eye(4)
         lidar_to_ego[:3, 3] = lidar_t  # axes as the ego's: the rotation goes into the points (module docstring)
 
@@ -472,20 +751,20 @@ class NuScenesDataset(torch.utils.data.Dataset):
             raise ValueError(f"scene {scene_name}: camera images differ in size {sorted(shapes)}; pass image_size to read them at one size")
         images = np.stack([np.stack(frame) for frame in frames])
 
-        poses, clouds = [], []
+        poses, clouds, valids = [], [], []
         for tok in tokens:
             f = idx.sensor_file(tok, LIDAR_CHANNEL, scene)
             poses.append(idx.ego_pose(f))
             raw = read_pcd_bin(os.path.join(self.root, f.filename), where(f, tok, LIDAR_CHANNEL))
-            cal = idx.calibration(f)
-            R = quaternion_to_matrix(cal["rotation"])
+            S = idx.sensor_to_ego(f)
             # Sensor frame -> ego axes at the current frame's mount point (same mount within a scene).
-            offset = np.asarray(cal["translation"], dtype=np.float64) - lidar_t
-            clouds.append((raw[:, :3].astype(np.float64) @ R.T + offset).astype(np.float32))
+            clouds.append((raw[:, :3].astype(np.float64) @ S[:3, :3].T + (S[:3, 3] - lidar_t)).astype(np.float32))
+            # The car's own roof and body: the devkit's remove_close box, in the sensor frame as the devkit tests it.
+            valids.append(~near_sensor_mask(raw, self.near_radius))
         poses = np.stack(poses)
-        hist_pts, hist_valid = _pad(clouds[:H])
+        hist_pts, hist_valid = _pad(clouds[:H], valids[:H])
         if F:
-            fut_pts, fut_valid = _pad(clouds[H:])
+            fut_pts, fut_valid = _pad(clouds[H:], valids[H:])
         else:
             fut_pts, fut_valid = np.zeros((0, 1, 3), np.float32), np.zeros((0, 1), bool)
         ts = [idx.sample_timestamps[t] for t in tokens]
@@ -509,6 +788,9 @@ class NuScenesDataset(torch.utils.data.Dataset):
                 "start": int(start),
                 "sample_tokens": list(tokens),
                 "timestamps_us": ts,
+                # current frame: each camera's timestamp minus the LiDAR's (its cam_to_ego includes the motion between)
+                "camera_time_offsets_us": [int(v) for v in cam_offsets_us],
+                "near_radius": self.near_radius,
             },
         )
         return clip.validate()

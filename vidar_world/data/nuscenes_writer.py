@@ -14,6 +14,14 @@ pixel-centre shift, and the LIDAR_TOP calibration gets
 `R(lidar_to_ego) @ NUSCENES_LIDAR_AXES`, a -90 deg yaw as on the real car.
 Only valid points are written (a sweep holds returns only); column 4 (ring)
 is the beam index when the rig is known, column 3 (intensity) is 0.
+
+All sensors of a keyframe get the keyframe's timestamp and ego pose (SynthTown
+renders cameras and LiDAR at one instant), so the reader's per-camera ego-pose
+chain is the identity on an export, and a clip's `cam_to_ego` (already relative
+to the LiDAR's time when it came from real nuScenes) is written as the camera
+calibration: the devkit projects such a file as the clip did. Returns within
+the reader's near-return box (|x|, |y| < 1 m of the sensor) are written but
+read back as invalid; SynthTown's LiDAR has none (its nearest ground hit is ~3 m).
 """
 from __future__ import annotations
 
