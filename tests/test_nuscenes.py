@@ -614,3 +614,41 @@ def test_index_cache_is_json_and_a_planted_or_truncated_file_is_rebuilt(tmp_path
     (cache / path.name.replace(".json", ".pkl")).write_bytes(pickle.dumps(_Payload(str(marker))))
     nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3, cache_dir=str(cache))
     assert not marker.exists()
+
+
+# ----------------------------------------------------------------------------- evaluate's split
+
+
+def test_evaluate_split_defaults_per_version(synthtown_export, tmp_path):
+    from vidar_world.evaluate import eval_split
+
+    root, _ = synthtown_export  # train + val scenes, no test
+    assert eval_split("synthtown", None) == "test" and eval_split("synthtown", "val") == "val"
+    with pytest.raises(ValueError, match="--split 'all'"):
+        eval_split("synthtown", "all")
+    assert eval_split(f"nuscenes:{root}", None) == "val"  # no test scene: val
+    assert eval_split(f"nuscenes:{root}:{VERSION}", "train") == "train"
+    with_test = write_synthetic(tmp_path / "t", [synthetic_clip(11)], split="test")
+    assert eval_split(f"nuscenes:{with_test}", None) == "test"
+
+
+def test_evaluate_runs_on_a_folder_without_test_split(synthtown_export, tmp_path):
+    """`vidar-world evaluate --data nuscenes:<root>` on a folder with only train / val (as v1.0-mini) scores val;
+    `--split` picks another, and an unknown one fails naming the folder's splits."""
+    import torch
+
+    from vidar_world.checkpoints import save_checkpoint
+    from vidar_world.cli import main
+    from vidar_world.model import ViDAR, preset
+
+    root, _ = synthtown_export
+    torch.manual_seed(0)
+    ck = save_checkpoint(tmp_path / "m.pt", model=ViDAR(preset("tiny")).eval(), model_config=preset("tiny"))
+    common = ["evaluate", "--checkpoint", str(ck), "--data", f"nuscenes:{root}:{VERSION}", "--num-clips", "1",
+              "--histories", "2", "--simulator-clips", "0", "--counterfactual-clips", "0"]
+    assert main(common + ["--out", str(tmp_path / "val")]) == 0
+    res = json.loads((tmp_path / "val" / "results.json").read_text())
+    assert res["split"] == "val" and np.isfinite(res["tables"]["1 s"]["ViDAR (ours)"]["cd"]).all()
+    assert main(common + ["--split", "train", "--out", str(tmp_path / "train")]) == 0
+    assert json.loads((tmp_path / "train" / "results.json").read_text())["split"] == "train"
+    assert main(common + ["--split", "test", "--out", str(tmp_path / "test")]) == 2  # the folder has no test split

@@ -499,7 +499,10 @@ def _world_of_checkpoint(path, model):
 def add_arguments(parser) -> None:
     parser.add_argument("--checkpoint", default=None, help="model checkpoint (default: the shipped vidar_world/assets/vidar_default.pt)")
     parser.add_argument("--dvr-checkpoint", default=None, help="DVR-ablation checkpoint (row marked 'not trained' without it)")
-    parser.add_argument("--data", default="synthtown", help="synthtown (default) or nuscenes:/path (no counterfactual rows)")
+    parser.add_argument("--data", default="synthtown", help="synthtown (default) or nuscenes:/path[:version] (no counterfactual rows)")
+    parser.add_argument("--split", default=None,
+                        help="split to score (default: test; for nuScenes the version's test split when it has test scenes, "
+                             "else val, e.g. v1.0-mini's mini_val and v1.0-trainval's val; 'all' = every scene)")
     parser.add_argument("--num-clips", type=int, default=32, help="test clips per history length")
     parser.add_argument("--histories", type=int, nargs="+", default=[2, 6], help="history frames (2 = 1 s, 6 = 3 s)")
     parser.add_argument("--counterfactual-clips", type=int, default=None, help="clips for the counterfactual rows (default: --num-clips; 0: skip)")
@@ -533,6 +536,23 @@ def _check_args(args) -> None:
         raise ValueError(f"--out {out}: cannot write there ({e.strerror or e})") from None
 
 
+def eval_split(data: str, split: str | None) -> str:
+    """The split `evaluate` scores: `split` if given (SynthTown / random: train, val or test), else the
+    default for the data: "test" for SynthTown, `nuscenes.default_eval_split` for a nuScenes folder
+    (v1.0-mini and v1.0-trainval have no test scenes: "val")."""
+    if data.startswith("nuscenes:"):
+        if split is not None:
+            return split
+        from vidar_world.data.nuscenes import default_eval_split
+        from vidar_world.data.sources import parse_spec
+
+        opts = parse_spec(data)[1]
+        return default_eval_split(opts["root"], opts["version"])
+    if split is not None and split not in ("train", "val", "test"):
+        raise ValueError(f"--split {split!r}: {data} has the splits train, val and test")
+    return "test" if split is None else split
+
+
 def run(args) -> int:
     from tqdm import tqdm
 
@@ -540,6 +560,7 @@ def run(args) -> int:
     from vidar_world.train import make_dataset
 
     _check_args(args)
+    split = eval_split(args.data, getattr(args, "split", None))  # before the model loads (reads the folder's scene list)
     if args.threads:
         torch.set_num_threads(args.threads)
     t0 = time.time()
@@ -547,7 +568,8 @@ def run(args) -> int:
     model = load_model(ckpt)
     dvr = load_model(args.dvr_checkpoint) if args.dvr_checkpoint else None
     grid = model.config.grid
-    results = {"checkpoint": str(ckpt), "dvr_checkpoint": args.dvr_checkpoint, "num_clips": args.num_clips, "data": args.data, "tables": {}}
+    results = {"checkpoint": str(ckpt), "dvr_checkpoint": args.dvr_checkpoint, "num_clips": args.num_clips, "data": args.data,
+               "split": split, "tables": {}}
     n_cf = args.num_clips if args.counterfactual_clips is None else args.counterfactual_clips
     n_sim = args.num_clips if getattr(args, "simulator_clips", None) is None else args.simulator_clips
     n_sim = max(0, min(n_sim, args.num_clips))  # the simulator scores the first clips of the test split
@@ -560,7 +582,7 @@ def run(args) -> int:
     base_world = _world_of_checkpoint(ckpt, model)
     for H in args.histories:
         wcfg = dataclasses.replace(base_world, num_history=H)
-        ds = make_dataset(args.data, "test", args.num_clips, wcfg, args.cache_dir)
+        ds = make_dataset(args.data, split, args.num_clips, wcfg, args.cache_dir)
         clips = [ds[i] for i in range(len(ds))]
         rows = evaluate_models({"ViDAR (ours)": model, "DVR ablation": dvr}, clips, grid, args.batch_size, bar)
         results["num_future"] = clips[0].num_future
