@@ -1,57 +1,123 @@
-"""Does the imagined env predict the collisions the true world has?
+"""Does imagination predict the collisions the true world has? Precision / recall over the planning episodes.
 
-Drives the same constant action in ViDAR-Imagine-v0 (the shipped checkpoint) and in
-SynthTown-v0 for the same seeds, and prints, per episode, the step of the first
-predicted and of the first true collision. The default reward's collision flag is
-`sigmoid(logit) > collision_threshold` over the ego footprint; this shows how that
-uncalibrated score behaves for a checkpoint (tune `collision_threshold` with it).
+From the start of each `SynthTown-v0` episode of `examples/mbrl_rollouts.py` (same env
+seeds, so the same scenes), a fan of constant ego-motions (3 speeds x straight / left /
+right, 3 s) is rolled out in the model's imagination from the episode's camera history
+and in the true world. A branch is predicted to collide when its crash probability
+exceeds `--threshold`, under three rules:
+- calibrated (max): `P_crash = 1 - prod_t (1 - max over the swept footprint of p)`, p the
+  calibrated occupancy (policies/calibration.py): what the risk planners use;
+- calibrated (union): the same with `1 - prod(1 - p)` over the footprint cells;
+- env today: `sigmoid(logit - null) > 0.5` on the footprint at any step (`ViDAR-Imagine-v0`'s flag).
 
-    python examples/collision_agreement.py --episodes 6 --dx 5
+    python examples/collision_agreement.py --episodes 16
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
+import torch
 
-import vidar_world  # noqa: F401  (registers the ids)
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from mbrl_rollouts import load_calibration, load_model, world_config_for  # noqa: E402
 
-
-def first_collision(env, seed: int, action: np.ndarray, horizon: int) -> tuple[int | None, float]:
-    """Step of the first collision flag (None if none) and the largest collision score seen."""
-    env.reset(seed=seed)
-    worst = 0.0
-    for t in range(horizon):
-        _, _, terminated, truncated, info = env.step(action)
-        worst = max(worst, float(info.get("collision_prob", float(info["collision"]))))
-        if info["collision"] or info.get("predicted_collision", False):
-            return t + 1, worst
-        if terminated or truncated:
-            break
-    return None, worst
+SPEEDS = (2.5, 5.0, 7.5)  # m per 0.5 s
+YAWS = (0.0, 0.12, -0.12)  # rad per 0.5 s
+STEPS = 6
 
 
-def main() -> None:
+def fan() -> torch.Tensor:
+    """`[9, STEPS, 3]` constant ego-motions."""
+    return torch.tensor([[[dx, 0.0, yaw]] * STEPS for dx in SPEEDS for yaw in YAWS], dtype=torch.float32)
+
+
+def precision_recall(pred, true) -> dict:
+    pred, true = np.asarray(pred, bool), np.asarray(true, bool)
+    tp = int((pred & true).sum())
+    return {"precision": tp / max(int(pred.sum()), 1), "recall": tp / max(int(true.sum()), 1),
+            "predicted": int(pred.sum()), "true": int(true.sum()), "tp": tp}
+
+
+@torch.no_grad()
+def episode_branches(model, cal, env, seed: int) -> dict:
+    """Crash probabilities of the fan under each rule, and the true collisions, from the start of episode `seed`."""
+    from vidar_world.envs.imagine import branch_rollout
+    from vidar_world.policies.calibration import column_scores
+    from vidar_world.policies.costs import OccupancyCost
+    from vidar_world.policies.imagination import CameraHistory, _env_now
+    from vidar_world.policies.truth import synthtown_rollout
+
+    grid = model.config.grid
+    _, info = env.reset(seed=seed)
+    history = CameraHistory(model, env.unwrapped.world.config.num_history)
+    history.start_episode(env, info)
+    state = history.encode(env)
+    acts = fan()
+    L = env.unwrapped.lidar_to_ego
+    out = branch_rollout(model, state, acts, directions=np.array([[1.0, 0.0, 0.0]]))
+    p = cal.probability(column_scores(out["logits"], grid, L, cal.cost_config()), grid)
+    rules = {}
+    for name, union in (("calibrated (max)", False), ("calibrated (union)", True)):
+        coll, _ = OccupancyCost(grid, L, cal.cost_config(footprint_union=union)).step_terms(p, None, acts)
+        rules[name] = (1 - torch.prod(1 - coll, dim=1)).numpy()
+    rules["env today"] = (out["collision_prob"] > 0.5).any(1).float().numpy()
+    pose, t = _env_now(env)
+    truth = synthtown_rollout(env.unwrapped.world, pose, t, grid, L)(acts)["collision"].any(1).numpy()
+    return {"rules": rules, "true": truth}
+
+
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=6)
-    ap.add_argument("--dx", type=float, default=5.0, help="metres forward per 0.5 s step")
-    ap.add_argument("--horizon", type=int, default=6)
-    ap.add_argument("--collision-threshold", type=float, default=0.5)
-    args = ap.parse_args()
-    action = np.array([args.dx, 0.0, 0.0])
-    imagined = gym.make("ViDAR-Imagine-v0", action_mode="ego_motion", collision_threshold=args.collision_threshold)
-    true = gym.make("SynthTown-v0", action_mode="ego_motion")
-    print("| seed | first predicted collision (step) | max collision score | first true collision (step) |")
-    print("|---|---|---|---|")
-    agree = 0
-    for seed in range(args.episodes):
-        p, score = first_collision(imagined, seed, action, args.horizon)
-        q, _ = first_collision(true, seed, action, args.horizon)
-        agree += (p is None) == (q is None)
-        print(f"| {seed} | {p or '-'} | {score:.2f} | {q or '-'} |")
-    print(f"\nepisodes where imagination and truth agree on whether a collision happens: {agree}/{args.episodes}")
+    ap.add_argument("--checkpoint", default="pretrained")
+    ap.add_argument("--calibration", default=None, help="default: the JSON beside the checkpoint")
+    ap.add_argument("--episodes", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=0, help="episode i uses env seed seed + i (as mbrl_rollouts)")
+    ap.add_argument("--threshold", type=float, default=0.5)
+    ap.add_argument("--out", default="out/collision_agreement")
+    ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
+    args = ap.parse_args(argv)
+    if args.episodes < 1 or not 0 < args.threshold < 1:
+        ap.error("--episodes must be >= 1 and --threshold in (0, 1)")
+    torch.set_num_threads(max(1, args.threads))
+    from tqdm import tqdm
+
+    from vidar_world.envs.synthtown_env import SynthTownEnv
+    from vidar_world.policies.calibration import expected_calibration_error
+
+    t0 = time.perf_counter()
+    model = load_model(args.checkpoint)
+    cal = load_calibration(args)
+    env = SynthTownEnv(world_config=world_config_for(args.checkpoint, model), action_mode="ego_motion", horizon=STEPS)
+    per = [episode_branches(model, cal, env, args.seed + i) for i in tqdm(range(args.episodes), desc="episodes")]
+    true = np.concatenate([e["true"] for e in per])
+    lines = [f"Predicted vs true collisions: {args.episodes} episode starts (env seeds {args.seed}..{args.seed + args.episodes - 1}) "
+             f"x {len(fan())} constant ego-motions over {STEPS * 0.5:.0f} s ({int(true.sum())} of {len(true)} branches truly collide); "
+             f"checkpoint `{args.checkpoint}`, a branch predicted to collide when its crash probability > {args.threshold}.", "",
+             "| rule | precision | recall | predicted | ECE of the crash probability |", "|---|---:|---:|---:|---:|"]
+    results = {}
+    for name in per[0]["rules"]:
+        prob = np.concatenate([e["rules"][name] for e in per])
+        pr = precision_recall(prob > args.threshold, true)
+        pr["ece"] = expected_calibration_error(prob, true, 5) if name != "env today" else float("nan")
+        results[name] = pr
+        ece = f"{pr['ece']:.3f}" if name != "env today" else "- (a flag)"
+        lines.append(f"| {name} | {pr['precision']:.2f} | {pr['recall']:.2f} | {pr['predicted']} | {ece} |")
+    lines += ["", f"{time.perf_counter() - t0:.0f} s, {args.threads} torch thread(s). Command: "
+              f"`python examples/collision_agreement.py --checkpoint {args.checkpoint} --episodes {args.episodes}`."]
+    md = "\n".join(lines) + "\n"
+    print(md)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "collision_agreement.md").write_text(md)
+    (out / "collision_agreement.json").write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

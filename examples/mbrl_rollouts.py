@@ -7,13 +7,19 @@ scenes) with ego-motion actions:
   imagination (each plan: encode the last 2 camera frames, one batched
   `branch_rollout` of K sequences x T steps per iteration, cost from the
   predicted occupancy);
+- `cem_risk` / `mppi_risk`: the same planners on the *calibrated* occupancy
+  probability (policies/calibration.py: occluded cells read as likely as they were on
+  validation, not free) with the risk-aware cost (footprint union, CVaR of the crash);
 - `cem_truth`: the same planner and cost with the true simulator as its model
   (SynthTown's obstacle boxes and collision check): the upper bound;
 - `ppo_imagined`: stable-baselines3 PPO trained only in `ViDAR-Imagine-v0`
   (vector env, one batched forward for all envs), then scored here.
 
 An episode succeeds when it drives `--steps` steps without a true collision.
-Prints a Markdown table (success, collisions, progress, time per plan) and
+Collisions a policy could not have avoided (a car closing from behind a standing
+ego, a car crossing from the side: policies/scoring.py) are counted apart.
+Prints a Markdown table (success with its 95% Wilson interval, collisions, progress
+with its 95% interval and as a share of `cem_truth`'s, time per plan) and
 writes it to `--out`/mbrl_table.md with the per-episode rows in mbrl_results.json.
 
     python examples/mbrl_rollouts.py --checkpoint runs/cpu/last.pt      # or the shipped one (default)
@@ -30,7 +36,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ALL = ("straight", "left", "right", "lane_keeping", "cem_imagined", "mppi_imagined", "cem_truth", "ppo_imagined")
+ALL = ("straight", "left", "right", "lane_keeping", "cem_imagined", "mppi_imagined", "cem_risk", "mppi_risk", "cem_truth",
+       "ppo_imagined")
 DEFAULT = ALL
 
 
@@ -58,6 +65,13 @@ def parse_args(argv=None):
                    help="imagined obstacle map from the model's argmax read-out (points), thresholded logits, or their union")
     p.add_argument("--logit-threshold", default=None,
                    help="CostConfig.logit_threshold of the imagined cost (default 0 = sigmoid 0.5); 'auto': the best F1 of --calibrate")
+    p.add_argument("--calibration", default=None,
+                   help="occupancy calibration JSON of the risk planners (default: the one beside the checkpoint, "
+                        "<checkpoint>.calibration.json; fit one with examples/calibrate_occupancy.py)")
+    p.add_argument("--cvar-alpha", type=float, default=0.2, help="CVaR level of the risk planners' crash cost")
+    p.add_argument("--footprint-union", action="store_true",
+                   help="risk planners: a step's collision probability is 1 - prod(1 - p) over the footprint cells "
+                        "(cells independent) instead of their max")
     p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     p.add_argument("--out", default="out/mbrl")
     return p.parse_args(argv)
@@ -191,6 +205,12 @@ def make_policies(names, model, args, world_config):
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), ImaginationObjective(model, cost_cfg, source=args.imagined_source), n, args.replan_every)
         elif n == "mppi_imagined":
             out[n] = P.RecedingHorizon(P.MPPIPlanner(pc), ImaginationObjective(model, cost_cfg, source=args.imagined_source), n, args.replan_every)
+        elif n in ("cem_risk", "mppi_risk"):
+            cal = load_calibration(args)
+            risk_cfg = cal.cost_config(footprint_union=args.footprint_union, risk="cvar", cvar_alpha=args.cvar_alpha)
+            planner = P.CEMPlanner(pc) if n == "cem_risk" else P.MPPIPlanner(pc)
+            out[n] = P.RecedingHorizon(planner, ImaginationObjective(model, risk_cfg, source="calibrated", calibration=cal),
+                                       n, args.replan_every)
         elif n == "cem_truth":
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), TruthObjective(grid), n, args.replan_every)
         elif n == "ppo_imagined":
@@ -198,6 +218,16 @@ def make_policies(names, model, args, world_config):
         else:
             raise ValueError(f"--policies: unknown policy {n!r}; known: {', '.join(ALL)}")
     return out
+
+
+def load_calibration(args):
+    """The `OccupancyCalibration` of `--calibration`, else the JSON beside the checkpoint."""
+    from vidar_world.checkpoints import DEFAULT_CHECKPOINT
+    from vidar_world.policies.calibration import OccupancyCalibration
+
+    path = args.calibration or str(Path(DEFAULT_CHECKPOINT if args.checkpoint == "pretrained" else args.checkpoint)
+                                   .with_suffix(".calibration.json"))
+    return OccupancyCalibration.load(path)
 
 
 def train_ppo(model, args, world_config, lidar_height):
@@ -229,10 +259,12 @@ def town_kwargs(args) -> dict:
 
 
 def run_episode(env, policy, seed: int, steps: int, bar=None):
+    from vidar_world.policies.scoring import collision_cause
+
     obs, info = env.reset(seed=seed)
     policy.reset(seed)
     policy.start_episode(env, info)
-    progress, collided, n = 0.0, False, 0
+    progress, collided, n, cause = 0.0, False, 0, None
     plan_before = len(getattr(policy, "plan_seconds", []))
     t0 = time.perf_counter()
     for n in range(1, steps + 1):
@@ -243,34 +275,46 @@ def run_episode(env, policy, seed: int, steps: int, bar=None):
             bar.update(1)
         if info["collision"]:
             collided = True
+            u = env.unwrapped
+            cause = collision_cause(u.world, u.ego_pose, float(u.core.times[0]), info["ego_motion"])
             break
     if bar is not None and n < steps:
         bar.update(steps - n)
     plans = getattr(policy, "plan_seconds", [])[plan_before:]
-    return {"seed": seed, "steps": n, "collision": collided, "success": (not collided) and n == steps,
+    return {"seed": seed, "steps": n, "collision": collided, "cause": cause, "success": (not collided) and n == steps,
             "progress_m": progress, "seconds": time.perf_counter() - t0,
             "plan_s": float(np.mean(plans)) if plans else 0.0}
 
 
 def table(rows_by_policy: dict, args, extra: dict) -> str:
+    from vidar_world.policies.scoring import UNAVOIDABLE, mean_interval, wilson_interval
+
+    ref = rows_by_policy.get("cem_truth")
+    ref_prog = np.mean([r["progress_m"] for r in ref]) if ref else None
     lines = [
-        f"| policy | success | collisions | progress (m), mean | progress per episode (m; x = collision) | time per plan (s) |",
-        "|---|---|---|---|---|---|",
+        "| policy | success [95% CI] | collisions: own / unavoidable | progress (m) [95% CI] | progress vs cem_truth "
+        "| progress per episode (m; x own collision, u unavoidable) | time per plan (s) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, rows in rows_by_policy.items():
         succ = sum(r["success"] for r in rows)
-        coll = sum(r["collision"] for r in rows)
-        prog = np.mean([r["progress_m"] for r in rows])
-        per = " ".join(f"{r['progress_m']:.1f}{'x' if r['collision'] else ''}" for r in rows)
+        lo, hi = wilson_interval(succ, len(rows))
+        unavoidable = sum(r["collision"] and r.get("cause") in UNAVOIDABLE for r in rows)
+        own = sum(r["collision"] for r in rows) - unavoidable
+        m, plo, phi = mean_interval([r["progress_m"] for r in rows])
+        mark = lambda r: "" if not r["collision"] else ("u" if r.get("cause") in UNAVOIDABLE else "x")
+        per = " ".join(f"{r['progress_m']:.1f}{mark(r)}" for r in rows)
         plan = np.mean([r["plan_s"] for r in rows])
-        lines.append(f"| {name} | {succ}/{len(rows)} | {coll} | {prog:.1f} | {per} | {plan:.2f} |" if plan else
-                     f"| {name} | {succ}/{len(rows)} | {coll} | {prog:.1f} | {per} | - |")
+        share = f"{m / ref_prog:.0%}" if ref_prog else "-"
+        lines.append(f"| {name} | {succ}/{len(rows)} [{lo:.2f}, {hi:.2f}] | {own} / {unavoidable} | {m:.1f} [{plo:.1f}, {phi:.1f}] "
+                     f"| {share} | {per} | {f'{plan:.2f}' if plan else '-'} |")
     notes = (f"\n{args.episodes} episodes x {args.steps} steps (0.5 s) in SynthTown-v0, env seeds {args.seed}..{args.seed + args.episodes - 1}; "
              f"planners K={args.samples} x T={args.horizon}, {args.iterations} iterations, replan every {args.replan_every}; "
              f"checkpoint {args.checkpoint}; imagined map from "
              + {"points": "the read-out (points)", "logits": "logits", "both": "read-out or logits"}[args.imagined_source]
              + ("" if args.imagined_source == "points" else
-                f" > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}") + ".")
+                f" > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}")
+             + f"; risk planners: calibrated occupancy, CVaR at alpha {args.cvar_alpha}.")
     if "ppo_seconds" in extra:
         notes += f" PPO: {args.ppo_steps} imagined steps ({args.ppo_envs} envs) in {extra['ppo_seconds']:.0f} s."
     notes += f" Total {extra['total_seconds']:.0f} s, {args.threads} torch thread(s)."

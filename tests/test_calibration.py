@@ -176,3 +176,76 @@ def test_cvar_and_chance_constraint_charge_the_crash_probability():
         CostConfig(risk="worst")
     with pytest.raises(ValueError, match="cvar_alpha"):
         CostConfig(cvar_alpha=0.0)
+
+
+class _Cars:
+    """Moving cars at constant velocity: `[M, 3]` start poses (x, y, yaw) and `[M, 2]` velocities."""
+
+    def __init__(self, start, vel):
+        self.start, self.vel = np.asarray(start, float), np.asarray(vel, float)
+
+    def poses(self, t):
+        p = self.start.copy()
+        p[:, :2] += self.vel * t
+        return p
+
+    def footprints(self, t):
+        p = self.poses(t)
+        return p[:, :2], np.tile([2.2, 0.9], (len(p), 1)), p[:, 2]
+
+
+class _World:
+    def __init__(self, cars, obstacles=((50.0, 50.0, 1.0, 1.0, 0.0),)):
+        from types import SimpleNamespace
+
+        ob = np.asarray(obstacles, float)
+        self.town = SimpleNamespace(obstacles=SimpleNamespace(center=ob[:, :2], half=ob[:, 2:4], yaw=ob[:, 4]))
+        self.cars = cars
+
+
+def test_collision_cause_tells_traffic_faults_from_the_ego_s():
+    from vidar_world.policies.scoring import collision_cause
+
+    ego = np.eye(4)  # the ego box: centre x = 1.3, half extents (2.25, 0.95)
+    behind = _Cars([[1.3 - 2.25 - 2.2 + 0.5, 0.0, 0.0]], [[5.0, 0.0]])  # overlaps the ego's tail, closing at 5 m/s
+    assert collision_cause(_World(behind), ego, 1.0 - 1.0, (0.0, 0.0, 0.0)) == "car_rear"
+    assert collision_cause(_World(behind), ego, 0.0, (3.0, 0.0, 0.0)) == "car"  # the ego was moving: not standing
+    side = _Cars([[1.3, 0.95 + 0.9 - 0.3, np.pi / 2]], [[0.0, -6.0]])  # beside the ego, driving into its flank
+    assert collision_cause(_World(side), ego, 0.0, (2.0, 0.0, 0.0)) == "car_side"
+    ahead = _Cars([[1.3 + 2.25 + 2.2 - 0.5, 0.0, 0.0]], [[0.0, 0.0]])  # a standing car the ego ran into
+    assert collision_cause(_World(ahead), ego, 0.0, (4.0, 0.0, 0.0)) == "car"
+    far = _Cars([[30.0, 0.0, 0.0]], [[0.0, 0.0]])
+    assert collision_cause(_World(far), ego, 0.0, (4.0, 0.0, 0.0)) is None
+    assert collision_cause(_World(far, obstacles=((3.0, 0.0, 0.5, 0.5, 0.0),)), ego, 0.0, (4.0, 0.0, 0.0)) == "static"
+
+
+def test_wilson_interval_by_hand():
+    from vidar_world.policies.scoring import mean_interval, wilson_interval
+
+    lo, hi = wilson_interval(8, 16)
+    assert (lo, hi) == pytest.approx((0.2800, 0.7200), abs=1e-4)  # textbook value for 8/16
+    lo, hi = wilson_interval(16, 16)
+    assert hi == 1.0 and lo == pytest.approx(0.8063, abs=1e-4)
+    assert wilson_interval(0, 16)[0] == 0.0
+    with pytest.raises(ValueError):
+        wilson_interval(3, 2)
+    m, lo, hi = mean_interval([1.0, 2.0, 3.0])
+    assert m == 2.0 and hi - m == pytest.approx(1.96 / np.sqrt(3))
+
+
+def test_cvar_planner_takes_less_risk_than_the_expected_cost_planner():
+    from vidar_world.policies import CEMPlanner, PlannerConfig
+    from vidar_world.policies.rollouts import Box, BoxWorld, make_objective
+
+    grid = ForecastGrid(bev_size=64, z_bins=4, xy_range=25.6)
+    world = BoxWorld([Box(x=12.0, y=0.0, length=2.0, width=400.0)], grid)  # a wall across the road, 12 m ahead
+    truth = world.rollout(np.eye(4))
+    uncertain = lambda actions: {"occupancy": 0.15 * truth(actions)["occupancy"]}  # the model is 15% sure of it
+    crash = {}
+    for risk in ("expected", "cvar"):
+        cost = OccupancyCost(grid, world.lidar_to_ego, CostConfig(collision=30.0, risk=risk, cvar_alpha=0.1), world.footprint)
+        objective = make_objective(uncertain, cost)
+        plan = CEMPlanner(PlannerConfig(num_samples=64, horizon=4, iterations=3, num_elites=8, seed=0)).plan(objective)
+        crash[risk] = float(objective(torch.as_tensor(plan.actions)[None])[1]["crash_prob"][0])
+    assert crash["expected"] > 0.1  # 15% of 30 points is worth the progress past the wall
+    assert crash["cvar"] < 0.02  # at alpha 0.1 a 15% risk costs the whole crash: it stops short

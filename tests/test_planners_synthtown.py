@@ -100,3 +100,49 @@ def test_ray_cast_simulator_rollout_matches_the_world(small):
     # the logged actions reproduce the logged future clouds
     assert np.allclose(out["points"][0].numpy(), clip.future_points, atol=1e-4)
     assert np.array_equal(out["valid"][0].numpy(), clip.future_valid)
+
+
+def _example(name):
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_calibrate_then_plan_with_risk_scripts(tmp_path):
+    import json
+
+    from vidar_world.policies.calibration import OccupancyCalibration
+
+    cal_path = tmp_path / "tiny.calibration.json"
+    rc = _example("calibrate_occupancy").main(["--checkpoint", "random-tiny", "--fit-clips", "2", "--test-clips", "1",
+                                               "--threads", "1", "--save", str(cal_path), "--out", str(tmp_path / "cal")])
+    assert rc == 0
+    cal = OccupancyCalibration.load(cal_path)
+    assert cal.horizons == 6 and "random-tiny" in cal.fitted_on
+    report = json.loads((tmp_path / "cal" / "calibration.json").read_text())
+    assert [r["horizon_s"] for r in report["horizons"]] == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+    assert all(0 <= r["ece"] <= 1 and 0 <= r["ece_raw"] <= 1 for r in report["horizons"])
+    assert (tmp_path / "cal" / "reliability.png").stat().st_size > 10_000
+    rc = _example("mbrl_rollouts").main(["--checkpoint", "random-tiny", "--episodes", "2", "--steps", "2", "--samples", "8",
+                                         "--horizon", "2", "--elites", "2", "--small-town", "--town-seeds", "3", "--threads", "1",
+                                         "--calibration", str(cal_path), "--out", str(tmp_path / "mbrl"),
+                                         "--policies", "lane_keeping,cem_risk,mppi_risk,cem_truth"])
+    assert rc == 0
+    md = (tmp_path / "mbrl" / "mbrl_table.md").read_text()
+    for name in ("lane_keeping", "cem_risk", "mppi_risk", "cem_truth"):
+        assert f"| {name} | " in md
+    assert "| cem_truth | " in md and "| 100% |" in md  # cem_truth's progress is its own reference
+    rows = json.loads((tmp_path / "mbrl" / "mbrl_results.json").read_text())["results"]
+    assert all((r["cause"] is None) == (not r["collision"]) for rs in rows.values() for r in rs)
+    rc = _example("collision_agreement").main(["--checkpoint", "random-tiny", "--calibration", str(cal_path), "--episodes", "1",
+                                               "--threads", "1", "--out", str(tmp_path / "agree")])
+    assert rc == 0
+    res = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["results"]
+    assert set(res) == {"calibrated (max)", "calibrated (union)", "env today"}
+    assert all(r["true"] == res["env today"]["true"] for r in res.values())  # one truth for every rule
+    assert all(0 <= r["precision"] <= 1 and 0 <= r["recall"] <= 1 for r in res.values())
