@@ -143,21 +143,25 @@ def main(argv=None) -> int:
              f"branches (logged, steady left, steady right) of the test towns {list(DEFAULT_TOWN_SEEDS)}, cells within "
              f"{args.near:.0f} m; ECE over {args.bins} equal-width bins.", "",
              "| horizon | obstacle rate | ECE raw sigmoid(logit - null) | ECE score only | ECE calibrated | Brier calibrated |"
-             " AUROC error: entropy | AUROC error: occlusion |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+             " AUROC error: entropy | AUROC error: occlusion | map F1 at p > 0.5 (precision / recall) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
     rows = []
     for t in range(S.shape[1]):
         y = sel(Y.float(), t)
         pc = sel(p_cal, t)
         wrong = (pc > 0.5) != (y > 0.5)
+        tp, fp, fn = int(((pc > 0.5) & (y > 0.5)).sum()), int(((pc > 0.5) & (y < 0.5)).sum()), int(((pc < 0.5) & (y > 0.5)).sum())
+        prec, rec = tp / max(tp + fp, 1), tp / max(tp + fn, 1)
         row = {"horizon_s": 0.5 * (t + 1), "rate": float(y.mean()),
                "ece_raw": expected_calibration_error(sel(p_raw, t), y, args.bins),
                "ece_score_only": expected_calibration_error(sel(p0, t), y, args.bins),
                "ece": expected_calibration_error(pc, y, args.bins), "brier": float(((pc - y) ** 2).mean()),
-               "auroc_entropy": auroc(sel(binary_entropy(p_cal), t), wrong), "auroc_occlusion": auroc(sel(occ, t), wrong)}
+               "auroc_entropy": auroc(sel(binary_entropy(p_cal), t), wrong), "auroc_occlusion": auroc(sel(occ, t), wrong),
+               "map_precision": prec, "map_recall": rec, "map_f1": 2 * prec * rec / max(prec + rec, 1e-9)}
         rows.append(row)
         lines.append(f"| {row['horizon_s']:.1f} s | {row['rate']:.3f} | {row['ece_raw']:.3f} | {row['ece_score_only']:.3f} | "
-                     f"{row['ece']:.3f} | {row['brier']:.3f} | {row['auroc_entropy']:.2f} | {row['auroc_occlusion']:.2f} |")
+                     f"{row['ece']:.3f} | {row['brier']:.3f} | {row['auroc_entropy']:.2f} | {row['auroc_occlusion']:.2f} | "
+                     f"{row['map_f1']:.2f} ({prec:.2f} / {rec:.2f}) |")
     # occluded cells: do they read as free?
     o, y_all, pc_all = occ[:, :, m].numpy().ravel(), Y[:, :, m].numpy().ravel(), p_cal[:, :, m].numpy().ravel()
     hid = o > 0.5
