@@ -70,6 +70,16 @@ def collect(model, world_config, towns, num_clips: int, seed: int, desc: str):
     return torch.cat(S), torch.cat(Y).bool(), torch.cat(P), torch.cat(C).bool(), torch.cat(A), world.lidar_to_ego
 
 
+def checkpoint_file_id(spec: str) -> str:
+    """The calibration's checkpoint id: the file's hash ("" for the untrained random models)."""
+    from vidar_world.checkpoints import DEFAULT_CHECKPOINT
+    from vidar_world.policies.calibration import checkpoint_id
+
+    if spec.startswith("random"):
+        return ""
+    return checkpoint_id(DEFAULT_CHECKPOINT if spec == "pretrained" else spec)
+
+
 def precision_recall(pred, true) -> tuple[float, float, int, int]:
     pred, true = np.asarray(pred, bool), np.asarray(true, bool)
     tp = int((pred & true).sum())
@@ -129,7 +139,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     fit = collect(model, wc, FIT_TOWNS, args.fit_clips, args.seed, "fit clips")
     cal = fit_calibration(fit[0], fit[1], grid, args.near,
-                          fitted_on=f"{args.fit_clips} clips x 3 branches of towns {list(FIT_TOWNS)}, {args.checkpoint}")
+                          fitted_on=f"{args.fit_clips} clips x 3 branches of towns {list(FIT_TOWNS)}, {args.checkpoint}",
+                          checkpoint=checkpoint_file_id(args.checkpoint))
     if args.save:
         cal.save(args.save)
     S, Y, P, C, A, L = collect(model, wc, DEFAULT_TOWN_SEEDS, args.test_clips, args.seed + 1, "test clips")

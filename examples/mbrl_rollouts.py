@@ -225,9 +225,11 @@ def load_calibration(args):
     from vidar_world.checkpoints import DEFAULT_CHECKPOINT
     from vidar_world.policies.calibration import OccupancyCalibration
 
-    path = args.calibration or str(Path(DEFAULT_CHECKPOINT if args.checkpoint == "pretrained" else args.checkpoint)
-                                   .with_suffix(".calibration.json"))
-    return OccupancyCalibration.load(path)
+    ckpt = DEFAULT_CHECKPOINT if args.checkpoint == "pretrained" else Path(args.checkpoint)
+    cal = OccupancyCalibration.load(args.calibration or str(ckpt.with_suffix(".calibration.json")))
+    if not args.checkpoint.startswith("random"):
+        cal.check_checkpoint(ckpt)  # a calibration of another checkpoint would be silently wrong
+    return cal
 
 
 def train_ppo(model, args, world_config, lidar_height):

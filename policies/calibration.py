@@ -128,6 +128,7 @@ class OccupancyCalibration:
     near: float = 12.0
     obstacle_z: tuple = (0.4, 2.5)
     fitted_on: str = ""  # what data (towns, clips) the fit saw
+    checkpoint: str = ""  # sha256 (first 16 hex) of the checkpoint file the scores came from ("" unknown)
 
     def __post_init__(self):
         so, fu = np.asarray(self.score_only, np.float64), np.asarray(self.full, np.float64)
@@ -168,6 +169,12 @@ class OccupancyCalibration:
     def save(self, path) -> None:
         atomic_write_text(Path(path), json.dumps(self.to_dict(), indent=1) + "\n")
 
+    def check_checkpoint(self, path) -> None:
+        """ValueError unless this calibration was fitted on the checkpoint file at `path` (when it records one)."""
+        if self.checkpoint and self.checkpoint != checkpoint_id(path):
+            raise ValueError(f"occupancy calibration fitted on checkpoint {self.checkpoint}, but {path} is "
+                             f"{checkpoint_id(path)}: refit it (python examples/calibrate_occupancy.py --checkpoint {path} --save ...)")
+
     @classmethod
     def load(cls, path) -> "OccupancyCalibration":
         path = Path(path)
@@ -180,8 +187,15 @@ class OccupancyCalibration:
             raise ValueError(f"occupancy calibration {path} is not a valid calibration file: {e}") from e
 
 
+def checkpoint_id(path) -> str:
+    """sha256 (first 16 hex digits) of a checkpoint file: what a calibration is tied to."""
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
 def fit_calibration(scores: torch.Tensor, truth: torch.Tensor, grid: ForecastGrid, near: float = 12.0,
-                    obstacle_z=(0.4, 2.5), fitted_on: str = "") -> OccupancyCalibration:
+                    obstacle_z=(0.4, 2.5), fitted_on: str = "", checkpoint: str = "") -> OccupancyCalibration:
     """`scores [N, T, H, W]`, true obstacle maps `truth [N, T, H, W]` (bool) -> `OccupancyCalibration`
     fitted on the cells within `near` m, one pair of fits per horizon."""
     if scores.shape != truth.shape or scores.ndim != 4:
@@ -197,7 +211,7 @@ def fit_calibration(scores: torch.Tensor, truth: torch.Tensor, grid: ForecastGri
     for t in range(scores.shape[1]):
         s, y, o = s_all[:, t][:, m].numpy().ravel(), y_all[:, t][:, m].numpy().ravel(), occ[:, t][:, m].numpy().ravel()
         full.append(fit_logistic(np.stack([s, np.ones_like(s), o], 1), y).tolist())
-    return OccupancyCalibration(score_only, full, near, tuple(obstacle_z), fitted_on)
+    return OccupancyCalibration(score_only, full, near, tuple(obstacle_z), fitted_on, checkpoint)
 
 
 def reliability(prob, label, bins: int = 10):
@@ -242,5 +256,5 @@ def binary_entropy(p: torch.Tensor) -> torch.Tensor:
     return -(p * torch.log2(p) + (1 - p) * torch.log2(1 - p))
 
 
-__all__ = ["column_scores", "ray_matrix", "visibility", "fit_logistic", "near_mask", "OccupancyCalibration",
+__all__ = ["checkpoint_id", "column_scores", "ray_matrix", "visibility", "fit_logistic", "near_mask", "OccupancyCalibration",
            "fit_calibration", "reliability", "expected_calibration_error", "auroc", "binary_entropy"]

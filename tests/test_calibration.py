@@ -249,3 +249,24 @@ def test_cvar_planner_takes_less_risk_than_the_expected_cost_planner():
         crash[risk] = float(objective(torch.as_tensor(plan.actions)[None])[1]["crash_prob"][0])
     assert crash["expected"] > 0.1  # 15% of 30 points is worth the progress past the wall
     assert crash["cvar"] < 0.02  # at alpha 0.1 a 15% risk costs the whole crash: it stops short
+
+
+def test_calibration_refuses_another_checkpoint(tmp_path):
+    from vidar_world.policies.calibration import checkpoint_id
+
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    a.write_bytes(b"weights a")
+    b.write_bytes(b"weights b")
+    scores, truth = _synthetic_maps(n=10)
+    cal = fit_calibration(scores, truth, GRID, near=100.0, checkpoint=checkpoint_id(a))
+    cal.check_checkpoint(a)
+    with pytest.raises(ValueError, match="refit"):
+        cal.check_checkpoint(b)
+
+
+def test_shipped_calibration_belongs_to_the_shipped_checkpoint():
+    from vidar_world.checkpoints import DEFAULT_CHECKPOINT
+
+    cal = OccupancyCalibration.load(DEFAULT_CHECKPOINT.with_suffix(".calibration.json"))
+    cal.check_checkpoint(DEFAULT_CHECKPOINT)
+    assert cal.horizons == 6
