@@ -649,6 +649,7 @@ def test_evaluate_runs_on_a_folder_without_test_split(synthtown_export, tmp_path
     assert main(common + ["--out", str(tmp_path / "val")]) == 0
     res = json.loads((tmp_path / "val" / "results.json").read_text())
     assert res["split"] == "val" and np.isfinite(res["tables"]["1 s"]["ViDAR (ours)"]["cd"]).all()
+    assert f"nuscenes:{root}:{VERSION}, split val." in (tmp_path / "val" / "table.md").read_text()
     assert main(common + ["--split", "train", "--out", str(tmp_path / "train")]) == 0
     assert json.loads((tmp_path / "train" / "results.json").read_text())["split"] == "train"
     assert main(common + ["--split", "test", "--out", str(tmp_path / "test")]) == 2  # the folder has no test split

@@ -154,3 +154,21 @@ def test_real_keyframe_runs_the_shipped_model_and_env(real_clip):
         assert len(imagined) > 0 and np.isfinite(imagined).all()
         assert np.abs(imagined[:, :2]).max() <= model.config.grid.xy_range + 1e-3
     env.close()
+
+
+def test_real_keyframe_example_runs(tmp_path, capsys):
+    """`examples/nuscenes_real_keyframe.py` (the docs' picture and domain-gap numbers) runs on the keyframe."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("nuscenes_real_keyframe", HERE.parent / "examples" / "nuscenes_real_keyframe.py")
+    ex = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ex)
+    # the constant-velocity action from the six cameras' ego poses: ~9.2 m/s straight on in scene-0061
+    ds = nu.NuScenesDataset(str(REAL), VERSION, "all", num_history=1, num_future=0)
+    a = ex.constant_velocity_action(ds, ds[0])
+    assert 4.4 < a[0] < 4.8 and abs(a[1]) < 0.2 and abs(a[2]) < 0.01
+    out = tmp_path / "real.png"
+    assert ex.main(["--root", str(REAL), "--synthtown", "0", "--out", str(out)]) == 0
+    assert out.stat().st_size > 20_000
+    table = capsys.readouterr().out
+    assert "| real nuScenes (scene-0061) | 1 frame |" in table

@@ -367,6 +367,12 @@ def _fmt(v, nd=2):
     return "n/a" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.{nd}f}"
 
 
+def _data_label(results: dict) -> str:
+    """Where the clips came from, for the table's caption: SynthTown's test towns, or the data spec and split."""
+    data, split = results.get("data", "synthtown"), results.get("split", "test")
+    return f"SynthTown {split} towns" if data == "synthtown" else f"{data}, split {split}"
+
+
 def markdown_table(results: dict) -> str:
     F = results["num_future"]
     hz = [f"{0.5 * (t + 1):.1f}s" for t in range(F)]
@@ -397,7 +403,7 @@ def markdown_table(results: dict) -> str:
         "Every method forecasts along the ground-truth rays (it is told which rays return and where they point), "
         "as in the paper; for comparison with the literature, not what a simulator can do. "
         f"Chamfer distance (m^2, squared, lower is better) per future horizon; ray depth L1 (m) and AbsRel "
-        f"averaged over the horizons. {results['num_clips']} test clips per history, SynthTown test towns.",
+        f"averaged over the horizons. {results['num_clips']} test clips per history, {_data_label(results)}.",
         "",
         "| History | Method | " + " | ".join(hz) + " | L1 (m) | AbsRel |",
         "|---|---|" + "---|" * F + "---|---|",
