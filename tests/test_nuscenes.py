@@ -580,7 +580,7 @@ class _Payload:
         return (open, (self.marker, "w"))
 
 
-def test_index_cache_is_json_and_a_planted_or_truncated_file_is_rebuilt(tmp_path):
+def test_index_cache_is_json_and_a_planted_or_truncated_file_is_rebuilt(tmp_path, monkeypatch):
     import pickle
 
     root = write_synthetic(tmp_path / "ns", [synthetic_clip(8)])
@@ -610,10 +610,12 @@ def test_index_cache_is_json_and_a_planted_or_truncated_file_is_rebuilt(tmp_path
         assert not marker.exists(), damage
         assert b.index.keyframe_data == a.index.keyframe_data and b.index.calibrations == a.index.calibrations
         assert path.read_bytes() == good, damage  # rewritten whole
-    # An old pickle cache beside it is never opened.
+    # An old pickle cache beside it is never opened, and the good JSON one is what is read (no rebuild).
     (cache / path.name.replace(".json", ".pkl")).write_bytes(pickle.dumps(_Payload(str(marker))))
-    nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3, cache_dir=str(cache))
-    assert not marker.exists()
+    monkeypatch.setattr(nu.NuScenesIndex, "__init__", lambda *a, **k: pytest.fail("rebuilt instead of read from the cache"))
+    c = nu.NuScenesDataset(root, VERSION, num_history=2, num_future=3, cache_dir=str(cache))
+    assert not marker.exists() and c.index.keyframe_data == a.index.keyframe_data
+    np.testing.assert_array_equal(c[0].history_points, a[0].history_points)
 
 
 # ----------------------------------------------------------------------------- evaluate's split

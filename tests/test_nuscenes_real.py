@@ -130,7 +130,7 @@ def test_real_keyframe_runs_the_shipped_model_and_env(real_clip):
     from vidar_world.clip import collate
     from vidar_world.data.resize import scale_intrinsics
 
-    ds, full = real_clip
+    _, full = real_clip
     model = load_model(DEFAULT_CHECKPOINT)
     size = tuple(model.config.image_size)
     clip = nu.NuScenesDataset(str(REAL), VERSION, "all", num_history=1, num_future=0, image_size=size)[0]
@@ -148,7 +148,7 @@ def test_real_keyframe_runs_the_shipped_model_and_env(real_clip):
     assert len(pts) > 1000 and np.isfinite(pts).all()
     assert np.linalg.norm(pts, axis=1).min() >= 1.0  # the reset observation has no near return
     for _ in range(2):
-        obs, reward, terminated, truncated, info = env.step(np.array([0.5, 0.0, 0.0], np.float32))
+        obs, reward, *_ = env.step(np.array([0.5, 0.0, 0.0], np.float32))
         assert env.observation_space.contains(obs) and np.isfinite(reward)
         imagined = obs["points"][obs["valid"].astype(bool)]
         assert len(imagined) > 0 and np.isfinite(imagined).all()
