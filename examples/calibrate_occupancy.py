@@ -80,12 +80,6 @@ def checkpoint_file_id(spec: str) -> str:
     return checkpoint_id(DEFAULT_CHECKPOINT if spec == "pretrained" else spec)
 
 
-def precision_recall(pred, true) -> tuple[float, float, int, int]:
-    pred, true = np.asarray(pred, bool), np.asarray(true, bool)
-    tp = int((pred & true).sum())
-    return tp / max(int(pred.sum()), 1), tp / max(int(true.sum()), 1), int(pred.sum()), int(true.sum())
-
-
 def reliability_png(curves: dict, path: Path, bins: int) -> None:
     import matplotlib
 
@@ -130,6 +124,7 @@ def main(argv=None) -> int:
     from vidar_world.policies.calibration import (auroc, binary_entropy, expected_calibration_error, fit_calibration,
                                                   near_mask)
     from vidar_world.policies.costs import CostConfig, OccupancyCost
+    from vidar_world.policies.scoring import precision_recall
 
     t0 = time.perf_counter()
     model = load_model(args.checkpoint)
@@ -185,10 +180,10 @@ def main(argv=None) -> int:
     true_any = C.any(1).numpy()
     pr_cal = precision_recall(p_crash.numpy() > 0.5, true_any)
     pr_env = precision_recall((P > 0.5).any(1).numpy(), true_any)
-    lines += ["", f"Predicted vs true collisions within 3 s over the {len(true_any)} test branches ({pr_cal[3]} truly collide):", "",
+    lines += ["", f"Predicted vs true collisions within 3 s over the {len(true_any)} test branches ({pr_cal['true']} truly collide):", "",
               "| rule | precision | recall | predicted |", "|---|---:|---:|---:|",
-              f"| calibrated: P_crash > 0.5 (footprint union, swept) | {pr_cal[0]:.2f} | {pr_cal[1]:.2f} | {pr_cal[2]} |",
-              f"| env today: sigmoid(logit - null) > 0.5 on the footprint | {pr_env[0]:.2f} | {pr_env[1]:.2f} | {pr_env[2]} |",
+              f"| calibrated: P_crash > 0.5 (footprint union, swept) | {pr_cal['precision']:.2f} | {pr_cal['recall']:.2f} | {pr_cal['predicted']} |",
+              f"| env today: sigmoid(logit - null) > 0.5 on the footprint | {pr_env['precision']:.2f} | {pr_env['recall']:.2f} | {pr_env['predicted']} |",
               "", f"{time.perf_counter() - t0:.0f} s, {args.threads} torch thread(s). "
               f"Command: `python examples/calibrate_occupancy.py --checkpoint {args.checkpoint} --fit-clips {args.fit_clips} "
               f"--test-clips {args.test_clips}`."]

@@ -37,13 +37,6 @@ def fan() -> torch.Tensor:
     return torch.tensor([[[dx, 0.0, yaw]] * STEPS for dx in SPEEDS for yaw in YAWS], dtype=torch.float32)
 
 
-def precision_recall(pred, true) -> dict:
-    pred, true = np.asarray(pred, bool), np.asarray(true, bool)
-    tp = int((pred & true).sum())
-    return {"precision": tp / max(int(pred.sum()), 1), "recall": tp / max(int(true.sum()), 1),
-            "predicted": int(pred.sum()), "true": int(true.sum()), "tp": tp}
-
-
 @torch.no_grad()
 def episode_branches(model, cal, env, seed: int) -> dict:
     """Crash probabilities of the fan under each rule, and the true collisions, from the start of episode `seed`."""
@@ -89,6 +82,7 @@ def main(argv=None) -> int:
 
     from vidar_world.envs.synthtown_env import SynthTownEnv
     from vidar_world.policies.calibration import expected_calibration_error
+    from vidar_world.policies.scoring import precision_recall
 
     t0 = time.perf_counter()
     model = load_model(args.checkpoint)

@@ -1,5 +1,7 @@
 """Scoring driving episodes: intervals that say how sure a rate is, and what a collision was.
 
+`precision_recall(pred, true)`: of predicted collisions (or any boolean event).
+
 `wilson_interval(k, n)`: the 95% Wilson score interval of a success rate k / n (it stays
 inside [0, 1] and is honest at k = 0 or k = n, where the normal interval collapses).
 
@@ -47,6 +49,17 @@ def mean_interval(x) -> tuple[float, float, float]:
     return m, m - 1.96 * se, m + 1.96 * se
 
 
+def precision_recall(pred, true) -> dict:
+    """Precision and recall of boolean predictions: `{"precision", "recall", "predicted", "true", "tp"}`
+    (0 where a denominator is empty)."""
+    pred, true = np.asarray(pred, bool).ravel(), np.asarray(true, bool).ravel()
+    if pred.shape != true.shape:
+        raise ValueError(f"precision_recall: {pred.shape} predictions for {true.shape} labels")
+    tp = int((pred & true).sum())
+    return {"precision": tp / max(int(pred.sum()), 1), "recall": tp / max(int(true.sum()), 1),
+            "predicted": int(pred.sum()), "true": int(true.sum()), "tp": tp}
+
+
 def collision_cause(world, pose: np.ndarray, time: float, ego_motion, slow: float = 0.5, dt: float = 0.1) -> str | None:
     """What the ego box at `pose [4, 4]` overlaps at `time` (module docstring), None if nothing.
 
@@ -73,4 +86,4 @@ def collision_cause(world, pose: np.ndarray, time: float, ego_motion, slow: floa
     return "car"
 
 
-__all__ = ["UNAVOIDABLE", "wilson_interval", "mean_interval", "collision_cause"]
+__all__ = ["UNAVOIDABLE", "wilson_interval", "mean_interval", "precision_recall", "collision_cause"]
