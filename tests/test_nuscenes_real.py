@@ -97,7 +97,7 @@ def test_real_projection_through_the_model_encoder(real_clip, golden):
         # encoder: gx = (u + 0.5) / w * 2 - 1 with u = K-projection of the clip's intrinsics
         u = np.stack([(g[:, 0] + 1) / 2 * W - 0.5, (g[:, 1] + 1) / 2 * H - 0.5], 1) - nu.PIXEL_CENTER_SHIFT
         err = np.linalg.norm(u - want, axis=1)
-        assert visible[0, c, :, 0].all() and np.median(err) <= 1.0 and err.max() <= 0.5, (ch, np.median(err), err.max())
+        assert visible[0, c, :, 0].all() and np.median(err) <= 1.0 and err.max() <= 0.1, (ch, np.median(err), err.max())
 
 
 def test_real_near_returns_are_invalid(real_clip, golden):
