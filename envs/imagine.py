@@ -240,7 +240,8 @@ class ImagineSimulator:
             self.state = type(state).cat([self.state, state]).index_select(torch.as_tensor(idx, device=self.device))
         logits = self.model.occupancy(state)
         points, _, valid = self.readout(logits)
-        prob = footprint_occupancy(logits - occupancy_offset(self.model), self.footprint)
+        logits = logits - occupancy_offset(self.model)  # as branch_rollout: 0 = as likely as no return
+        prob = footprint_occupancy(logits, self.footprint)
         return Frame(points.cpu().numpy().astype(np.float32), valid.cpu().numpy().astype(bool),
                      (prob > self.collision_threshold).cpu().numpy(), prob.cpu().numpy().astype(np.float64), logits)
 

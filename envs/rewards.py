@@ -42,7 +42,9 @@ class StepContext:
     valid: np.ndarray  # [N] bool
     collision: bool  # predicted (imagination) or true (SynthTown) collision of the ego footprint
     collision_prob: float  # max predicted occupancy probability in the footprint; 0/1 in SynthTown
-    occupancy: torch.Tensor | None  # [Z, H, W] logits in the LiDAR frame (imagination), None in SynthTown
+    # [Z, H, W] logits in the LiDAR frame minus the model's null logit (`readout.occupancy_offset`: 0 reads "as
+    # likely as no return", in the env and in `branch_rollout` alike); None in SynthTown
+    occupancy: torch.Tensor | None
     grid: ForecastGrid
     lidar_to_ego: np.ndarray  # [4, 4]
     imagined: bool

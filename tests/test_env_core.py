@@ -411,3 +411,25 @@ def test_rig_readout_equals_the_models_read_out(model):
     assert rig_readout(d, model.config.grid, model.config.ray_step) is ro  # cached per rig
     with pytest.raises(ValueError, match="logits"):
         ro(torch.zeros(1, 4, 8, 8))
+
+
+def test_step_context_occupancy_is_offset_like_branch_rollout(model):
+    # a model with a null logit: the env's reward functions and branch_rollout see the same logits, minus the null
+    from vidar_world.model import ViDAR, preset
+
+    torch.manual_seed(0)
+    m = ViDAR(preset("tiny", null_logit=True)).eval()
+    with torch.no_grad():
+        m.null.fill_(2.5)
+    seen = []
+    env = make_imagine(m, action_mode="ego_motion", horizon=2, termination_fn=R.never_terminate,
+                       reward_fn=lambda ctx: (seen.append(ctx) or 0.0, {}))
+    env.reset(seed=1)
+    state, action = env.unwrapped.state, torch.tensor([[4.0, 0.0, 0.0]])
+    with torch.no_grad():
+        out = branch_rollout(m, state, action[None], directions=env.unwrapped.core.sim.directions)
+        raw = m.occupancy(m.step(state, action))[0]
+    _, _, _, _, info = env.step(action[0].numpy())
+    torch.testing.assert_close(seen[0].occupancy, out["logits"][0, 0])
+    torch.testing.assert_close(seen[0].occupancy, raw - 2.5)
+    assert info["collision_prob"] == pytest.approx(float(out["collision_prob"][0, 0]), abs=1e-6)
