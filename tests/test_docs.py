@@ -96,3 +96,18 @@ def test_readme_results_table_is_generated_from_the_evaluation_files():
     missing = [ln for ln in lines if ln not in readme]
     assert not missing, f"README results table differs from the evaluation files (regenerate it): {missing}"
     assert len(lines) == 6  # header, rule, 2 models x 2 histories
+
+
+def test_planners_page_table_is_generated_from_the_planning_files():
+    """docs/planners.md's summary is `benchmarks/planning_table.py` over docs/results/planning_safety_v*.json."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("planning_table", ROOT / "benchmarks" / "planning_table.py")
+    pt = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pt)
+    files = sorted((ROOT / "docs" / "results").glob("planning_safety_v*.json"))
+    assert files, "no docs/results/planning_safety_v*.json"
+    lines = pt.table(files, [f.stem.rsplit("_", 1)[-1] for f in files])
+    page = (ROOT / "docs" / "planners.md").read_text(encoding="utf-8").splitlines()
+    missing = [ln for ln in lines if ln not in page]
+    assert not missing, f"docs/planners.md planning table differs from the result files (regenerate it): {missing}"
