@@ -69,6 +69,8 @@ def parse_args(argv=None):
                    help="occupancy calibration JSON of the risk planners (default: the one beside the checkpoint, "
                         "<checkpoint>.calibration.json; fit one with examples/calibrate_occupancy.py)")
     p.add_argument("--cvar-alpha", type=float, default=0.2, help="CVaR level of the risk planners' crash cost")
+    p.add_argument("--risk-steps", type=int, default=None,
+                   help="risk planners: only the first N steps of a plan carry the CVaR charge, later ones the expected cost")
     p.add_argument("--footprint-union", action="store_true",
                    help="risk planners: a step's collision probability is 1 - prod(1 - p) over the footprint cells "
                         "(cells independent) instead of their max")
@@ -207,7 +209,8 @@ def make_policies(names, model, args, world_config):
             out[n] = P.RecedingHorizon(P.MPPIPlanner(pc), ImaginationObjective(model, cost_cfg, source=args.imagined_source), n, args.replan_every)
         elif n in ("cem_risk", "mppi_risk"):
             cal = load_calibration(args)
-            risk_cfg = cal.cost_config(footprint_union=args.footprint_union, risk="cvar", cvar_alpha=args.cvar_alpha)
+            risk_cfg = cal.cost_config(footprint_union=args.footprint_union, risk="cvar", cvar_alpha=args.cvar_alpha,
+                                       risk_steps=args.risk_steps)
             planner = P.CEMPlanner(pc) if n == "cem_risk" else P.MPPIPlanner(pc)
             out[n] = P.RecedingHorizon(planner, ImaginationObjective(model, risk_cfg, source="calibrated", calibration=cal),
                                        n, args.replan_every)

@@ -37,7 +37,9 @@ Risk-aware variant, for calibrated probabilities `p` (policies/calibration.py):
 For a crash loss that is w_col with probability P_crash and 0 otherwise, that is
 its CVaR at level alpha (the mean of the worst alpha share of outcomes): alpha = 1
 is the expected loss, a small alpha charges a 2% risk like a certain crash once
-P_crash > alpha. `chance_delta` adds the chance constraint P_crash <= delta as a
+P_crash > alpha. With `risk_steps = k`, P_crash covers the first k steps (what a
+receding-horizon planner commits to before it re-plans from a new history) and the
+later steps pay the expected cost. `chance_delta` adds the chance constraint P_crash <= delta as a
 penalty `chance_penalty` on sequences that break it (a planner whose samples all
 break it still picks the least risky one).
 """
@@ -88,6 +90,7 @@ class CostConfig:
     footprint_union: bool = False  # collision_t = 1 - prod(1 - p) over the footprint (calibrated p), not the max
     risk: str = "expected"  # "expected": sum_t gamma^t w_col collision_t; "cvar": w_col * min(1, P_crash / cvar_alpha)
     cvar_alpha: float = 0.1
+    risk_steps: int | None = None  # cvar: the first this many steps carry the CVaR charge, later ones the expected cost
     chance_delta: float | None = None  # P_crash above this costs chance_penalty more (None: no constraint)
     chance_penalty: float = 1000.0
 
@@ -107,6 +110,9 @@ class CostConfig:
             raise ValueError(f"CostConfig.risk must be 'expected' or 'cvar', got {self.risk!r}")
         if not 0 < self.cvar_alpha <= 1:
             raise ValueError(f"CostConfig.cvar_alpha must be in (0, 1], got {self.cvar_alpha}")
+        if self.risk_steps is not None and (isinstance(self.risk_steps, bool) or not isinstance(self.risk_steps, int)
+                                            or self.risk_steps < 1):
+            raise ValueError(f"CostConfig.risk_steps must be a positive integer or None, got {self.risk_steps!r}")
         if self.chance_delta is not None and not 0 <= self.chance_delta < 1:
             raise ValueError(f"CostConfig.chance_delta must be in [0, 1) or None, got {self.chance_delta}")
         if self.min_points < 1:
@@ -259,10 +265,13 @@ class OccupancyCost:
         dx = actions[..., 0]
         progress = alive * dx
         control = cfg.lateral * actions[..., 1].abs() + cfg.yaw * actions[..., 2].abs()
-        p_crash = 1.0 - alive[:, -1]
+        k = T if cfg.risk_steps is None else min(cfg.risk_steps, T)  # steps under the CVaR charge
+        p_crash = 1.0 - alive[:, k - 1]
         per_step = cfg.clearance * clear + control - cfg.progress * progress
         if cfg.risk == "expected":
             per_step = per_step + cfg.collision * coll
+        elif k < T:  # past the committed steps: the expected cost (they are re-planned from a new history)
+            per_step = per_step + cfg.collision * coll * (torch.arange(T) >= k).float()
         costs = (disc * per_step).sum(dim=1)
         if cfg.risk == "cvar":
             costs = costs + cfg.collision * (p_crash / cfg.cvar_alpha).clamp(max=1.0)

@@ -270,3 +270,17 @@ def test_shipped_calibration_belongs_to_the_shipped_checkpoint():
     cal = OccupancyCalibration.load(DEFAULT_CHECKPOINT.with_suffix(".calibration.json"))
     cal.check_checkpoint(DEFAULT_CHECKPOINT)
     assert cal.horizons == 6
+
+
+def test_risk_steps_keep_the_cvar_charge_on_the_committed_steps():
+    base = dict(swept=False, clearance=0.0, lateral=0.0, yaw=0.0, progress=0.0, risk="cvar", cvar_alpha=0.1)
+    cost, _ = _cost(CostConfig(**base, risk_steps=1))
+    i, j = torch.nonzero(cost.collision_mask)[0]
+    occ = torch.zeros(2, 2, 32, 32)
+    occ[0, 0, i, j] = 0.05  # risk in the committed step: CVaR, 100 * 0.05 / 0.1
+    occ[1, 1, i, j] = 0.05  # risk one step later: the expected cost, 0.95 * 100 * 0.05
+    costs, terms = cost(torch.zeros(2, 2, 3), occ)
+    assert costs.tolist() == pytest.approx([50.0, 0.95 * 5.0], abs=1e-3)
+    assert terms["crash_prob"].tolist() == pytest.approx([0.05, 0.0], abs=1e-6)
+    with pytest.raises(ValueError, match="risk_steps"):
+        CostConfig(risk_steps=0)
