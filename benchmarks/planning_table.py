@@ -14,19 +14,14 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
-from vidar_world.policies.scoring import UNAVOIDABLE, wilson_interval
+from vidar_world.policies.scoring import episode_summary
 
 
 def cell(rows: list[dict], ref_progress: float | None) -> str:
-    n, succ = len(rows), sum(r["success"] for r in rows)
-    lo, hi = wilson_interval(succ, n)
-    unavoidable = sum(r["collision"] and r.get("cause") in UNAVOIDABLE for r in rows)
-    own = sum(r["collision"] for r in rows) - unavoidable
-    prog = float(np.mean([r["progress_m"] for r in rows]))
-    share = f", {prog / ref_progress:.0%}" if ref_progress else ""
-    return f"{succ}/{n} [{lo:.2f}, {hi:.2f}] | {own} / {unavoidable} | {prog:.1f} m{share}"
+    e = episode_summary(rows)
+    lo, hi = e["success_ci"]
+    share = f", {e['progress'] / ref_progress:.0%}" if ref_progress else ""
+    return f"{e['success']}/{e['n']} [{lo:.2f}, {hi:.2f}] | {e['own']} / {e['unavoidable']} | {e['progress']:.1f} m{share}"
 
 
 def table(paths, labels) -> list[str]:
@@ -38,8 +33,7 @@ def table(paths, labels) -> list[str]:
     for name in policies:
         cells = []
         for res in results:
-            ref = res.get("cem_truth")
-            ref_prog = float(np.mean([r["progress_m"] for r in ref])) if ref else None
+            ref_prog = episode_summary(res["cem_truth"])["progress"] if "cem_truth" in res else None
             cells.append(cell(res[name], ref_prog) if name in res else "- | - | -")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return lines

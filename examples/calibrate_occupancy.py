@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from mbrl_rollouts import load_model, world_config_for  # noqa: E402
+from mbrl_rollouts import checkpoint_path, load_model, world_config_for  # noqa: E402
 
 FIT_TOWNS = (5000, 5001)  # not training, not test towns (the same as mbrl_rollouts --calibrate)
 HORIZON = 6
@@ -72,12 +72,9 @@ def collect(model, world_config, towns, num_clips: int, seed: int, desc: str):
 
 def checkpoint_file_id(spec: str) -> str:
     """The calibration's checkpoint id: the file's hash ("" for the untrained random models)."""
-    from vidar_world.checkpoints import DEFAULT_CHECKPOINT
     from vidar_world.policies.calibration import checkpoint_id
 
-    if spec.startswith("random"):
-        return ""
-    return checkpoint_id(DEFAULT_CHECKPOINT if spec == "pretrained" else spec)
+    return "" if spec.startswith("random") else checkpoint_id(checkpoint_path(spec))
 
 
 def reliability_png(curves: dict, path: Path, bins: int) -> None:
@@ -174,9 +171,7 @@ def main(argv=None) -> int:
     lines += ["", f"Occluded cells (occlusion > 0.5, {hid.mean():.1%} of cells): true obstacle rate {y_all[hid].mean():.3f}, "
               f"mean calibrated p {pc_all[hid].mean():.3f}, mean raw sigmoid {p_raw[:, :, m].numpy().ravel()[hid].mean():.3f}."]
     # predicted vs true collisions of the branches over 6 steps
-    cost = OccupancyCost(grid, L, CostConfig(footprint_union=True))
-    coll_t, _ = cost.step_terms(p_cal, None, A)
-    p_crash = 1 - torch.prod(1 - coll_t, dim=1)
+    p_crash = OccupancyCost(grid, L, CostConfig(footprint_union=True)).crash_probability(p_cal, A)
     true_any = C.any(1).numpy()
     pr_cal = precision_recall(p_crash.numpy() > 0.5, true_any)
     pr_env = precision_recall((P > 0.5).any(1).numpy(), true_any)

@@ -57,8 +57,7 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     p = cal.probability(column_scores(out["logits"], grid, L, cal.cost_config()), grid)
     rules = {}
     for name, union in (("calibrated (max)", False), ("calibrated (union)", True)):
-        coll, _ = OccupancyCost(grid, L, cal.cost_config(footprint_union=union)).step_terms(p, None, acts)
-        rules[name] = (1 - torch.prod(1 - coll, dim=1)).numpy()
+        rules[name] = OccupancyCost(grid, L, cal.cost_config(footprint_union=union)).crash_probability(p, acts).numpy()
     rules["env today"] = (out["collision_prob"] > 0.5).any(1).float().numpy()
     pose, t = _env_now(env)
     truth = synthtown_rollout(env.unwrapped.world, pose, t, grid, L)(acts)["collision"].any(1).numpy()

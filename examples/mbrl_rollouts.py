@@ -223,12 +223,18 @@ def make_policies(names, model, args, world_config):
     return out
 
 
+def checkpoint_path(spec: str) -> Path:
+    """The checkpoint file of `--checkpoint` ("pretrained": the shipped one)."""
+    from vidar_world.checkpoints import DEFAULT_CHECKPOINT
+
+    return DEFAULT_CHECKPOINT if spec == "pretrained" else Path(spec)
+
+
 def load_calibration(args):
     """The `OccupancyCalibration` of `--calibration`, else the JSON beside the checkpoint."""
-    from vidar_world.checkpoints import DEFAULT_CHECKPOINT
     from vidar_world.policies.calibration import OccupancyCalibration
 
-    ckpt = DEFAULT_CHECKPOINT if args.checkpoint == "pretrained" else Path(args.checkpoint)
+    ckpt = checkpoint_path(args.checkpoint)
     cal = OccupancyCalibration.load(args.calibration or str(ckpt.with_suffix(".calibration.json")))
     if not args.checkpoint.startswith("random"):
         cal.check_checkpoint(ckpt)  # a calibration of another checkpoint would be silently wrong
@@ -292,26 +298,23 @@ def run_episode(env, policy, seed: int, steps: int, bar=None):
 
 
 def table(rows_by_policy: dict, args, extra: dict) -> str:
-    from vidar_world.policies.scoring import UNAVOIDABLE, mean_interval, wilson_interval
+    from vidar_world.policies.scoring import UNAVOIDABLE, episode_summary
 
     ref = rows_by_policy.get("cem_truth")
-    ref_prog = np.mean([r["progress_m"] for r in ref]) if ref else None
+    ref_prog = episode_summary(ref)["progress"] if ref else None
     lines = [
         "| policy | success [95% CI] | collisions: own / unavoidable | progress (m) [95% CI] | progress vs cem_truth "
         "| progress per episode (m; x own collision, u unavoidable) | time per plan (s) |",
         "|---|---|---|---|---|---|---|",
     ]
     for name, rows in rows_by_policy.items():
-        succ = sum(r["success"] for r in rows)
-        lo, hi = wilson_interval(succ, len(rows))
-        unavoidable = sum(r["collision"] and r.get("cause") in UNAVOIDABLE for r in rows)
-        own = sum(r["collision"] for r in rows) - unavoidable
-        m, plo, phi = mean_interval([r["progress_m"] for r in rows])
+        e = episode_summary(rows)
+        (lo, hi), (plo, phi), m = e["success_ci"], e["progress_ci"], e["progress"]
         mark = lambda r: "" if not r["collision"] else ("u" if r.get("cause") in UNAVOIDABLE else "x")
         per = " ".join(f"{r['progress_m']:.1f}{mark(r)}" for r in rows)
         plan = np.mean([r["plan_s"] for r in rows])
         share = f"{m / ref_prog:.0%}" if ref_prog else "-"
-        lines.append(f"| {name} | {succ}/{len(rows)} [{lo:.2f}, {hi:.2f}] | {own} / {unavoidable} | {m:.1f} [{plo:.1f}, {phi:.1f}] "
+        lines.append(f"| {name} | {e['success']}/{e['n']} [{lo:.2f}, {hi:.2f}] | {e['own']} / {e['unavoidable']} | {m:.1f} [{plo:.1f}, {phi:.1f}] "
                      f"| {share} | {per} | {f'{plan:.2f}' if plan else '-'} |")
     notes = (f"\n{args.episodes} episodes x {args.steps} steps (0.5 s) in SynthTown-v0, env seeds {args.seed}..{args.seed + args.episodes - 1}; "
              f"planners K={args.samples} x T={args.horizon}, {args.iterations} iterations, replan every {args.replan_every}; "

@@ -253,6 +253,11 @@ class OccupancyCost:
             coll = torch.maximum(coll, torch.as_tensor(collision, dtype=coll.dtype))
         return coll, clear
 
+    def crash_probability(self, occ: torch.Tensor, actions: torch.Tensor | None = None) -> torch.Tensor:
+        """`occ [K, T, H, W]` -> `P_crash [K]` = 1 - prod_t (1 - collision_t) over all T steps (module docstring)."""
+        coll, _ = self.step_terms(occ, None, actions)
+        return 1.0 - torch.prod(1.0 - coll, dim=1)
+
     def __call__(self, actions: torch.Tensor, occ: torch.Tensor, collision: torch.Tensor | None = None):
         actions = torch.as_tensor(actions, dtype=torch.float32)
         if actions.ndim != 3 or actions.shape[-1] != 3 or actions.shape[:2] != occ.shape[:2]:

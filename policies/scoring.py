@@ -49,6 +49,17 @@ def mean_interval(x) -> tuple[float, float, float]:
     return m, m - 1.96 * se, m + 1.96 * se
 
 
+def episode_summary(rows: list[dict]) -> dict:
+    """Episode rows (`success`, `collision`, `cause`, `progress_m`) -> success count and its Wilson interval,
+    own / unavoidable collision counts, and the mean progress with its 95% interval."""
+    n, succ = len(rows), sum(bool(r["success"]) for r in rows)
+    unavoidable = sum(bool(r["collision"]) and r.get("cause") in UNAVOIDABLE for r in rows)
+    mean, lo, hi = mean_interval([r["progress_m"] for r in rows])
+    return {"n": n, "success": succ, "success_ci": wilson_interval(succ, n),
+            "own": sum(bool(r["collision"]) for r in rows) - unavoidable, "unavoidable": unavoidable,
+            "progress": mean, "progress_ci": (lo, hi)}
+
+
 def precision_recall(pred, true) -> dict:
     """Precision and recall of boolean predictions: `{"precision", "recall", "predicted", "true", "tp"}`
     (0 where a denominator is empty)."""
@@ -86,4 +97,4 @@ def collision_cause(world, pose: np.ndarray, time: float, ego_motion, slow: floa
     return "car"
 
 
-__all__ = ["UNAVOIDABLE", "wilson_interval", "mean_interval", "precision_recall", "collision_cause"]
+__all__ = ["UNAVOIDABLE", "wilson_interval", "mean_interval", "episode_summary", "precision_recall", "collision_cause"]
