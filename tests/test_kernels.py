@@ -71,6 +71,8 @@ def _deform_inputs(seed, B=2, N=7, M=2, D=5, shapes=((3, 4), (2, 5)), R=1, P=2, 
 @pytest.mark.parametrize("case", [
     dict(),                                           # two maps, own offsets and weights per map
     dict(D=16, shapes=((4, 4),), P=3),                # one map, a templated head width
+    dict(D=8, mask=True, R=2, P=4),                   # the other templated widths, with a mask
+    dict(D=32, shapes=((5, 3),), Lo=1, Lw=1),
     dict(shapes=((3, 4),) * 3, R=2, P=4, Lo=1, Lw=1, mask=True),  # spatial cross-attention's layout
 ])
 def test_deform_sample_matches_slow_loops(kernel, case):
@@ -118,6 +120,66 @@ def test_deform_sample_names_bad_shapes():
         fused.deform_sample(value, shapes, ref, off[:, :, :, :, :, :1], w)
     with pytest.raises(ValueError, match="shapes"):
         fused.deform_sample(value, [(3, 4), (2, 4)], ref, off, w)
+
+
+# ---------------------------------------------------------------- LayerNorm(x + r)
+
+def slow_add_layer_norm(x, r, gamma, beta, eps):
+    """Row by row in float64, from the definition (biased variance, eps inside the root)."""
+    s = (x.double() + r.double()).reshape(-1, x.shape[-1])
+    out = torch.empty_like(s)
+    for i, row in enumerate(s):
+        mu = sum(row.tolist()) / len(row)
+        var = sum((v - mu) ** 2 for v in row.tolist()) / len(row)
+        out[i] = (row - mu) / math.sqrt(var + eps) * gamma.double() + beta.double()
+    return out.view(x.shape)
+
+
+def _norm_inputs(seed, shape=(2, 70, 24)):
+    g = torch.Generator().manual_seed(seed)
+    x, r = torch.randn(shape, generator=g) * 3 + 1, torch.randn(shape, generator=g)
+    norm = torch.nn.LayerNorm(shape[-1])
+    with torch.no_grad():
+        norm.weight.copy_(torch.rand(shape[-1], generator=g) + 0.5)
+        norm.bias.copy_(torch.randn(shape[-1], generator=g))
+    return x, r, norm
+
+
+def test_add_layer_norm_matches_slow_loops(kernel):
+    x, r, norm = _norm_inputs(0)
+    with torch.no_grad():
+        out = fused.add_layer_norm(x, r, norm)
+    torch.testing.assert_close(out.double(), slow_add_layer_norm(x, r, norm.weight, norm.bias, norm.eps),
+                               atol=2e-5, rtol=2e-5)
+
+
+def test_add_layer_norm_gradients_match_pytorch(kernel):
+    x, r, norm = _norm_inputs(1, (3, 130, 16))  # more rows than one block of the kernel's partial sums
+    leaves = [x.requires_grad_(), r.requires_grad_(), norm.weight, norm.bias]
+    out = fused.add_layer_norm(x, r, norm)
+    go = torch.randn_like(out)
+    got = torch.autograd.grad(out, leaves, go)
+    ref = [t.detach().double().requires_grad_() for t in leaves]
+    want = torch.autograd.grad(torch.nn.functional.layer_norm(ref[0] + ref[1], (16,), ref[2], ref[3], norm.eps),
+                               ref, go.double())
+    for name, a, b in zip(("x", "r", "weight", "bias"), got, want):
+        torch.testing.assert_close(a.double(), b, atol=1e-4, rtol=1e-4, msg=name)
+
+
+def test_add_layer_norm_gradients_do_not_depend_on_threads(kernel):
+    x, r, norm = _norm_inputs(2, (4, 300, 32))
+    x.requires_grad_()
+    go = torch.randn(4, 300, 32, generator=torch.Generator().manual_seed(3))
+    before = torch.get_num_threads()
+    grads = []
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            grads.append(torch.autograd.grad(fused.add_layer_norm(x, r, norm), (x, norm.weight), go))
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(*grads):
+        assert torch.equal(a, b)
 
 
 # ---------------------------------------------------------------- latent rendering
@@ -200,3 +262,36 @@ def test_soft_argmax_window_kernel_equals_sparse_and_a_hand_computed_offset(kern
     want = (e * torch.tensor([-2.0, -1.0, 0.0, 1.0])).sum() / e.sum()
     assert raycast.soft_offset(lw, torch.tensor([2]), 2).item() == pytest.approx(want.item(), rel=1e-6)
     assert raycast.soft_offset(lw, torch.tensor([2]), 0).item() == 0.0
+
+
+# ---------------------------------------------------------------- the whole model
+
+def test_model_through_the_kernels_equals_the_plain_pytorch_path(kernel, monkeypatch):
+    """Encode + two decoder steps + head, and the training loss's gradients, with every kernel on
+    against every kernel off (fused._KERNEL = False routes each op to its PyTorch path)."""
+    from vidar_world.model import ViDAR, preset
+    from vidar_world.model.synthetic import synthetic_batch
+
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    model, batch = ViDAR(cfg), synthetic_batch(cfg, batch_size=2, num_future=3, num_points=500)
+
+    def run():
+        with torch.no_grad():
+            state = model.encode_batch(batch)
+            for t in range(2):
+                state = model.step(state, batch.future_actions[:, t])
+            logits = model.occupancy(state)
+        model.zero_grad()
+        loss, _ = model.loss(batch, 3, torch.Generator().manual_seed(0))
+        loss.backward()
+        return logits, loss.detach(), {k: p.grad.clone() for k, p in model.named_parameters() if p.grad is not None}
+
+    fused_logits, fused_loss, fused_grads = run()
+    monkeypatch.setattr(fused, "_KERNEL", False)
+    plain_logits, plain_loss, plain_grads = run()
+    torch.testing.assert_close(fused_logits, plain_logits, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(fused_loss, plain_loss, atol=1e-5, rtol=1e-5)
+    assert fused_grads.keys() == plain_grads.keys()
+    for k in fused_grads:
+        torch.testing.assert_close(fused_grads[k], plain_grads[k], atol=1e-4, rtol=1e-3, msg=k)

@@ -16,6 +16,7 @@ from vidar_world.geometry import EGO_MOTION_HIGH
 from vidar_world.model.attention import (FFN, BEVPositionalEmbedding, DeformableAttention, bev_cell_centres,
                                          metric_to_bev_grid, resample_bev, warp_reference_points)
 from vidar_world.model.config import ModelConfig
+from vidar_world.model.fused import add_layer_norm
 
 
 class ActionEmbedding(nn.Module):
@@ -41,9 +42,9 @@ class DecoderLayer(nn.Module):
 
     def forward(self, q, pos, prev, self_ref, warp_ref, S):
         """`q, pos [B, Q, C]`, `prev [B, Q, C]` tokens of F_{t-1} -> `[B, Q, C]`."""
-        q = self.n1(q + self.self_attn(q + pos, [q], [self_ref], [(S, S)]))
-        q = self.n2(q + self.cross_attn(q + pos, [prev], [warp_ref], [(S, S)]))
-        return self.n3(q + self.ffn(q))
+        q = add_layer_norm(q, self.self_attn(q + pos, [q], [self_ref], [(S, S)]), self.n1)
+        q = add_layer_norm(q, self.cross_attn(q + pos, [prev], [warp_ref], [(S, S)]), self.n2)
+        return add_layer_norm(q, self.ffn(q), self.n3)
 
 
 class FutureDecoder(nn.Module):
@@ -73,5 +74,5 @@ class FutureDecoder(nn.Module):
             # The previous state moved by the ego-motion carries on (what makes the LiDAR copy strong
             # on a mostly static street); the decoder learns what changes. Normalised so that the
             # state's scale does not grow along a rollout.
-            q = self.residual_norm(q + resample_bev(prev, warp_ref).flatten(2).transpose(1, 2))
+            q = add_layer_norm(q, resample_bev(prev, warp_ref).flatten(2).transpose(1, 2), self.residual_norm)
         return q.transpose(1, 2).reshape(B, C, S, S)

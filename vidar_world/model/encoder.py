@@ -17,7 +17,7 @@ from torch import nn
 from vidar_world.model.attention import (FFN, BEVPositionalEmbedding, DeformableAttention, bev_cell_centres,
                                          metric_to_bev_grid, warp_reference_points)
 from vidar_world.model.config import ModelConfig
-from vidar_world.model.fused import deform_sample, point_softmax
+from vidar_world.model.fused import add_layer_norm, deform_sample, point_softmax
 from vidar_world.model.latent_rendering import LatentRendering
 
 
@@ -102,9 +102,9 @@ class EncoderLayer(nn.Module):
 
     def forward(self, q, pos, prev_map, prev_ref, self_ref, feats, grid, visible, S):
         """`q, pos [B, Q, C]`; `prev_map [B, Q, C]` tokens of the previous BEV (or q itself for the first frame)."""
-        q = self.n1(q + self.tsa(q + pos, [prev_map, q], [prev_ref, self_ref], [(S, S), (S, S)]))
-        q = self.n2(q + self.sca(q + pos, feats, grid, visible))
-        return self.n3(q + self.ffn(q))
+        q = add_layer_norm(q, self.tsa(q + pos, [prev_map, q], [prev_ref, self_ref], [(S, S), (S, S)]), self.n1)
+        q = add_layer_norm(q, self.sca(q + pos, feats, grid, visible), self.n2)
+        return add_layer_norm(q, self.ffn(q), self.n3)
 
 
 class HistoryEncoder(nn.Module):

@@ -13,6 +13,7 @@ are accumulations, kept at full precision as the rest of the model's reductions.
 """
 from __future__ import annotations
 
+import functools
 import os
 import warnings
 from pathlib import Path
@@ -22,7 +23,7 @@ import torch.nn.functional as F
 
 _KERNEL = None  # the loaded extension, False once it failed to build
 _CSRC = Path(__file__).with_name("csrc")
-_SOURCES = ["bindings.cpp", "deform_sample.cpp", "latent_render.cpp", "ray_argmax.cpp"]
+_SOURCES = ["bindings.cpp", "add_layer_norm.cpp", "deform_sample.cpp", "latent_render.cpp", "ray_argmax.cpp"]
 
 
 def _cflags() -> list[str]:
@@ -141,9 +142,56 @@ def deform_sample(value: torch.Tensor, shapes, ref: torch.Tensor, off: torch.Ten
     mask = None if mask is None else mask.to(dtype).detach()
     if value.device.type != "cpu" or dtype != torch.float32 or kernel() is None:
         return deform_sample_torch(value, shapes, ref, off, w, mask)
-    sh = torch.tensor([[int(h), int(wd)] for h, wd in shapes], dtype=torch.long)
-    starts = torch.cat([torch.zeros(1, dtype=torch.long), (sh[:, 0] * sh[:, 1]).cumsum(0)[:-1]])
-    m = torch.empty(0) if mask is None else mask.contiguous()
+    sh, starts, scale = _kernel_shapes(tuple((int(h), int(wd)) for h, wd in shapes))
+    m = _EMPTY if mask is None else mask.contiguous()
+    args = (value.contiguous(), ref.contiguous(), off.contiguous(), w.contiguous(), m, sh, starts, scale)
+    if not (torch.is_grad_enabled() and any(t.requires_grad for t in args[:4])):
+        # inference (the env's decoder steps): the kernel itself, without autograd's bookkeeping
+        return kernel().deform_sample_forward(args[0], sh, starts, args[1], args[2], scale, args[3], m)
     with torch.autocast("cpu", enabled=False):
-        return _DeformSample.apply(value.contiguous(), ref.contiguous(), off.contiguous(), w.contiguous(), m, sh, starts,
-                                   _scale(shapes, value.device))
+        return _DeformSample.apply(*args)
+
+
+_EMPTY = torch.empty(0)
+
+
+@functools.lru_cache(maxsize=64)
+def _kernel_shapes(shapes: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The kernel's `(shapes [L, 2], starts [L], scale [L, 2])` for CPU maps `shapes`, built once per shapes
+    (a handful of small tensors per call was a fifth of a decoder attention's time)."""
+    sh = torch.tensor(shapes, dtype=torch.long).view(-1, 2)
+    starts = torch.cat([torch.zeros(1, dtype=torch.long), (sh[:, 0] * sh[:, 1]).cumsum(0)[:-1]])
+    return sh, starts, _scale(shapes, torch.device("cpu"))
+
+
+# ---------------------------------------------------------------------------- LayerNorm(x + r)
+
+
+class _AddLayerNorm(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, r, gamma, beta, eps):
+        y, mean, rstd = kernel().add_layer_norm_forward(x, r, gamma, beta, eps)
+        ctx.save_for_backward(x, r, gamma, mean, rstd)
+        return y
+
+    @staticmethod
+    def backward(ctx, dy):
+        ds, dgamma, dbeta = kernel().add_layer_norm_backward(dy, *ctx.saved_tensors)
+        return ds, ds, dgamma, dbeta, None
+
+
+def add_layer_norm(x: torch.Tensor, r: torch.Tensor, norm: torch.nn.LayerNorm) -> torch.Tensor:
+    """`norm(x + r)` for the post-norm residual of a layer, `x, r [..., C]` -> `[..., C]` float32.
+
+    On the CPU one kernel pass (`csrc/add_layer_norm.cpp`) instead of an add and a layer norm;
+    elsewhere, for float64, or without the kernels, exactly `norm(x + r)`. Under bf16 autocast the
+    sum is taken in float32, as the unfused add promotes and autocast runs layer norms in float32."""
+    x, r = full_precision(x), full_precision(r)
+    if (x.device.type != "cpu" or x.dtype != torch.float32 or r.dtype != torch.float32 or x.shape != r.shape
+            or norm.weight is None or norm.weight.dtype != torch.float32 or kernel() is None):
+        return norm(x + r)
+    x, r = x.contiguous(), r.contiguous()
+    if not (torch.is_grad_enabled() and (x.requires_grad or r.requires_grad or norm.weight.requires_grad)):
+        return kernel().add_layer_norm_forward(x, r, norm.weight, norm.bias, norm.eps)[0]
+    with torch.autocast("cpu", enabled=False):
+        return _AddLayerNorm.apply(x, r, norm.weight, norm.bias, norm.eps)

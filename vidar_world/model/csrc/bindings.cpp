@@ -17,10 +17,17 @@ torch::Tensor latent_render_backward(torch::Tensor gP, torch::Tensor gR, torch::
 std::vector<torch::Tensor> ray_argmax(torch::Tensor logits, torch::Tensor start, torch::Tensor delta,
                                       torch::Tensor count, int64_t window);
 
+std::vector<torch::Tensor> add_layer_norm_forward(torch::Tensor x, torch::Tensor r, torch::Tensor gamma,
+                                                  torch::Tensor beta, double eps);
+std::vector<torch::Tensor> add_layer_norm_backward(torch::Tensor dy, torch::Tensor x, torch::Tensor r,
+                                                   torch::Tensor gamma, torch::Tensor mean, torch::Tensor rstd);
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("deform_sample_forward", &deform_sample_forward, "fused deformable sampling, forward");
   m.def("deform_sample_backward", &deform_sample_backward, "fused deformable sampling, backward");
   m.def("latent_render_forward", &latent_render_forward, "latent rendering P and R, forward");
   m.def("ray_argmax", &ray_argmax, "argmax of a logits volume along fixed rays");
+  m.def("add_layer_norm_forward", &add_layer_norm_forward, "LayerNorm(x + r), forward");
+  m.def("add_layer_norm_backward", &add_layer_norm_backward, "LayerNorm(x + r), backward");
   m.def("latent_render_backward", &latent_render_backward, "latent rendering P and R, backward");
 }

@@ -20,6 +20,7 @@
 #include <ATen/Parallel.h>
 
 #include <cmath>
+#include <cstring>
 #include <vector>
 
 namespace {
@@ -87,6 +88,16 @@ Dims check(const torch::Tensor& value, const torch::Tensor& shapes, const torch:
   return d;
 }
 
+// A head's D channels as one GCC / Clang vector value (kept in registers; loaded and stored with
+// memcpy, which compiles to unaligned vector moves), for the head widths the kernels specialise.
+typedef float row8_t __attribute__((vector_size(8 * sizeof(float))));
+typedef float row16_t __attribute__((vector_size(16 * sizeof(float))));
+typedef float row32_t __attribute__((vector_size(32 * sizeof(float))));
+template <int64_t DC> struct Row;
+template <> struct Row<8> { using type = row8_t; };
+template <> struct Row<16> { using type = row16_t; };
+template <> struct Row<32> { using type = row32_t; };
+
 // Location and weight of point (b, n, m, l, p); k_off / k_w are the flat indices into off / w.
 struct Point {
   float gx, gy, a, wt, mk;
@@ -110,35 +121,80 @@ inline Point point(const Dims& d, const float* REF, const float* OFF, const floa
 
 }  // namespace
 
-// Accumulates one (b, n, m) output row in registers: D is a template constant for the common
-// head widths (the compiler then keeps the row in vector registers), 0 = any width.
+// Calls tap(weight, value row) for every in-map bilinear tap of output row (bn, m), in a fixed
+// order. The per-point arithmetic (indices, reference, mask, bounds) is hoisted out of the point
+// loop: with 4 taps of 16 channels the sampling itself is a few FMAs, so the bookkeeping is what
+// costs. Same location and weight formulas as make_tap / point.
+template <typename Tap4>
+inline void for_each_tap(const Dims& d, const float* V, const float* REF, const float* OFF, const float* SC,
+                         const float* W, const float* MK, const int64_t* sh, const int64_t* st, int64_t bn, int64_t m,
+                         Tap4&& tap) {
+  const int64_t MD = d.M * d.D, rep = d.P / d.R;
+  const float* ref_bn = REF + bn * d.L * d.R * 2;
+  const float* mk_bn = d.has_mask ? MK + bn * d.L * d.R : nullptr;
+  const float* vm = V + (bn / d.N) * d.S * MD + m * d.D;  // row s of head m: vm + s * MD
+  const float* off_m = OFF + (bn * d.M + m) * d.Lo * d.P * 2;
+  const float* w_m = W + (bn * d.M + m) * d.Lw * d.P;
+  for (int64_t l = 0; l < d.L; ++l) {
+    const int64_t H = sh[2 * l], Wd = sh[2 * l + 1];
+    const float* off_l = off_m + (d.Lo == 1 ? 0 : l * d.P * 2);
+    const float* w_l = w_m + (d.Lw == 1 ? 0 : l * d.P);
+    const float* vl = vm + st[l] * MD;
+    const float sx = SC[2 * l], sy = SC[2 * l + 1];
+    for (int64_t r = 0; r < d.R; ++r) {
+      const float mk = mk_bn ? mk_bn[l * d.R + r] : 1.f;
+      if (mk == 0.f) continue;  // every point of this reference has weight 0
+      const float rx = ref_bn[2 * (l * d.R + r)], ry = ref_bn[2 * (l * d.R + r) + 1];
+      for (int64_t p = r * rep; p < (r + 1) * rep; ++p) {
+        const float a = w_l[p] * mk;
+        if (a == 0.f) continue;
+        const float x = (rx + off_l[2 * p] * sx + 1.f) * 0.5f * Wd - 0.5f;
+        const float y = (ry + off_l[2 * p + 1] * sy + 1.f) * 0.5f * H - 0.5f;
+        const float x0f = std::floor(x), y0f = std::floor(y);
+        if (!(x0f > -2.f && x0f < Wd + 1.f && y0f > -2.f && y0f < H + 1.f)) continue;
+        const float fx = x - x0f, fy = y - y0f;
+        const int64_t x0 = static_cast<int64_t>(x0f), y0 = static_cast<int64_t>(y0f);
+        const bool xin0 = x0 >= 0 && x0 < Wd, xin1 = x0 + 1 >= 0 && x0 + 1 < Wd;
+        if (y0 >= 0 && y0 < H) {
+          if (xin0) tap(a * ((1 - fx) * (1 - fy)), vl + (y0 * Wd + x0) * MD);
+          if (xin1) tap(a * (fx * (1 - fy)), vl + (y0 * Wd + x0 + 1) * MD);
+        }
+        if (y0 + 1 >= 0 && y0 + 1 < H) {
+          if (xin0) tap(a * ((1 - fx) * fy), vl + ((y0 + 1) * Wd + x0) * MD);
+          if (xin1) tap(a * (fx * fy), vl + ((y0 + 1) * Wd + x0 + 1) * MD);
+        }
+      }
+    }
+  }
+}
+
+// One (b, n, m) output row per call; D a template constant for the common head widths, so that
+// the row's accumulator is a vector value the compiler keeps in registers (as an array it lived
+// on the stack and every FMA waited on a store); 0 = any width.
 template <int64_t DC>
 void forward_rows(const Dims& d, const float* V, const float* REF, const float* OFF, const float* SC, const float* W,
                   const float* MK, const int64_t* sh, const int64_t* st, float* O, int64_t lo, int64_t hi) {
-  const int64_t D = DC ? DC : d.D;
-  std::vector<float> acc_buf(DC ? 0 : D);
+  std::vector<float> acc_buf(DC ? 0 : d.D);
   for (int64_t bn = lo; bn < hi; ++bn) {
-    const int64_t b = bn / d.N, n = bn % d.N;
     for (int64_t m = 0; m < d.M; ++m) {
-      float acc_fixed[DC ? DC : 1];
-      float* __restrict acc = DC ? acc_fixed : acc_buf.data();
-      for (int64_t k = 0; k < D; ++k) acc[k] = 0.f;
-      for (int64_t l = 0; l < d.L; ++l) {
-        for (int64_t p = 0; p < d.P; ++p) {
-          const Point q = point(d, REF, OFF, SC, W, MK, b, n, m, l, p);
-          if (q.a == 0.f) continue;
-          const Tap t = make_tap(q.gx, q.gy, sh[2 * l], sh[2 * l + 1], st[l]);
-          for (int c = 0; c < 4; ++c) {
-            if (t.idx[c] < 0) continue;
-            const float wc = q.a * t.w[c];
-            const float* __restrict v = V + ((b * d.S + t.idx[c]) * d.M + m) * D;
-#pragma omp simd
-            for (int64_t k = 0; k < D; ++k) acc[k] += wc * v[k];
-          }
-        }
+      float* __restrict o = O + (bn * d.M + m) * d.D;
+      if constexpr (DC > 0) {
+        using row_t = typename Row<DC>::type;
+        row_t acc = {};
+        for_each_tap(d, V, REF, OFF, SC, W, MK, sh, st, bn, m, [&](float wc, const float* v) {
+          row_t x;
+          std::memcpy(&x, v, sizeof(row_t));  // an unaligned vector load
+          acc += wc * x;
+        });
+        std::memcpy(o, &acc, sizeof(row_t));
+      } else {
+        float* __restrict acc = acc_buf.data();
+        for (int64_t k = 0; k < d.D; ++k) acc[k] = 0.f;
+        for_each_tap(d, V, REF, OFF, SC, W, MK, sh, st, bn, m, [&](float wc, const float* __restrict v) {
+          for (int64_t k = 0; k < d.D; ++k) acc[k] += wc * v[k];
+        });
+        for (int64_t k = 0; k < d.D; ++k) o[k] = acc[k];
       }
-      float* __restrict o = O + (bn * d.M + m) * D;
-      for (int64_t k = 0; k < D; ++k) o[k] = acc[k];
     }
   }
 }

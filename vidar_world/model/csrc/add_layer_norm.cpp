@@ -1,0 +1,105 @@
+// LayerNorm of a residual sum in one pass over memory: y = LN(x + r) * gamma + beta.
+//
+// The post-norm layers of the encoder and decoder end every sub-layer with LN(q + f(q)) on
+// [B, 4096, 64] float32 rows; as two ATen ops that is an add (read 2, write 1) and a layer norm
+// (read 1, write 1, plus its own passes), memory-bound work that cost more than the matmuls
+// beside it. Here each row of C channels is summed, normalised and written once.
+//
+// Same maths as torch.nn.functional.layer_norm: biased variance over the last axis, eps inside
+// the square root, two passes over the row (mean, then squared deviations) for accuracy.
+// Backward: with s = x + r, xhat = (s - mean) * rstd and g = dy * gamma,
+//   ds = rstd * (g - mean(g) - xhat * mean(g * xhat))    (= dx = dr)
+//   dgamma = sum_rows dy * xhat,  dbeta = sum_rows dy
+// The row sums are accumulated per fixed block of rows and the blocks summed in order, so the
+// result does not depend on the number of threads.
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <cmath>
+#include <vector>
+
+namespace {
+constexpr int64_t kBlock = 64;  // rows per partial sum of dgamma / dbeta
+
+void check(const torch::Tensor& x, const torch::Tensor& r, const torch::Tensor& gamma, const torch::Tensor& beta) {
+  auto f32 = [](const torch::Tensor& t) { return t.scalar_type() == torch::kFloat && t.is_contiguous(); };
+  TORCH_CHECK(x.dim() >= 1 && f32(x) && f32(r) && x.sizes() == r.sizes(),
+              "add_layer_norm: x and r must be contiguous float32 tensors of one shape");
+  const int64_t C = x.size(-1);
+  TORCH_CHECK(gamma.dim() == 1 && gamma.size(0) == C && f32(gamma) && beta.sizes() == gamma.sizes() && f32(beta),
+              "add_layer_norm: gamma and beta must be contiguous float32 [C] with C the last axis of x");
+}
+}  // namespace
+
+std::vector<torch::Tensor> add_layer_norm_forward(torch::Tensor x, torch::Tensor r, torch::Tensor gamma,
+                                                  torch::Tensor beta, double eps) {
+  check(x, r, gamma, beta);
+  const int64_t C = x.size(-1), rows = x.numel() / C;
+  auto y = torch::empty_like(x);
+  auto mean = torch::empty({rows}, x.options()), rstd = torch::empty({rows}, x.options());
+  const float *X = x.data_ptr<float>(), *R = r.data_ptr<float>(), *G = gamma.data_ptr<float>(),
+              *BE = beta.data_ptr<float>();
+  float *Y = y.data_ptr<float>(), *MU = mean.data_ptr<float>(), *RS = rstd.data_ptr<float>();
+  at::parallel_for(0, rows, kBlock, [&](int64_t lo, int64_t hi) {
+    for (int64_t i = lo; i < hi; ++i) {
+      const float *a = X + i * C, *b = R + i * C;
+      float* __restrict o = Y + i * C;
+      float s = 0.f;
+#pragma omp simd reduction(+ : s)
+      for (int64_t k = 0; k < C; ++k) {
+        o[k] = a[k] + b[k];
+        s += o[k];
+      }
+      const float mu = s / C;
+      float q = 0.f;
+#pragma omp simd reduction(+ : q)
+      for (int64_t k = 0; k < C; ++k) q += (o[k] - mu) * (o[k] - mu);
+      const float rs = 1.f / std::sqrt(q / C + static_cast<float>(eps));
+#pragma omp simd
+      for (int64_t k = 0; k < C; ++k) o[k] = (o[k] - mu) * rs * G[k] + BE[k];
+      MU[i] = mu;
+      RS[i] = rs;
+    }
+  });
+  return {y, mean, rstd};
+}
+
+// Returns ds (the gradient of x and of r), dgamma, dbeta.
+std::vector<torch::Tensor> add_layer_norm_backward(torch::Tensor dy, torch::Tensor x, torch::Tensor r,
+                                                   torch::Tensor gamma, torch::Tensor mean, torch::Tensor rstd) {
+  check(x, r, gamma, gamma);
+  dy = dy.contiguous();
+  TORCH_CHECK(dy.sizes() == x.sizes() && dy.scalar_type() == torch::kFloat, "add_layer_norm: dy must be like x");
+  const int64_t C = x.size(-1), rows = x.numel() / C, blocks = (rows + kBlock - 1) / kBlock;
+  auto ds = torch::empty_like(x);
+  auto pg = torch::zeros({blocks, C}, x.options()), pb = torch::zeros({blocks, C}, x.options());
+  const float *X = x.data_ptr<float>(), *R = r.data_ptr<float>(), *G = gamma.data_ptr<float>(),
+              *DY = dy.data_ptr<float>(), *MU = mean.data_ptr<float>(), *RS = rstd.data_ptr<float>();
+  float *DS = ds.data_ptr<float>(), *PG = pg.data_ptr<float>(), *PB = pb.data_ptr<float>();
+  at::parallel_for(0, blocks, 1, [&](int64_t blo, int64_t bhi) {
+    std::vector<float> xhat(C);
+    for (int64_t blk = blo; blk < bhi; ++blk) {
+      float *pgb = PG + blk * C, *pbb = PB + blk * C;
+      for (int64_t i = blk * kBlock; i < std::min(rows, (blk + 1) * kBlock); ++i) {
+        const float *a = X + i * C, *b = R + i * C, *gy = DY + i * C;
+        const float mu = MU[i], rs = RS[i];
+        float mg = 0.f, mgx = 0.f;
+#pragma omp simd reduction(+ : mg, mgx)
+        for (int64_t k = 0; k < C; ++k) {
+          const float xh = (a[k] + b[k] - mu) * rs, g = gy[k] * G[k];
+          xhat[k] = xh;
+          mg += g;
+          mgx += g * xh;
+          pgb[k] += gy[k] * xh;
+          pbb[k] += gy[k];
+        }
+        mg /= C;
+        mgx /= C;
+        float* __restrict o = DS + i * C;
+#pragma omp simd
+        for (int64_t k = 0; k < C; ++k) o[k] = rs * (gy[k] * G[k] - mg - xhat[k] * mgx);
+      }
+    }
+  });
+  return {ds, pg.sum(0), pb.sum(0)};
+}
