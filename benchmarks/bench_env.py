@@ -20,9 +20,11 @@ observation dicts, BEV, torch <-> numpy), and the reset (history encode) cost.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -86,6 +88,21 @@ def bench_vector(env_id, n, steps, seed=0, **kwargs):
             "reset_ms_per_env": 1000 * t_reset / n}
 
 
+def table(rows) -> list[str]:
+    """The Markdown table of `rows` [(env name, N, bench_vector result)] (docs/performance.md holds it,
+    generated from the `--json` file: tests/test_docs.py)."""
+    out = ["| env | N | env steps/s | ms / vector step | inside model (decoder + read-out) | outside model | reset ms / env |",
+           "|---|---:|---:|---:|---:|---:|---:|"]
+    for name, n, r in rows:
+        im = "Imagine" in name
+        inside = (f"{100 * r['model_share']:.0f} % ({100 * r['decoder_share']:.0f} + {100 * r['readout_share']:.0f})"
+                  if im else "-")
+        outside = f"{100 * (1 - r['model_share']):.1f} %" if im else "-"
+        out.append(f"| {name} | {n} | {r['steps_per_s']:.1f} | {r['ms_per_vec_step']:.1f} | {inside} | {outside} | "
+                   f"{r['reset_ms_per_env']:.0f} |")
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", type=int, nargs="+", default=[1, 8, 64])
@@ -96,6 +113,7 @@ def main(argv=None) -> int:
     p.add_argument("--azimuths", type=int, default=None)
     p.add_argument("--device", default="cpu")
     p.add_argument("--baseline", action="store_true", help="also time each N with the fused kernels off (VIDAR_FUSED=0)")
+    p.add_argument("--json", default=None, help="also write the rows to this JSON file (docs/results/bench_env.json)")
     args = p.parse_args(argv)
 
     import vidar_world  # noqa: F401
@@ -121,9 +139,10 @@ def main(argv=None) -> int:
     lidar = {k: v for k, v in (("beams", args.beams), ("azimuths", args.azimuths)) if v is not None}
     wc = default_world_config(model.config.image_size, lidar)
     rays = wc.lidar.beams * wc.lidar.azimuths
-    print(f"# bench_env: model = {label}; grid {model.config.grid.bev_size}^2 x {model.config.grid.z_bins}, "
-          f"{rays} rays ({wc.lidar.beams} x {wc.lidar.azimuths}); torch threads {torch.get_num_threads()}, "
-          f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, device {args.device}")
+    setup = (f"model = {label}; grid {model.config.grid.bev_size}^2 x {model.config.grid.z_bins}, "
+             f"{rays} rays ({wc.lidar.beams} x {wc.lidar.azimuths}); torch threads {torch.get_num_threads()}, "
+             f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, device {args.device}")
+    print(f"# bench_env: {setup}")
     rows = []
     for n in args.sizes:
         steps = args.steps or (16 if n == 1 else 6 if n <= 8 else 3)
@@ -143,15 +162,11 @@ def main(argv=None) -> int:
             r = bench_vector("SynthTown-v0", n, max(4, args.truth_steps // n), world_config=wc)
             rows.append(("SynthTown-v0 (ray casts)", n, r))
     print()
-    print("| env | N | env steps/s | ms / vector step | inside model (decoder + read-out) | outside model | reset ms / env |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    for name, n, r in rows:
-        im = "Imagine" in name
-        inside = (f"{100 * r['model_share']:.0f} % ({100 * r['decoder_share']:.0f} + {100 * r['readout_share']:.0f})"
-                  if im else "-")
-        outside = f"{100 * (1 - r['model_share']):.1f} %" if im else "-"
-        print(f"| {name} | {n} | {r['steps_per_s']:.1f} | {r['ms_per_vec_step']:.1f} | {inside} | {outside} | "
-              f"{r['reset_ms_per_env']:.0f} |")
+    print("\n".join(table(rows)))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"setup": setup, "command": "bench_env.py " + " ".join(argv or sys.argv[1:]),
+                                               "rows": [[name, n, r] for name, n, r in rows]}, indent=2))
     return 0
 
 

@@ -164,6 +164,22 @@ def _threads(argv):
     return argv[argv.index("--threads") + 1] if "--threads" in argv else "1"
 
 
+def markdown(res: dict, rows) -> list[str]:
+    """The Markdown table of the timed phases `rows` [(key, label)] (docs/performance.md holds it, generated
+    from the `--json` file: tests/test_docs.py). FLOP/s per CPU second, against the measured matmul peaks."""
+    fp32, bf16 = res["matmul"]["flops_per_s"], res["matmul_bf16"]["flops_per_s"]
+    out = [f"| phase | cpu s | GFLOP | GFLOP/s | of fp32 peak ({fp32 / 1e9:.0f}) | of bf16 peak ({bf16 / 1e9:.0f}) |",
+           "|---|---:|---:|---:|---:|---:|"]
+    for key, label in rows:
+        r = res[key]
+        gf = r.get("flops", 0) / 1e9
+        rate = gf / r["cpu_s"] if r["cpu_s"] > 0 else 0.0
+        cells = (f"{gf:.2f} | {rate:.1f} | {rate * 1e9 / fp32:.1%} | {rate * 1e9 / bf16:.1%}" if gf > 0
+                 else "- | - | - | -")
+        out.append(f"| {label} | {r['cpu_s']:.3f} | {cells} |")
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="cpu", help="ModelConfig preset: tiny | cpu | gpu")
@@ -175,6 +191,7 @@ def main():
     ap.add_argument("--skip-large", action="store_true", help="skip the batch-64 phases")
     ap.add_argument("--baseline", action="store_true", help="also time the training step in the baseline and fused-fp32 paths")
     ap.add_argument("--precision", default="auto", help="auto | fp32 | bf16 for the training step (default auto)")
+    ap.add_argument("--json", default=None, help="also write the phases to this JSON file (docs/results/bench_model.json)")
     ap.add_argument("--phase", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.phase:
@@ -217,6 +234,14 @@ def main():
         print(f"{label:<36}{r['wall_s']:>9.3f}{r['cpu_s']:>9.3f}{gf:>9.2f}{rate:>9.2f}{rate * 1e9 / peak:>8.1%}"
               f"{r['peak_rss_mb']:>13.0f}")
     print()
+    print("\n".join(markdown(res, rows)))
+    print()
+    if args.json:
+        from pathlib import Path
+
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"command": "bench_model.py " + " ".join(argv), "rows": rows, "phases": res},
+                                              indent=2))
     if args.baseline:
         base = res["train_baseline"]["cpu_s"]
         print(f"training step speed-up over the baseline (CPU time): fused fp32 {base / res['train_fp32']['cpu_s']:.2f}x, "

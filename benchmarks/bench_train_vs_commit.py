@@ -15,6 +15,7 @@ import os
 import subprocess
 import sys
 import tempfile
+from pathlib import Path
 
 STEP = r"""
 import json, sys, time, torch
@@ -58,6 +59,7 @@ def main():
     ap.add_argument("--rounds", type=int, default=2, help="alternating rounds")
     ap.add_argument("--steps", type=int, default=6, help="timed steps per round and variant")
     ap.add_argument("--precision", default="auto")
+    ap.add_argument("--json", default=None, help="also write the times to this JSON file (docs/results/bench_train.json)")
     args = ap.parse_args()
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     with tempfile.TemporaryDirectory() as tmp:
@@ -74,15 +76,23 @@ def main():
                     print(f"  round {r + 1}: {k}: {sum(times[k]) / len(times[k]):.3f} s/step", file=sys.stderr)
         finally:
             subprocess.run(["git", "-C", here, "worktree", "remove", "--force", old], capture_output=True)
+    print("\n".join(table(times, args.rounds * args.steps)))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"commit": args.commit, "precision": args.precision, "rounds": args.rounds,
+                                               "steps": args.steps, "times": times}, indent=2))
+
+
+def table(times: dict, n: int) -> list[str]:
+    """The Markdown table (header line, then rows) of `times` {variant: [CPU s per step]}, the first
+    variant the baseline (docs/performance.md holds it, generated from the `--json` file)."""
     base = sum(next(iter(times.values()))) / len(next(iter(times.values())))
-    print(f"training step, cpu preset, batch 2, one thread; CPU seconds, mean of {args.rounds * args.steps} "
-          f"steps each, alternating processes")
-    print("| code | s / step | speed-up |")
-    print("|---|---:|---:|")
+    out = [f"training step, cpu preset, batch 2, one thread; CPU seconds, mean of {n} steps each, alternating processes",
+           "", "| code | s / step | speed-up |", "|---|---:|---:|"]
     for k, t in times.items():
         m = sum(t) / len(t)
-        print(f"| {k} | {m:.3f} | {base / m:.2f}x |")
-
+        out.append(f"| {k} | {m:.3f} | {base / m:.2f}x |")
+    return out
 
 if __name__ == "__main__":
     main()

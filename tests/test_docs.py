@@ -9,6 +9,7 @@ docs/performance.md and docs/fidelity.md are written in parallel with the rest o
 manual: while one of them is absent, a link to it skips the check of its page (with a
 message) instead of failing it; every other missing target fails.
 """
+import json
 import re
 from pathlib import Path
 from urllib.parse import unquote
@@ -85,11 +86,7 @@ def test_link_checker_itself(tmp_path):
 
 def test_readme_results_table_is_generated_from_the_evaluation_files():
     """The front page's fidelity table is `benchmarks/results_table.py` over docs/results/eval_v*.json."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("results_table", ROOT / "benchmarks" / "results_table.py")
-    rt = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(rt)
+    rt = _script("results_table")
     files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in ("v1", "v2")]
     lines = rt.table(files, ["v1", "v2"])
     readme = README.read_text(encoding="utf-8").splitlines()
@@ -100,14 +97,34 @@ def test_readme_results_table_is_generated_from_the_evaluation_files():
 
 def test_planners_page_table_is_generated_from_the_planning_files():
     """docs/planners.md's summary is `benchmarks/planning_table.py` over docs/results/planning_safety_v*.json."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("planning_table", ROOT / "benchmarks" / "planning_table.py")
-    pt = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(pt)
+    pt = _script("planning_table")
     files = sorted((ROOT / "docs" / "results").glob("planning_safety_v*.json"))
     assert files, "no docs/results/planning_safety_v*.json"
     lines = pt.table(files, [f.stem.rsplit("_", 1)[-1] for f in files])
     page = (ROOT / "docs" / "planners.md").read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in page]
     assert not missing, f"docs/planners.md planning table differs from the result files (regenerate it): {missing}"
+
+
+def _script(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("bench, render", [
+    ("bench_train_vs_commit", lambda m, d: m.table(d["times"], d["rounds"] * d["steps"])),
+    ("bench_env", lambda m, d: m.table(d["rows"])),
+    ("bench_model", lambda m, d: m.markdown(d["phases"], d["rows"])),
+])
+def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, render):
+    """docs/performance.md's timing tables are the benchmarks' own tables over docs/results/bench_*.json."""
+    short = {"bench_train_vs_commit": "bench_train"}.get(bench, bench)
+    data = json.loads((ROOT / "docs" / "results" / f"{short}.json").read_text())
+    lines = [ln for ln in render(_script(bench), data) if ln.startswith("|")]
+    page = (ROOT / "docs" / "performance.md").read_text(encoding="utf-8").splitlines()
+    missing = [ln for ln in lines if ln not in page]
+    assert lines and not missing, f"docs/performance.md differs from docs/results/{short}.json (regenerate it): {missing}"
