@@ -102,6 +102,14 @@ def reliability_png(curves: dict, path: Path, bins: int) -> None:
     plt.close(fig)
 
 
+def map_f1(pred: np.ndarray, true: np.ndarray) -> tuple[float, float, float]:
+    """Precision, recall and F1 of a thresholded obstacle map `pred` against the true one (bool arrays)."""
+    t = true > 0.5
+    tp, fp, fn = int((pred & t).sum()), int((pred & ~t).sum()), int((~pred & t).sum())
+    prec, rec = tp / max(tp + fp, 1), tp / max(tp + fn, 1)
+    return prec, rec, 2 * prec * rec / max(prec + rec, 1e-9)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="pretrained")
@@ -137,6 +145,11 @@ def main(argv=None) -> int:
         cal.save(args.save)
     S, Y, P, C, A, L = collect(model, wc, DEFAULT_TOWN_SEEDS, args.test_clips, args.seed + 1, "test clips")
     m = near_mask(grid, args.near)
+    # The map threshold with the best F1 on the fit clips (one for all horizons), applied to the test clips:
+    # with 7 % obstacle cells, p > 0.5 is not where precision and recall balance.
+    p_fit = cal.probability(fit[0], grid)[:, :, m].numpy().ravel()
+    y_fit = fit[1][:, :, m].numpy().ravel()
+    thr = max(np.arange(0.1, 0.91, 0.05), key=lambda q: map_f1(p_fit > q, y_fit)[2])
     p_cal, occ = cal.probability(S, grid, with_occlusion=True)
     p_raw = torch.sigmoid(S)
     p0 = torch.sigmoid(torch.tensor([r[0] for r in cal.score_only]).view(-1, 1, 1) * S
@@ -146,25 +159,28 @@ def main(argv=None) -> int:
              f"branches (logged, steady left, steady right) of the test towns {list(DEFAULT_TOWN_SEEDS)}, cells within "
              f"{args.near:.0f} m; ECE over {args.bins} equal-width bins.", "",
              "| horizon | obstacle rate | ECE raw sigmoid(logit - null) | ECE score only | ECE calibrated | Brier calibrated |"
-             " AUROC error: entropy | AUROC error: occlusion | map F1 at p > 0.5 (precision / recall) |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+             " AUROC error: entropy | AUROC error: occlusion | map F1 at p > 0.5 (precision / recall) |"
+             f" map F1 at p > {thr:.2f} (best on the fit clips) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---|---|"]
     rows = []
     for t in range(S.shape[1]):
         y = sel(Y.float(), t)
         pc = sel(p_cal, t)
         wrong = (pc > 0.5) != (y > 0.5)
-        tp, fp, fn = int(((pc > 0.5) & (y > 0.5)).sum()), int(((pc > 0.5) & (y < 0.5)).sum()), int(((pc < 0.5) & (y > 0.5)).sum())
-        prec, rec = tp / max(tp + fp, 1), tp / max(tp + fn, 1)
+        prec, rec, _ = map_f1(pc > 0.5, y)
+        prec_t, rec_t, f1_t = map_f1(pc > thr, y)
         row = {"horizon_s": 0.5 * (t + 1), "rate": float(y.mean()),
                "ece_raw": expected_calibration_error(sel(p_raw, t), y, args.bins),
                "ece_score_only": expected_calibration_error(sel(p0, t), y, args.bins),
                "ece": expected_calibration_error(pc, y, args.bins), "brier": float(((pc - y) ** 2).mean()),
                "auroc_entropy": auroc(sel(binary_entropy(p_cal), t), wrong), "auroc_occlusion": auroc(sel(occ, t), wrong),
-               "map_precision": prec, "map_recall": rec, "map_f1": 2 * prec * rec / max(prec + rec, 1e-9)}
+               "map_precision": prec, "map_recall": rec, "map_f1": 2 * prec * rec / max(prec + rec, 1e-9),
+               "map_threshold": float(thr), "map_f1_at_threshold": f1_t, "map_precision_at_threshold": prec_t,
+               "map_recall_at_threshold": rec_t}
         rows.append(row)
         lines.append(f"| {row['horizon_s']:.1f} s | {row['rate']:.3f} | {row['ece_raw']:.3f} | {row['ece_score_only']:.3f} | "
                      f"{row['ece']:.3f} | {row['brier']:.3f} | {row['auroc_entropy']:.2f} | {row['auroc_occlusion']:.2f} | "
-                     f"{row['map_f1']:.2f} ({prec:.2f} / {rec:.2f}) |")
+                     f"{row['map_f1']:.2f} ({prec:.2f} / {rec:.2f}) | {f1_t:.2f} ({prec_t:.2f} / {rec_t:.2f}) |")
     # occluded cells: do they read as free?
     o, y_all, pc_all = occ[:, :, m].numpy().ravel(), Y[:, :, m].numpy().ravel(), p_cal[:, :, m].numpy().ravel()
     hid = o > 0.5

@@ -127,6 +127,7 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     report = json.loads((tmp_path / "cal" / "calibration.json").read_text())
     assert [r["horizon_s"] for r in report["horizons"]] == [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
     assert all(0 <= r["ece"] <= 1 and 0 <= r["ece_raw"] <= 1 for r in report["horizons"])
+    assert all(0.1 <= r["map_threshold"] <= 0.9 for r in report["horizons"])
     assert (tmp_path / "cal" / "reliability.png").stat().st_size > 10_000
     rc = _example("mbrl_rollouts").main(["--checkpoint", "random-tiny", "--episodes", "2", "--steps", "2", "--samples", "8",
                                          "--horizon", "2", "--elites", "2", "--small-town", "--town-seeds", "3", "--threads", "1",
@@ -146,3 +147,14 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     assert set(res) == {"calibrated (max)", "calibrated (union)", "env today"}
     assert all(r["true"] == res["env today"]["true"] for r in res.values())  # one truth for every rule
     assert all(0 <= r["precision"] <= 1 and 0 <= r["recall"] <= 1 for r in res.values())
+
+
+def test_map_f1_counts_cells():
+    import numpy as np
+
+    f1 = _example("calibrate_occupancy").map_f1
+    pred = np.array([True, True, True, False, False])
+    true = np.array([1.0, 0.0, 0.0, 1.0, 0.0])
+    prec, rec, f = f1(pred, true)  # tp 1, fp 2, fn 1
+    assert (prec, rec) == (1 / 3, 1 / 2) and abs(f - 0.4) < 1e-12
+    assert f1(np.zeros(3, bool), np.zeros(3)) == (0.0, 0.0, 0.0)
