@@ -87,20 +87,19 @@ def test_link_checker_itself(tmp_path):
 def test_readme_results_table_is_generated_from_the_evaluation_files():
     """The front page's fidelity table is `benchmarks/results_table.py` over docs/results/eval_v*.json."""
     rt = _script("results_table")
-    files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in ("v1", "v2")]
-    lines = rt.table(files, ["v1", "v2"])
+    files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in ("v1", "v2", "v4")]
+    lines = rt.table(files, ["v1", "v2", "v4"])
     readme = README.read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in readme]
     assert not missing, f"README results table differs from the evaluation files (regenerate it): {missing}"
-    assert len(lines) == 6  # header, rule, 2 models x 2 histories
+    assert len(lines) == 8  # header, rule, 3 models x 2 histories
 
 
 def test_planners_page_table_is_generated_from_the_planning_files():
-    """docs/planners.md's summary is `benchmarks/planning_table.py` over docs/results/planning_safety_v*.json."""
+    """docs/planners.md's summary is `benchmarks/planning_table.py` over docs/results/planning_safety_v{2,4}.json."""
     pt = _script("planning_table")
-    files = sorted((ROOT / "docs" / "results").glob("planning_safety_v*.json"))
-    assert files, "no docs/results/planning_safety_v*.json"
-    lines = pt.table(files, [f.stem.rsplit("_", 1)[-1] for f in files])
+    files = [ROOT / "docs" / "results" / f"planning_safety_{v}.json" for v in ("v2", "v4")]  # v3 is on fidelity.md
+    lines = pt.table(files, ["v2", "v4"])
     page = (ROOT / "docs" / "planners.md").read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in page]
     assert not missing, f"docs/planners.md planning table differs from the result files (regenerate it): {missing}"
