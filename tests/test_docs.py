@@ -127,3 +127,15 @@ def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, r
     page = (ROOT / "docs" / "performance.md").read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in page]
     assert lines and not missing, f"docs/performance.md differs from docs/results/{short}.json (regenerate it): {missing}"
+
+
+def test_training_page_v1_tables_are_the_evaluate_tables_of_its_json():
+    """docs/training.md's v1 result tables are `vidar_world.evaluate.markdown_table` over docs/eval_results.json."""
+    from vidar_world.evaluate import markdown_table
+
+    generated = markdown_table(json.loads((ROOT / "docs" / "eval_results.json").read_text())).splitlines()
+    page = (ROOT / "docs" / "training.md").read_text(encoding="utf-8").splitlines()
+    a, b = page.index("## Results on the SynthTown test towns (v1, paper protocol)"), page.index("## Against the targets")
+    rows = [ln for ln in page[a:b] if ln.startswith("|") and not ln.startswith("|---")]
+    missing = [ln for ln in rows if ln not in generated]
+    assert len(rows) >= 10 and not missing, f"docs/training.md differs from docs/eval_results.json: {missing}"
