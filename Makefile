@@ -24,13 +24,15 @@ test: $(STAMP)
 
 # The shipped checkpoint (v4) from scratch: the cpu-v2 recipe for 3200 steps (that is v2), then the
 # same run resumed to 6000 steps with the cosine re-timed from step 3200 (--extend-schedule), exported
-# (fp16 weights) and its occupancy calibration refitted. About 100 min on one thread here; every
+# (fp16 weights, with the read-out offset tuned on validation clips: benchmarks/tune_readout.py) and its
+# occupancy calibration refitted. About 100 min on one thread here; every
 # phase resumes after a kill. `vidar-world make-cache` first (docs/fidelity.md) saves time.
 checkpoint: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v2 --out runs/cpu-v2 --resume --threads 1
 	[ -f runs/cpu-v4/last.pt ] || (mkdir -p runs/cpu-v4 && cp runs/cpu-v2/last.pt runs/cpu-v2/log.jsonl runs/cpu-v4/)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v2 --set steps=6000 --out runs/cpu-v4 --resume --extend-schedule --threads 1
-	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v4/last.pt vidar_world/assets/vidar_default.pt
+	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v4/last.pt vidar_world/assets/vidar_default.pt \
+		--readout readout_null_offset=-0.5
 	OMP_NUM_THREADS=1 $(BIN)/python examples/calibrate_occupancy.py --checkpoint vidar_world/assets/vidar_default.pt \
 		--fit-clips 32 --test-clips 16 --threads 1 --save vidar_world/assets/vidar_default.calibration.json --out out/calibration
 

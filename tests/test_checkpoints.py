@@ -153,3 +153,23 @@ def test_shipped_checkpoint_loads_without_network():
     assert not m.training
     size_mb = ck.DEFAULT_CHECKPOINT.stat().st_size / 1e6
     assert size_mb < 20, f"shipped checkpoint is {size_mb:.1f} MB"
+
+
+def test_export_sets_read_out_keys_only(tmp_path, capsys):
+    """`export SRC DST --readout readout_null_offset=-0.5` changes that read-out setting of the shipped config
+    and nothing else; a key that shapes the model, or a bad value, is refused with a message that names it."""
+    from vidar_world.model import ViDAR, preset
+
+    torch.manual_seed(0)
+    model = ViDAR(preset("tiny", null_logit=True))
+    src = tmp_path / "train.pt"
+    ck.save_checkpoint(src, model=model, model_config=model.config, step=3)
+    assert ck._main(["export", str(src), str(tmp_path / "a.pt"), "--readout", "readout_null_offset=-0.5"]) == 0
+    a = ck.load_model(tmp_path / "a.pt")
+    assert a.config.readout_null_offset == -0.5
+    assert dataclasses.replace(a.config, readout_null_offset=0.0) == model.config
+    assert a.readout_threshold() == pytest.approx(float(model.null.detach()) - 0.5, abs=1e-3)  # fp16 weights
+    assert ck._main(["export", str(src), str(tmp_path / "b.pt"), "--readout", "embed_dim=8"]) == 2
+    assert "not read-out settings" in capsys.readouterr().err and not (tmp_path / "b.pt").exists()
+    assert ck._main(["export", str(src), str(tmp_path / "c.pt"), "--readout", "readout_null_offset=nan"]) == 2
+    assert "readout_null_offset must be finite" in capsys.readouterr().err and not (tmp_path / "c.pt").exists()

@@ -260,6 +260,33 @@ def test_v2_recipe_options_train_and_read_out():
     assert model.readout_threshold() == 1e6 and not valid.any()
 
 
+def test_readout_null_offset_moves_the_return_decision():
+    """A ray returns iff its peak beats null + readout_null_offset: a lower offset returns a superset of rays,
+    the env's read-out follows the model's threshold, and a non-finite offset is refused."""
+    from vidar_world.envs.readout import model_readout
+    from vidar_world.model import ViDAR, preset
+    from vidar_world.model.synthetic import synthetic_batch
+
+    torch.manual_seed(0)
+    model = ViDAR(preset("tiny", null_logit=True)).eval()
+    batch = synthetic_batch(model.config, 1, num_future=1, num_points=300)
+    dirs = torch.nn.functional.normalize(torch.randn(400, 3), dim=-1)
+    with torch.no_grad():
+        logits = model.occupancy(model.encode_batch(batch))
+        null = float(model.null)
+        valid = {}
+        for off in (-1.0, 0.0, 1.0):
+            model.config.readout_null_offset = off
+            assert model.readout_threshold() == pytest.approx(null + off)
+            valid[off] = model_readout(model, dirs)(logits)[2]
+            assert torch.equal(valid[off], model.read_out(logits, dirs)[2])
+    model.config.readout_null_offset = 0.0
+    assert (valid[-1.0] >= valid[0.0]).all() and (valid[0.0] >= valid[1.0]).all()
+    assert valid[-1.0].sum() > valid[1.0].sum()  # the offsets matter on this volume
+    with pytest.raises(ValueError, match="readout_null_offset"):
+        preset("tiny", null_logit=True, readout_null_offset=float("nan"))
+
+
 def test_supervise_all_futures_is_the_mean_of_every_futures_loss():
     from vidar_world.model import ViDAR, preset
     from vidar_world.model.synthetic import synthetic_batch

@@ -18,6 +18,7 @@ format with only the model weights (fp16) and the config.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import random
 import re
@@ -39,7 +40,7 @@ _REQUIRED = ("format", "version", "step", "model_config", "model")
 # defaults reproduce v1 behaviour: a checkpoint may lack these. Any other missing key is an error, never a
 # silent default. A new ModelConfig field belongs here only if its default keeps the old checkpoints' model.
 POST_V1_MODEL_KEYS = frozenset({"null_logit", "ray_sampling", "ray_voxel", "current_frame_weight", "decoder_residual",
-                                "readout_window", "supervise_all_futures"})
+                                "readout_window", "supervise_all_futures", "readout_null_offset"})
 
 
 def rng_state() -> dict[str, Any]:
@@ -241,12 +242,21 @@ def _same_file(a: Path, b: Path) -> bool:
     return a.resolve() == b.resolve()
 
 
-def export_weights(src, dst, half: bool = True) -> Path:
+# ModelConfig fields that only choose how the occupancy is read out (no weight depends on them), which an
+# export may set: the read-out of a trained model is tuned on validation clips after training.
+READOUT_KEYS = ("readout_window", "readout_min_logit", "readout_null_offset")
+
+
+def export_weights(src, dst, half: bool = True, readout: dict | None = None) -> Path:
     """Strip a training checkpoint down to config + weights (fp16 by default) for shipping.
 
+    `readout`: new values of `READOUT_KEYS` for the exported model config (validated by ModelConfig).
     `ValueError` when `dst` is `src` (same path, another spelling, a link to it): the export
     would replace the training checkpoint and lose its optimizer, scheduler and RNG state.
     """
+    bad = sorted(set(readout or {}) - set(READOUT_KEYS))
+    if bad:
+        raise ValueError(f"export: {bad} are not read-out settings; an export may set only {list(READOUT_KEYS)}")
     src, dst = Path(src), Path(dst)
     if _same_file(src, dst):
         other = src.with_name(f"{src.stem}-weights{src.suffix or '.pt'}")
@@ -254,10 +264,11 @@ def export_weights(src, dst, half: bool = True) -> Path:
                          f"checkpoint (optimizer, scheduler and RNG state lost). Write to another file: "
                          f"python -m vidar_world.checkpoints export {src} {other}")
     ckpt = load_checkpoint(src)
+    mcfg = dataclasses.replace(ckpt["model_config"], **(readout or {})) if readout else ckpt["model_config"]
     return save_checkpoint(
         dst,
         model=ckpt["model"],
-        model_config=ckpt["model_config"],
+        model_config=mcfg,
         step=ckpt["step"],
         train_config=ckpt.get("train_config"),
         rng=False,
@@ -266,12 +277,24 @@ def export_weights(src, dst, half: bool = True) -> Path:
     )
 
 
+def _number_or_null(text: str):
+    """A --readout value: JSON (`-0.5`, `2`, `null`), else a float (`nan` reaches ModelConfig's check)."""
+    try:
+        return json.loads(text)
+    except ValueError:
+        return float(text)
+
+
 def _main(argv: list[str]) -> int:
-    if len(argv) != 3 or argv[0] != "export":
-        print("usage: python -m vidar_world.checkpoints export SRC.pt DST.pt", file=sys.stderr)
+    usage = "usage: python -m vidar_world.checkpoints export SRC.pt DST.pt [--readout KEY=VALUE ...]"
+    if len(argv) < 3 or argv[0] != "export" or (len(argv) > 3 and argv[3] != "--readout"):
+        print(usage, file=sys.stderr)
         return 2
     try:
-        out = export_weights(argv[1], argv[2])
+        pairs = [a.split("=", 1) for a in argv[4:]]
+        if any(len(p) != 2 for p in pairs):
+            raise ValueError(f"--readout expects KEY=VALUE, got {argv[4:]}")
+        out = export_weights(argv[1], argv[2], readout={k: _number_or_null(v) for k, v in pairs} or None)
     except (ValueError, FileNotFoundError) as e:
         print(f"vidar_world.checkpoints: error: {e}", file=sys.stderr)
         return 2

@@ -159,9 +159,9 @@ class ViDAR(nn.Module):
         return self.head(state.bev)
 
     def readout_threshold(self) -> float | None:
-        """The peak logit a ray needs to return: the learned null logit (if the model has one) and/or
-        `config.readout_min_logit`, whichever is higher; None when neither is set."""
-        ts = [float(self.null.detach())] if self.config.null_logit else []
+        """The peak logit a ray needs to return: the learned null logit plus `config.readout_null_offset` (if
+        the model has one) and/or `config.readout_min_logit`, whichever is higher; None when neither is set."""
+        ts = [float(self.null.detach()) + float(self.config.readout_null_offset)] if self.config.null_logit else []
         if self.config.readout_min_logit is not None:
             ts.append(float(self.config.readout_min_logit))
         return max(ts) if ts else None
