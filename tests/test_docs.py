@@ -148,3 +148,33 @@ def test_training_page_v1_tables_are_the_evaluate_tables_of_its_json():
     rows = [ln for ln in page[a:b] if ln.startswith("|") and not ln.startswith("|---")]
     missing = [ln for ln in rows if ln not in generated]
     assert len(rows) >= 10 and not missing, f"docs/training.md differs from docs/eval_results.json: {missing}"
+
+
+def _readme_row(start: str) -> str:
+    rows = [ln for ln in README.read_text(encoding="utf-8").splitlines() if ln.startswith(start)]
+    assert len(rows) == 1, f"README: expected one row starting {start!r}"
+    return rows[0]
+
+
+def test_readme_summary_rows_restate_their_result_files():
+    """The README's speed and planning rows quote docs/results/bench_*.json and planning_safety_v4.json."""
+    bt = json.loads((ROOT / "docs" / "results" / "bench_train.json").read_text())["times"]
+    mean = {k: sum(v) / len(v) for k, v in bt.items()}
+    v1, auto = next(iter(mean.values())), list(mean.values())[-1]
+    assert (f"{v1:.2f} s (v1 code) -> {auto:.2f} s (fused CPU kernels + bf16), {v1 / auto:.2f}x"
+            in _readme_row("| Training step"))
+    env = {(name, n): r for name, n, r in json.loads((ROOT / "docs" / "results" / "bench_env.json").read_text())["rows"]}
+    im = [env[("ViDAR-Imagine-v0", n)]["steps_per_s"] for n in (1, 8, 32)]
+    st = env[("SynthTown-v0 (ray casts)", 1)]
+    ratio = env[("ViDAR-Imagine-v0", 1)]["ms_per_vec_step"] / st["ms_per_vec_step"]
+    assert (f"{im[0]:.1f} / {im[1]:.1f} / {im[2]:.1f} steps/s at N = 1 / 8 / 32 vs {st['steps_per_s']:.0f} at N = 1: "
+            f"an imagined step costs {ratio:.2f}x a true one" in _readme_row("| Imagined env steps"))
+    from vidar_world.policies.scoring import episode_summary
+
+    runs = json.loads((ROOT / "docs" / "results" / "planning_safety_v4.json").read_text())["results"]
+    s = {k: episode_summary(v) for k, v in runs.items()}
+    row = _readme_row("| Planning in")
+    lo, hi = sorted(round(100 * s[k]["progress"] / s["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
+    for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM"), ("cem_imagined", "CEM on the imagined points")):
+        assert f"{name} {s[k]['success']}/16" in row, k
+    assert f"at {lo}-{hi}% of the true-world planner's progress" in row
