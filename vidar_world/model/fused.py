@@ -10,6 +10,12 @@ path. Elsewhere (CUDA), without a C++ compiler, or with `VIDAR_FUSED=0`, the sam
 runs as plain PyTorch (`deform_sample_torch`), which is also the reference the tests hold
 the kernel to. It computes in float32 whatever the autocast dtype: the sums over points
 are accumulations, kept at full precision as the rest of the model's reductions.
+
+The post-norm residual of every encoder / decoder sub-layer goes through the same extension:
+
+    q = add_layer_norm(q, f(q), norm)                            # norm(q + f(q)) in one pass
+
+(`csrc/add_layer_norm.cpp`, forward and backward; `norm(x + r)` itself where the kernels are off).
 """
 from __future__ import annotations
 
