@@ -8,7 +8,8 @@ exceeds `--threshold`, under three rules:
 - calibrated (max): `P_crash = 1 - prod_t (1 - max over the swept footprint of p)`, p the
   calibrated occupancy (policies/calibration.py): what the risk planners use;
 - calibrated (union): the same with `1 - prod(1 - p)` over the footprint cells;
-- env today: `sigmoid(logit - null) > 0.5` on the footprint at any step (`ViDAR-Imagine-v0`'s flag).
+- env today: `sigmoid(logit - null)` on the footprint, its max over the steps: with `--threshold 0.5`
+  exactly `ViDAR-Imagine-v0`'s flag (its `collision_threshold`, default 0.5), at any step.
 
     python examples/collision_agreement.py --episodes 16
 """
@@ -58,7 +59,7 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     rules = {}
     for name, union in (("calibrated (max)", False), ("calibrated (union)", True)):
         rules[name] = OccupancyCost(grid, L, cal.cost_config(footprint_union=union)).crash_probability(p, acts).numpy()
-    rules["env today"] = (out["collision_prob"] > 0.5).any(1).float().numpy()
+    rules["env today"] = out["collision_prob"].max(1).values.numpy()  # > threshold at some step <=> the env's flag
     pose, t = _env_now(env)
     truth = synthtown_rollout(env.unwrapped.world, pose, t, grid, L)(acts)["collision"].any(1).numpy()
     return {"rules": rules, "true": truth}
