@@ -25,36 +25,6 @@
 
 namespace {
 
-struct Tap {
-  int64_t idx[4];  // row in the stacked map, -1 outside
-  float w[4];      // bilinear weights
-  float fx, fy;    // fractional position (for the location gradient)
-};
-
-inline Tap make_tap(float gx, float gy, int64_t H, int64_t W, int64_t start) {
-  Tap t;
-  const float x = (gx + 1.f) * 0.5f * W - 0.5f;
-  const float y = (gy + 1.f) * 0.5f * H - 0.5f;
-  const float x0f = std::floor(x), y0f = std::floor(y);
-  t.fx = x - x0f;
-  t.fy = y - y0f;
-  // Far outside (or NaN): no tap is inside; avoids overflow in the int conversion.
-  if (!(x0f > -2.f && x0f < W + 1.f && y0f > -2.f && y0f < H + 1.f)) {
-    for (int c = 0; c < 4; ++c) { t.idx[c] = -1; t.w[c] = 0.f; }
-    return t;
-  }
-  const int64_t x0 = static_cast<int64_t>(x0f), y0 = static_cast<int64_t>(y0f);
-  const int64_t xs[4] = {x0, x0 + 1, x0, x0 + 1};
-  const int64_t ys[4] = {y0, y0, y0 + 1, y0 + 1};
-  const float ws[4] = {(1 - t.fx) * (1 - t.fy), t.fx * (1 - t.fy), (1 - t.fx) * t.fy, t.fx * t.fy};
-  for (int c = 0; c < 4; ++c) {
-    const bool in = xs[c] >= 0 && xs[c] < W && ys[c] >= 0 && ys[c] < H;
-    t.idx[c] = in ? start + ys[c] * W + xs[c] : -1;
-    t.w[c] = ws[c];
-  }
-  return t;
-}
-
 struct Dims {
   int64_t B, S, M, D, N, L, R, Lo, P, Lw;
   bool has_mask;
@@ -98,33 +68,13 @@ template <> struct Row<8> { using type = row8_t; };
 template <> struct Row<16> { using type = row16_t; };
 template <> struct Row<32> { using type = row32_t; };
 
-// Location and weight of point (b, n, m, l, p); k_off / k_w are the flat indices into off / w.
-struct Point {
-  float gx, gy, a, wt, mk;
-  int64_t k_off, k_w, k_ref;
-};
-
-inline Point point(const Dims& d, const float* REF, const float* OFF, const float* SC, const float* W,
-                   const float* MK, int64_t b, int64_t n, int64_t m, int64_t l, int64_t p) {
-  Point q;
-  const int64_t r = p / (d.P / d.R);
-  q.k_ref = ((b * d.N + n) * d.L + l) * d.R + r;
-  q.k_off = (((b * d.N + n) * d.M + m) * d.Lo + (d.Lo == 1 ? 0 : l)) * d.P + p;
-  q.k_w = (((b * d.N + n) * d.M + m) * d.Lw + (d.Lw == 1 ? 0 : l)) * d.P + p;
-  q.mk = d.has_mask ? MK[q.k_ref] : 1.f;
-  q.wt = W[q.k_w];
-  q.a = q.wt * q.mk;
-  q.gx = REF[2 * q.k_ref] + OFF[2 * q.k_off] * SC[2 * l];
-  q.gy = REF[2 * q.k_ref + 1] + OFF[2 * q.k_off + 1] * SC[2 * l + 1];
-  return q;
-}
-
 }  // namespace
 
 // Calls tap(weight, value row) for every in-map bilinear tap of output row (bn, m), in a fixed
 // order. The per-point arithmetic (indices, reference, mask, bounds) is hoisted out of the point
 // loop: with 4 taps of 16 channels the sampling itself is a few FMAs, so the bookkeeping is what
-// costs. Same location and weight formulas as make_tap / point.
+// costs. Location loc = ref + off * scale in grid_sample coordinates (align_corners=False), pixel
+// x = (gx + 1) W / 2 - 1/2; a point whose floor lies two or more pixels outside the map samples nothing.
 template <typename Tap4>
 inline void for_each_tap(const Dims& d, const float* V, const float* REF, const float* OFF, const float* SC,
                          const float* W, const float* MK, const int64_t* sh, const int64_t* st, int64_t bn, int64_t m,
@@ -219,47 +169,76 @@ torch::Tensor deform_sample_forward(torch::Tensor value, torch::Tensor shapes, t
   return out;
 }
 
+// The same loop order as before (threads over (b, m), so grad_value[b, :, m, :] has one writer), with the
+// per-point bookkeeping hoisted as in for_each_tap and the same location / weight formulas.
 template <int64_t DC>
 void backward_rows(const Dims& d, const float* V, const float* REF, const float* OFF, const float* SC, const float* W,
                    const float* MK, const float* GO, const int64_t* sh, const int64_t* st, float* GV, float* GOFF,
                    float* GW, float* GREF, bool need_ref, int64_t lo, int64_t hi) {
   const int64_t D = DC ? DC : d.D;
+  const int64_t MD = d.M * D, rep = d.P / d.R;
   for (int64_t bm = lo; bm < hi; ++bm) {
     const int64_t b = bm / d.M, m = bm % d.M;
+    const float* vm = V + b * d.S * MD + m * D;
+    float* gvm = GV + b * d.S * MD + m * D;
     for (int64_t n = 0; n < d.N; ++n) {
-      const float* __restrict go = GO + ((b * d.N + n) * d.M + m) * D;
+      const int64_t bn = b * d.N + n;
+      const float* __restrict go = GO + (bn * d.M + m) * D;
+      const float* ref_bn = REF + bn * d.L * d.R * 2;
+      const float* mk_bn = d.has_mask ? MK + bn * d.L * d.R : nullptr;
+      const int64_t om = (bn * d.M + m) * d.Lo * d.P * 2, wm = (bn * d.M + m) * d.Lw * d.P;
       for (int64_t l = 0; l < d.L; ++l) {
-        const float H = static_cast<float>(sh[2 * l]), Wd = static_cast<float>(sh[2 * l + 1]);
-        for (int64_t p = 0; p < d.P; ++p) {
-          const Point q = point(d, REF, OFF, SC, W, MK, b, n, m, l, p);
-          if (q.a == 0.f) continue;
-          const Tap t = make_tap(q.gx, q.gy, sh[2 * l], sh[2 * l + 1], st[l]);
-          float dots[4] = {0.f, 0.f, 0.f, 0.f};  // dot(go, v_c) per corner
-          for (int c = 0; c < 4; ++c) {
-            if (t.idx[c] < 0) continue;
-            const float* __restrict v = V + ((b * d.S + t.idx[c]) * d.M + m) * D;
-            float* __restrict gv = GV + ((b * d.S + t.idx[c]) * d.M + m) * D;
-            const float wc = q.a * t.w[c];
-            float s = 0.f;
-#pragma omp simd reduction(+ : s)
-            for (int64_t k = 0; k < D; ++k) {
-              s += go[k] * v[k];
-              gv[k] += wc * go[k];
+        const int64_t Hi = sh[2 * l], Wi = sh[2 * l + 1];
+        const float H = static_cast<float>(Hi), Wd = static_cast<float>(Wi);
+        const int64_t ol = om + (d.Lo == 1 ? 0 : l * d.P * 2), wl = wm + (d.Lw == 1 ? 0 : l * d.P);
+        const float* vl = vm + st[l] * MD;
+        float* gvl = gvm + st[l] * MD;
+        const float sx = SC[2 * l], sy = SC[2 * l + 1];
+        for (int64_t r = 0; r < d.R; ++r) {
+          const float mk = mk_bn ? mk_bn[l * d.R + r] : 1.f;
+          if (mk == 0.f) continue;  // every point of this reference has weight 0 (and zero gradient)
+          const float rx = ref_bn[2 * (l * d.R + r)], ry = ref_bn[2 * (l * d.R + r) + 1];
+          for (int64_t p = r * rep; p < (r + 1) * rep; ++p) {
+            const float a = W[wl + p] * mk;
+            if (a == 0.f) continue;
+            const float x = (rx + OFF[ol + 2 * p] * sx + 1.f) * 0.5f * Wd - 0.5f;
+            const float y = (ry + OFF[ol + 2 * p + 1] * sy + 1.f) * 0.5f * H - 0.5f;
+            const float x0f = std::floor(x), y0f = std::floor(y);
+            float fx = x - x0f, fy = y - y0f;
+            float dots[4] = {0.f, 0.f, 0.f, 0.f};  // dot(go, v_c) per corner
+            float tw[4] = {0.f, 0.f, 0.f, 0.f};    // bilinear weights; 0 for a corner outside
+            if (x0f > -2.f && x0f < Wd + 1.f && y0f > -2.f && y0f < H + 1.f) {
+              const int64_t x0 = static_cast<int64_t>(x0f), y0 = static_cast<int64_t>(y0f);
+              const float ws[4] = {(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy};
+              for (int c = 0; c < 4; ++c) {
+                const int64_t xc = x0 + (c & 1), yc = y0 + (c >> 1);
+                tw[c] = ws[c];
+                if (xc < 0 || xc >= Wi || yc < 0 || yc >= Hi) continue;
+                const float* __restrict v = vl + (yc * Wi + xc) * MD;
+                float* __restrict gv = gvl + (yc * Wi + xc) * MD;
+                const float wc = a * ws[c];
+                float acc = 0.f;
+#pragma omp simd reduction(+ : acc)
+                for (int64_t k = 0; k < D; ++k) {
+                  acc += go[k] * v[k];
+                  gv[k] += wc * go[k];
+                }
+                dots[c] = acc;
+              }
+            }  // else far outside (or NaN): nothing sampled, every dot 0, no gradient
+            const float sampled = tw[0] * dots[0] + tw[1] * dots[1] + tw[2] * dots[2] + tw[3] * dots[3];
+            GW[wl + p] += sampled * mk;
+            // corners: 0 (x0, y0), 1 (x0+1, y0), 2 (x0, y0+1), 3 (x0+1, y0+1); d pixel / d grid = W/2, H/2
+            const float dfx = (1 - fy) * (dots[1] - dots[0]) + fy * (dots[3] - dots[2]);
+            const float dfy = (1 - fx) * (dots[2] - dots[0]) + fx * (dots[3] - dots[1]);
+            const float ggx = a * dfx * 0.5f * Wd, ggy = a * dfy * 0.5f * H;
+            GOFF[ol + 2 * p] += ggx * sx;
+            GOFF[ol + 2 * p + 1] += ggy * sy;
+            if (need_ref) {
+              const int64_t kr = (((b * d.M + m) * d.N + n) * d.L + l) * d.R + r;
+              GREF[2 * kr] += ggx;
+              GREF[2 * kr + 1] += ggy;
             }
-            dots[c] = s;
-          }
-          const float sampled = t.w[0] * dots[0] + t.w[1] * dots[1] + t.w[2] * dots[2] + t.w[3] * dots[3];
-          GW[q.k_w] += sampled * q.mk;
-          // corners: 0 (x0, y0), 1 (x0+1, y0), 2 (x0, y0+1), 3 (x0+1, y0+1); d pixel / d grid = W/2, H/2
-          const float dfx = (1 - t.fy) * (dots[1] - dots[0]) + t.fy * (dots[3] - dots[2]);
-          const float dfy = (1 - t.fx) * (dots[2] - dots[0]) + t.fx * (dots[3] - dots[1]);
-          const float ggx = q.a * dfx * 0.5f * Wd, ggy = q.a * dfy * 0.5f * H;
-          GOFF[2 * q.k_off] += ggx * SC[2 * l];
-          GOFF[2 * q.k_off + 1] += ggy * SC[2 * l + 1];
-          if (need_ref) {
-            const int64_t kr = (((b * d.M + m) * d.N + n) * d.L + l) * d.R + q.k_ref % d.R;
-            GREF[2 * kr] += ggx;
-            GREF[2 * kr + 1] += ggy;
           }
         }
       }
