@@ -4,7 +4,7 @@ the weighted sum over points and the layout copies around them (Deformable DETR'
     out = deform_sample(value, shapes, ref, off, w, mask)      # [B, N, M, D], see its docstring
 
 On the CPU it runs a small C++ kernel (`csrc/deform_sample.cpp`, built once by
-`torch.utils.cpp_extension` on first use, about 25 s, and cached under
+`torch.utils.cpp_extension` on first use, about 1 min here, and cached under
 `TORCH_EXTENSIONS_DIR`); `benchmarks/bench_model.py` times it against the `grid_sample`
 path. Elsewhere (CUDA), without a C++ compiler, or with `VIDAR_FUSED=0`, the same maths
 runs as plain PyTorch (`deform_sample_torch`), which is also the reference the tests hold
