@@ -25,6 +25,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 
 def flop_counter():
@@ -237,8 +238,6 @@ def main():
     print("\n".join(markdown(res, rows)))
     print()
     if args.json:
-        from pathlib import Path
-
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"command": "bench_model.py " + " ".join(argv), "rows": rows, "phases": res},
                                               indent=2))

@@ -94,5 +94,6 @@ def table(times: dict, n: int) -> list[str]:
         out.append(f"| {k} | {m:.3f} | {base / m:.2f}x |")
     return out
 
+
 if __name__ == "__main__":
     main()

@@ -167,14 +167,14 @@ def main(argv=None) -> int:
         y = sel(Y.float(), t)
         pc = sel(p_cal, t)
         wrong = (pc > 0.5) != (y > 0.5)
-        prec, rec, _ = map_f1(pc > 0.5, y)
+        prec, rec, f1 = map_f1(pc > 0.5, y)
         prec_t, rec_t, f1_t = map_f1(pc > thr, y)
         row = {"horizon_s": 0.5 * (t + 1), "rate": float(y.mean()),
                "ece_raw": expected_calibration_error(sel(p_raw, t), y, args.bins),
                "ece_score_only": expected_calibration_error(sel(p0, t), y, args.bins),
                "ece": expected_calibration_error(pc, y, args.bins), "brier": float(((pc - y) ** 2).mean()),
                "auroc_entropy": auroc(sel(binary_entropy(p_cal), t), wrong), "auroc_occlusion": auroc(sel(occ, t), wrong),
-               "map_precision": prec, "map_recall": rec, "map_f1": 2 * prec * rec / max(prec + rec, 1e-9),
+               "map_precision": prec, "map_recall": rec, "map_f1": f1,
                "map_threshold": float(thr), "map_f1_at_threshold": f1_t, "map_precision_at_threshold": prec_t,
                "map_recall_at_threshold": rec_t}
         rows.append(row)

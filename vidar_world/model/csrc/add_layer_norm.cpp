@@ -21,19 +21,20 @@
 namespace {
 constexpr int64_t kBlock = 64;  // rows per partial sum of dgamma / dbeta
 
-void check(const torch::Tensor& x, const torch::Tensor& r, const torch::Tensor& gamma, const torch::Tensor& beta) {
-  auto f32 = [](const torch::Tensor& t) { return t.scalar_type() == torch::kFloat && t.is_contiguous(); };
+bool f32(const torch::Tensor& t) { return t.scalar_type() == torch::kFloat && t.is_contiguous(); }
+
+void check(const torch::Tensor& x, const torch::Tensor& r, const torch::Tensor& gamma) {
   TORCH_CHECK(x.dim() >= 1 && f32(x) && f32(r) && x.sizes() == r.sizes(),
               "add_layer_norm: x and r must be contiguous float32 tensors of one shape");
-  const int64_t C = x.size(-1);
-  TORCH_CHECK(gamma.dim() == 1 && gamma.size(0) == C && f32(gamma) && beta.sizes() == gamma.sizes() && f32(beta),
-              "add_layer_norm: gamma and beta must be contiguous float32 [C] with C the last axis of x");
+  TORCH_CHECK(gamma.dim() == 1 && gamma.size(0) == x.size(-1) && f32(gamma),
+              "add_layer_norm: gamma must be a contiguous float32 [C] with C the last axis of x");
 }
 }  // namespace
 
 std::vector<torch::Tensor> add_layer_norm_forward(torch::Tensor x, torch::Tensor r, torch::Tensor gamma,
                                                   torch::Tensor beta, double eps) {
-  check(x, r, gamma, beta);
+  check(x, r, gamma);
+  TORCH_CHECK(beta.sizes() == gamma.sizes() && f32(beta), "add_layer_norm: beta must be like gamma");
   const int64_t C = x.size(-1), rows = x.numel() / C;
   auto y = torch::empty_like(x);
   auto mean = torch::empty({rows}, x.options()), rstd = torch::empty({rows}, x.options());
@@ -67,7 +68,7 @@ std::vector<torch::Tensor> add_layer_norm_forward(torch::Tensor x, torch::Tensor
 // Returns ds (the gradient of x and of r), dgamma, dbeta.
 std::vector<torch::Tensor> add_layer_norm_backward(torch::Tensor dy, torch::Tensor x, torch::Tensor r,
                                                    torch::Tensor gamma, torch::Tensor mean, torch::Tensor rstd) {
-  check(x, r, gamma, gamma);
+  check(x, r, gamma);
   dy = dy.contiguous();
   TORCH_CHECK(dy.sizes() == x.sizes() && dy.scalar_type() == torch::kFloat, "add_layer_norm: dy must be like x");
   const int64_t C = x.size(-1), rows = x.numel() / C, blocks = (rows + kBlock - 1) / kBlock;
