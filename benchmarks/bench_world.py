@@ -1,16 +1,19 @@
 """SynthTown generation speed on this machine: frames/s per sensor, clips/s, cached clip size.
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_world.py            # default config
-    .venv/bin/python benchmarks/bench_world.py --clips 32 --towns 2
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_world.py --clips 16 --towns 2 --json docs/results/bench_world.json
+    .venv/bin/python benchmarks/bench_world.py --small --clips 2       # tiny sensors, a smoke test
 
-Prints one table. Times are wall-clock medians (per call) over the clips drawn,
+Prints one Markdown table (docs/world.md holds the one of the `--json` file). Times are wall-clock medians (per call) over the clips drawn,
 single process; the town build (mesh + embree scene + car scripts) is reported
 separately since a dataset reuses each town for `clips_per_town` clips.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import platform
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -39,6 +42,7 @@ def main(argv=None) -> int:
     ap.add_argument("--clips", type=int, default=16, help="clips per town")
     ap.add_argument("--towns", type=int, default=1)
     ap.add_argument("--small", action="store_true", help="tiny sensors (smoke test)")
+    ap.add_argument("--json", default=None, help="also write the rows to this JSON file (docs/results/bench_world.json)")
     args = ap.parse_args(argv)
     cfg = WorldConfig() if not args.small else from_dict(WorldConfig, {"camera": {"height": 16, "width": 28}, "lidar": {"azimuths": 64}})
     H, F = cfg.num_history, cfg.num_future
@@ -69,29 +73,52 @@ def main(argv=None) -> int:
                 sizes.append(Path(p).stat().st_size)
     med = lambda x: float(np.median(x))
     cam, lid = cfg.camera, cfg.lidar
-    n_clip_rays = H * 6 * cam.height * cam.width + (H + F) * lid.beams * lid.azimuths
     per_town = med(t_build) / max(cfg.clips_per_town, 1)
-    ms = lambda k: f"{med(cpu[k]) * 1e3:8.1f} ms"
+    # (what, wall ms, cpu ms or None, rate per wall second or None, rate unit)
     rows = [
-        ("town build (mesh, embree, cars)", f"{med(t_build) * 1e3:8.1f} ms", ms("build"), f"{1 / med(t_build):8.2f} towns/s"),
-        (f"camera frame (6 x {cam.height}x{cam.width})", f"{med(t_cam) * 1e3:8.1f} ms", ms("cam"), f"{1 / med(t_cam):8.1f} frames/s"),
-        (f"lidar frame ({lid.beams} x {lid.azimuths} rays)", f"{med(t_lidar) * 1e3:8.1f} ms", ms("lidar"), f"{1 / med(t_lidar):8.1f} frames/s"),
-        ("ego trajectory (policy + kinematics)", f"{med(t_traj) * 1e3:8.1f} ms", ms("traj"), f"{1 / med(t_traj):8.1f} traj/s"),
-        (f"full clip (H={H} cams, {H + F} lidar)", f"{med(t_clip) * 1e3:8.1f} ms", ms("clip"), f"{1 / med(t_clip):8.2f} clips/s"),
-        (f"clip incl. town build / {cfg.clips_per_town}", f"{(med(t_clip) + per_town) * 1e3:8.1f} ms", "",
-         f"{1 / (med(t_clip) + per_town):8.2f} clips/s"),
-        ("cache write (npz compressed)", f"{med(t_save) * 1e3:8.1f} ms", ms("save"), ""),
-        ("cache read + validate", f"{med(t_load) * 1e3:8.1f} ms", ms("load"), f"{1 / med(t_load):8.1f} clips/s"),
-        ("cached clip size on disk", f"{med(sizes) / 1e6:8.2f} MB", "", f"{n_clip_rays} rays/clip"),
+        ("town build (mesh, embree, cars)", med(t_build), med(cpu["build"]), "towns/s"),
+        (f"camera frame (6 x {cam.height}x{cam.width})", med(t_cam), med(cpu["cam"]), "frames/s"),
+        (f"lidar frame ({lid.beams} x {lid.azimuths} rays)", med(t_lidar), med(cpu["lidar"]), "frames/s"),
+        ("ego trajectory (policy + kinematics)", med(t_traj), med(cpu["traj"]), "traj/s"),
+        (f"full clip ({H} camera frames, {H + F} LiDAR frames)", med(t_clip), med(cpu["clip"]), "clips/s"),
+        (f"clip incl. 1/{cfg.clips_per_town} of a town build", med(t_clip) + per_town, None, "clips/s"),
+        ("cache write (npz compressed)", med(t_save), med(cpu["save"]), None),
+        ("cache read + validate", med(t_load), med(cpu["load"]), "clips/s"),
     ]
-    print(f"SynthTown benchmark: {args.towns} town(s) x {args.clips} clips, {platform.processor() or platform.machine()}, "
-          f"{__import__('os').cpu_count()} logical CPUs")
-    w = max(len(r[0]) for r in rows)
-    print(f"load average {__import__('os').getloadavg()[0]:.1f} (wall times grow with other jobs; CPU times much less)")
-    print(f"{'what':<{w}}  {'wall/call':>11}  {'cpu/call':>11}  {'rate (wall)':>16}")
-    for a, b, c, d in rows:
-        print(f"{a:<{w}}  {b:>11}  {c:>11}  {d:>16}")
+    rows = [{"what": w, "wall_ms": 1e3 * t, "cpu_ms": None if c is None else 1e3 * c, "unit": u} for w, t, c, u in rows]
+    setup = {"cpu": cpu_name(), "logical_cpus": os.cpu_count(), "load_average": os.getloadavg()[0],
+             "towns": args.towns, "clips_per_town": args.clips, "clip_mb": med(sizes) / 1e6}
+    print("\n".join(table(rows, setup)))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"setup": setup, "command": "bench_world.py " + " ".join(argv or sys.argv[1:]),
+                                               "rows": rows}, indent=1))
     return 0
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux /proc/cpuinfo; else what `platform` knows)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def table(rows: list[dict], setup: dict) -> list[str]:
+    """The Markdown table of `rows` (as `--json` stores them); docs/world.md holds this table (tests/test_docs.py)."""
+    out = [f"SynthTown benchmark: {setup['towns']} town(s) x {setup['clips_per_town']} clips, {setup['cpu']}, "
+           f"{setup['logical_cpus']} logical CPUs, load average {setup['load_average']:.1f} "
+           "(wall times grow with other jobs; CPU times much less)", "",
+           "| what | wall / call | CPU / call | rate (wall) |", "|---|---:|---:|---:|"]
+    for r in rows:
+        cpu = "" if r["cpu_ms"] is None else f"{r['cpu_ms']:.1f} ms"
+        rate = "" if r["unit"] is None else f"{1e3 / r['wall_ms']:.1f} {r['unit']}"
+        out.append(f"| {r['what']} | {r['wall_ms']:.1f} ms | {cpu} | {rate} |")
+    out.append(f"| cached clip on disk | {setup['clip_mb']:.2f} MB | | |")
+    return out
 
 
 if __name__ == "__main__":

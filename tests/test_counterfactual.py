@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import importlib.util
 import re
 from pathlib import Path
@@ -102,6 +103,13 @@ def test_script_on_a_tiny_model_writes_png_rrd_and_three_branches(tmp_path, caps
     png = Image.open(tmp_path / "counterfactual.png")
     assert png.size[0] > 1000 and png.size[1] > 600
     assert "| mean |" in (tmp_path / "cd.md").read_text()
+    rec = json.loads((tmp_path / "cd.json").read_text())  # the same numbers for scripts (the README's row)
+    assert rec["branches"] == list(BRANCHES)
+    np.testing.assert_allclose(rec["cd"], result.cd, rtol=1e-6)
+    np.testing.assert_allclose(rec["mean_cd"], result.cd.mean(axis=1), rtol=1e-6)
+    np.testing.assert_allclose(rec["cross_mean_cd"], result.cross_cd.mean(axis=2), rtol=1e-6)
+    for k in range(3):
+        assert f"{rec['mean_cd'][k]:.3f}" in (tmp_path / "cd.md").read_text()
     summary = read_rrd_summary(tmp_path / "counterfactual.rrd")
     for k, name in enumerate(BRANCHES):
         pred = summary[f"/world/branch/{name}/ego/lidar/pred"]

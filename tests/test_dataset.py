@@ -118,10 +118,21 @@ def test_make_cache_and_world_demo_commands(tmp_path, capsys):
         cli.main(["--debug", "make-cache", "--num-clips", "1", "--cache-dir", str(tmp_path), "--config", '{"camera": {"hight": 3}}'])
 
 
-def test_benchmark_script_runs(tmp_path):
+def test_world_benchmark_prints_the_table_of_its_json(tmp_path):
+    """bench_world.py --json: its rows are timings of every stage, and what it prints is `table` over them."""
+    import importlib.util
+    import json
+
     root = Path(__file__).resolve().parents[1]
-    r = subprocess.run([sys.executable, str(root / "benchmarks" / "bench_world.py"), "--clips", "2", "--small"],
-                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    r = subprocess.run([sys.executable, str(root / "benchmarks" / "bench_world.py"), "--clips", "2", "--small",
+                        "--json", str(tmp_path / "w.json")], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    for word in ("camera", "lidar", "clips/s", "cached clip"):
-        assert word in r.stdout, r.stdout
+    data = json.loads((tmp_path / "w.json").read_text())
+    spec = importlib.util.spec_from_file_location("bench_world", root / "benchmarks" / "bench_world.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert r.stdout.strip().splitlines() == mod.table(data["rows"], data["setup"])
+    wall = {row["what"].split(" (")[0]: row["wall_ms"] for row in data["rows"]}
+    assert all(v > 0 for v in wall.values()) and data["setup"]["clip_mb"] > 0
+    # a clip renders 2 camera frames and 8 LiDAR frames, so it cannot take less than one of each
+    assert wall["full clip"] > wall["camera frame"] + wall["lidar frame"]

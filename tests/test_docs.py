@@ -178,3 +178,20 @@ def test_readme_summary_rows_restate_their_result_files():
     for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM"), ("cem_imagined", "CEM on the imagined points")):
         assert f"{name} {s[k]['success']}/16" in row, k
     assert f"at {lo}-{hi}% of the true-world planner's progress" in row
+
+
+def test_readme_counterfactual_and_world_rows_restate_their_result_files():
+    """The README's counterfactual row quotes the demo's cd.json (docs/results/counterfactual_v4.json), its clip
+    generation row and docs/world.md's speed table quote docs/results/bench_world.json."""
+    cf = json.loads((ROOT / "docs" / "results" / "counterfactual_v4.json").read_text())
+    row = _readme_row("| Counterfactuals")
+    off = [c for k, r in enumerate(cf["cross_mean_cd"]) for j, c in enumerate(r) if j != k]
+    assert f"test town {cf['clip']['town_seed']}, clip {cf['clip']['index']}" in row
+    assert (f"mean CD {' / '.join(f'{m:.2f}' for m in cf['mean_cd'])} m² vs {min(off):.2f}-{max(off):.2f} m² "
+            "against the other branches' truths") in row
+    world = json.loads((ROOT / "docs" / "results" / "bench_world.json").read_text())
+    clip = next(r for r in world["rows"] if r["what"].startswith("full clip"))
+    assert f"{clip['wall_ms']:.0f} ms wall, {clip['cpu_ms']:.0f} ms CPU" in _readme_row("| SynthTown clip generation")
+    lines = [ln for ln in _script("bench_world").table(world["rows"], world["setup"]) if ln.startswith("|")]
+    page = (ROOT / "docs" / "world.md").read_text(encoding="utf-8").splitlines()
+    assert lines and not [ln for ln in lines if ln not in page], "docs/world.md's speed table differs from bench_world.json"

@@ -5,6 +5,7 @@ float64 gradchecks of test_latent_rendering validate), in float32 on small input
 """
 import math
 import os
+from pathlib import Path
 
 import pytest
 import torch
@@ -295,3 +296,18 @@ def test_model_through_the_kernels_equals_the_plain_pytorch_path(kernel, monkeyp
     assert fused_grads.keys() == plain_grads.keys()
     for k in fused_grads:
         torch.testing.assert_close(fused_grads[k], plain_grads[k], atol=1e-4, rtol=1e-3, msg=k)
+
+
+def test_native_kernel_builds_are_kept_apart_per_cpu(monkeypatch):
+    """torch's build cache keys a build by sources and flags, and -march=native reads the same everywhere:
+    the extension's name carries the CPU, so an AVX2 host never loads an AVX-512 host's build."""
+    from vidar_world.model import fused
+
+    monkeypatch.setattr(fused, "_cpu_signature", lambda: "model name: A\nflags: fma avx avx2")
+    avx2 = fused._build_name(["-O3", "-march=native"])
+    monkeypatch.setattr(fused, "_cpu_signature", lambda: "model name: B\nflags: fma avx avx2 avx512f amx_bf16")
+    avx512 = fused._build_name(["-O3", "-march=native"])
+    assert avx2 != avx512 and avx2.startswith("vidar_kernels_") and avx2.isidentifier()
+    assert fused._build_name(["-O3"]) == "vidar_kernels"  # a portable build can be shared
+    monkeypatch.undo()
+    assert "flags" in fused._cpu_signature() or not Path("/proc/cpuinfo").exists()

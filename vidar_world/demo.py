@@ -14,13 +14,15 @@ under the same actions (`SynthTown.true_future`), and we write:
   a live viewer (`--rerun spawn` / `grpc`) that cannot be reached costs one warning
   line, not the other outputs;
 - `cd.md`: the squared Chamfer distance (m^2) of each branch against its
-  true future per step, also printed.
+  true future per step, also printed; `cd.json` the same numbers for scripts
+  (`cd_record`; docs/results/counterfactual_v4.json is the shipped one's).
 
 `examples/counterfactual.py` is the same logic with a choice of checkpoint.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -196,6 +198,23 @@ def cd_table(result: CounterfactualResult) -> str:
     return "\n".join(rows)
 
 
+def cd_record(result: CounterfactualResult, meta: dict, speed: float, yaw_step: float) -> dict:
+    """What cd.md shows, as plain JSON: per-branch CD per step `[K][T]` and its mean, the cross-branch means
+    `[K][K]` (imagined row against true column), first true collision step (or None), max imagined collision prob."""
+    nan_none = lambda x: None if not np.isfinite(x) else float(x)
+    rec = {"clip": {"town_seed": meta.get("town_seed"), "index": meta.get("index")}, "speed_m_per_step": float(speed),
+           "yaw_step": float(yaw_step), "branches": list(result.names),
+           "cd": [[nan_none(c) for c in row] for row in result.cd],
+           "mean_cd": [nan_none(np.nanmean(row)) for row in result.cd]}
+    if result.cross_cd is not None:
+        rec["cross_mean_cd"] = [[nan_none(c) for c in row] for row in np.nanmean(result.cross_cd, axis=2)]
+    if result.true_collision is not None:
+        rec["first_true_collision_s"] = [float((np.argmax(c) + 1) * KEYFRAME_DT) if c.any() else None for c in result.true_collision]
+    if result.imagined_collision_prob is not None:
+        rec["max_imagined_collision_prob"] = [float(p.max()) for p in result.imagined_collision_prob]
+    return rec
+
+
 def _to_now_lidar(result: CounterfactualResult, k: int, t: int, points: np.ndarray) -> np.ndarray:
     """Points `[N, 3]` in step t's own LiDAR frame -> the LiDAR frame of "now"."""
     L = result.lidar_to_ego
@@ -310,7 +329,7 @@ def speed_from_clip(clip, low: float = 3.0, high: float = 8.0) -> float:
 def run_counterfactual(model, world, clip, out_dir, *, yaw_step: float = 0.12, speed: float | None = None,
                        rerun_sink: str | None = "file", rerun_url: str | None = None, color_by: str = "height",
                        log_occupancy: bool = False, title: str = "", verbose: bool = True) -> CounterfactualResult:
-    """The whole job: imagine, compare, write counterfactual.png / .rrd / cd.md into `out_dir`."""
+    """The whole job: imagine, compare, write counterfactual.png / .rrd / cd.md / cd.json into `out_dir`."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     T = clip.num_future
@@ -327,6 +346,7 @@ def run_counterfactual(model, world, clip, out_dir, *, yaw_step: float = 0.12, s
     if title:
         header = f"{title.split(';')[0]}\n\n" + header
     (out_dir / "cd.md").write_text(header + table + "\n")
+    (out_dir / "cd.json").write_text(json.dumps(cd_record(result, meta, v, yaw_step), indent=1) + "\n")
     rrd = None
     if rerun_sink not in (None, "none"):  # after the PNG and cd.md: a viewer that is not there costs a warning line only
         from vidar_world.viz.rerun_log import RerunLogger, counterfactual_blueprint
@@ -344,7 +364,7 @@ def run_counterfactual(model, world, clip, out_dir, *, yaw_step: float = 0.12, s
     if verbose:
         print(table)
         print(f"imagine {result.timings['imagine_s']:.2f} s, true future {result.timings['true_future_s']:.2f} s; "
-              f"wrote {out_dir / 'counterfactual.png'}, {out_dir / 'cd.md'}" + (f", {rrd}" if rrd else ""))
+              f"wrote {out_dir / 'counterfactual.png'}, {out_dir / 'cd.md'} (+ .json)" + (f", {rrd}" if rrd else ""))
     return result
 
 

@@ -36,10 +36,34 @@ def _cflags() -> list[str]:
     # simd pragmas vectorise the per-channel loops; no errno lets exp / log vectorise (glibc's libmvec)
     flags = ["-O3", "-fopenmp-simd", "-fno-math-errno"]
     # Built on the machine that runs it (JIT), so tuning for this CPU is safe; the build
-    # cache is keyed by the flags.
+    # cache is keyed by the flags and, for -march=native, by the CPU (`_build_name`).
     if os.environ.get("VIDAR_FUSED_NATIVE", "1") != "0":
         flags.append("-march=native")
     return flags
+
+
+def _cpu_signature() -> str:
+    """The CPU's model name and instruction-set flags (Linux /proc/cpuinfo; elsewhere what `platform` knows)."""
+    import platform
+
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        keep = [ln for ln in lines if ln.split(":")[0].strip() in ("model name", "flags", "Features", "CPU part")]
+        return "\n".join(dict.fromkeys(keep)) or platform.processor()
+    except OSError:
+        return platform.processor() + platform.machine()
+
+
+def _build_name(flags: list[str]) -> str:
+    """The extension's name: one per CPU where it is built with -march=native. torch's build cache
+    (~/.cache/torch_extensions) is keyed by sources and flags only, and "-march=native" reads the
+    same on every machine: a home folder shared by an AVX-512 and an AVX2 host (seen here: the
+    same checkout ran on both) would load AVX-512 code on the AVX2 one and die of SIGILL."""
+    if "-march=native" not in flags:
+        return "vidar_kernels"
+    import hashlib
+
+    return "vidar_kernels_" + hashlib.sha1(_cpu_signature().encode()).hexdigest()[:10]
 
 
 def kernel():
@@ -53,8 +77,9 @@ def kernel():
 
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                _KERNEL = cpp_extension.load(name="vidar_kernels", sources=[str(_CSRC / f) for f in _SOURCES],
-                                             extra_cflags=_cflags(), verbose=False)
+                flags = _cflags()
+                _KERNEL = cpp_extension.load(name=_build_name(flags), sources=[str(_CSRC / f) for f in _SOURCES],
+                                             extra_cflags=flags, verbose=False)
         except Exception as e:  # no compiler, no ninja, read-only cache...
             warnings.warn(f"vidar_world: the fused CPU kernels could not be built ({type(e).__name__}: "
                           f"{str(e).splitlines()[0] if str(e) else ''}); using the plain PyTorch path (slower). "
