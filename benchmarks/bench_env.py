@@ -139,9 +139,11 @@ def main(argv=None) -> int:
     lidar = {k: v for k, v in (("beams", args.beams), ("azimuths", args.azimuths)) if v is not None}
     wc = default_world_config(model.config.image_size, lidar)
     rays = wc.lidar.beams * wc.lidar.azimuths
+    from vidar_world.precision import cpu_description
+
     setup = (f"model = {label}; grid {model.config.grid.bev_size}^2 x {model.config.grid.z_bins}, "
              f"{rays} rays ({wc.lidar.beams} x {wc.lidar.azimuths}); torch threads {torch.get_num_threads()}, "
-             f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, device {args.device}")
+             f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, device {args.device}; CPU {cpu_description()}")
     print(f"# bench_env: {setup}")
     rows = []
     for n in args.sizes:

@@ -239,7 +239,9 @@ def main():
     print()
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"command": "bench_model.py " + " ".join(argv), "rows": rows, "phases": res},
+        from vidar_world.precision import cpu_description
+
+        Path(args.json).write_text(json.dumps({"cpu": cpu_description(), "command": "bench_model.py " + " ".join(argv), "rows": rows, "phases": res},
                                               indent=2))
     if args.baseline:
         base = res["train_baseline"]["cpu_s"]

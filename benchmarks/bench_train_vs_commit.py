@@ -79,7 +79,9 @@ def main():
     print("\n".join(table(times, args.rounds * args.steps)))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"commit": args.commit, "precision": args.precision, "rounds": args.rounds,
+        from vidar_world.precision import cpu_description
+
+        Path(args.json).write_text(json.dumps({"cpu": cpu_description(), "commit": args.commit, "precision": args.precision, "rounds": args.rounds,
                                                "steps": args.steps, "times": times}, indent=2))
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from vidar_world.config_utils import from_dict
+from vidar_world.precision import cpu_description
 from vidar_world.data.cache import ClipCache, load_clip
 from vidar_world.world.config import WorldConfig
 from vidar_world.world.synthtown import SynthTown
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
         ("cache read + validate", med(t_load), med(cpu["load"]), "clips/s"),
     ]
     rows = [{"what": w, "wall_ms": 1e3 * t, "cpu_ms": None if c is None else 1e3 * c, "unit": u} for w, t, c, u in rows]
-    setup = {"cpu": cpu_name(), "logical_cpus": os.cpu_count(), "load_average": os.getloadavg()[0],
+    setup = {"cpu": cpu_description(), "logical_cpus": os.cpu_count(), "load_average": os.getloadavg()[0],
              "towns": args.towns, "clips_per_town": args.clips, "clip_mb": med(sizes) / 1e6}
     print("\n".join(table(rows, setup)))
     if args.json:
@@ -94,17 +94,6 @@ def main(argv=None) -> int:
         Path(args.json).write_text(json.dumps({"setup": setup, "command": "bench_world.py " + " ".join(argv or sys.argv[1:]),
                                                "rows": rows}, indent=1))
     return 0
-
-
-def cpu_name() -> str:
-    """The CPU's model name (Linux /proc/cpuinfo; else what `platform` knows)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def table(rows: list[dict], setup: dict) -> list[str]:

@@ -123,14 +123,16 @@ def _script(name: str):
     return mod
 
 
-@pytest.mark.parametrize("bench, render", [
-    ("bench_train_vs_commit", lambda m, d: m.table(d["times"], d["rounds"] * d["steps"])),
-    ("bench_env", lambda m, d: m.table(d["rows"])),
-    ("bench_model", lambda m, d: m.markdown(d["phases"], d["rows"])),
+@pytest.mark.parametrize("bench, render, result", [
+    ("bench_train_vs_commit", lambda m, d: m.table(d["times"], d["rounds"] * d["steps"]), "bench_train"),
+    ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env"),
+    ("bench_model", lambda m, d: m.markdown(d["phases"], d["rows"]), "bench_model"),
+    ("bench_train_vs_commit", lambda m, d: m.table(d["times"], d["rounds"] * d["steps"]), "bench_train_amd"),
+    ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_amd"),
 ])
-def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, render):
+def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, render, result):
     """docs/performance.md's timing tables are the benchmarks' own tables over docs/results/bench_*.json."""
-    short = {"bench_train_vs_commit": "bench_train"}.get(bench, bench)
+    short = result
     data = json.loads((ROOT / "docs" / "results" / f"{short}.json").read_text())
     lines = [ln for ln in render(_script(bench), data) if ln.startswith("|")]
     page = (ROOT / "docs" / "performance.md").read_text(encoding="utf-8").splitlines()

@@ -301,13 +301,16 @@ def test_model_through_the_kernels_equals_the_plain_pytorch_path(kernel, monkeyp
 def test_native_kernel_builds_are_kept_apart_per_cpu(monkeypatch):
     """torch's build cache keys a build by sources and flags, and -march=native reads the same everywhere:
     the extension's name carries the CPU, so an AVX2 host never loads an AVX-512 host's build."""
+    from vidar_world import precision
     from vidar_world.model import fused
 
-    monkeypatch.setattr(fused, "_cpu_signature", lambda: "model name: A\nflags: fma avx avx2")
+    monkeypatch.setattr(precision, "cpu_info", lambda: ("AMD EPYC", "fma avx avx2"))
     avx2 = fused._build_name(["-O3", "-march=native"])
-    monkeypatch.setattr(fused, "_cpu_signature", lambda: "model name: B\nflags: fma avx avx2 avx512f amx_bf16")
+    monkeypatch.setattr(precision, "cpu_info", lambda: ("Intel Xeon", "fma avx avx2 avx512f amx_bf16"))
     avx512 = fused._build_name(["-O3", "-march=native"])
     assert avx2 != avx512 and avx2.startswith("vidar_kernels_") and avx2.isidentifier()
     assert fused._build_name(["-O3"]) == "vidar_kernels"  # a portable build can be shared
     monkeypatch.undo()
-    assert "flags" in fused._cpu_signature() or not Path("/proc/cpuinfo").exists()
+    name, flags = precision.cpu_info()
+    assert name and (flags or not Path("/proc/cpuinfo").exists())
+    assert precision.cpu_has_fast_bf16() == any(f in flags.split() for f in ("amx_bf16", "avx512_bf16")) or not flags

@@ -22,6 +22,31 @@ PRECISIONS = ("auto", "fp32", "bf16")
 
 
 @functools.lru_cache(maxsize=None)
+def cpu_info() -> tuple[str, str]:
+    """(model name, instruction-set flags) of this CPU from /proc/cpuinfo; elsewhere what `platform` knows."""
+    import platform
+
+    name, flags = "", ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "model name" and not name:
+                    name = value.strip()
+                elif key in ("flags", "Features") and not flags:
+                    flags = value.strip()
+    except OSError:
+        pass
+    return name or platform.processor() or platform.machine(), flags
+
+
+def cpu_description() -> str:
+    """One line for benchmark tables: the CPU model and whether it computes bf16 fast, e.g. "AMD EPYC (no fast bf16)"."""
+    return f"{cpu_info()[0]} ({'AMX / AVX512-BF16' if cpu_has_fast_bf16() else 'no fast bf16'})"
+
+
+@functools.lru_cache(maxsize=None)
 def cpu_has_fast_bf16() -> bool:
     """AMX-BF16 or AVX512-BF16 on this CPU (torch's own probes, else /proc/cpuinfo)."""
     for probe in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"):
@@ -32,12 +57,8 @@ def cpu_has_fast_bf16() -> bool:
                     return True
             except Exception:
                 pass
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = f.read()
-        return " amx_bf16" in flags or " avx512_bf16" in flags
-    except OSError:
-        return False
+    flags = cpu_info()[1].split()
+    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 def resolve_precision(precision: str, device) -> torch.dtype | None:

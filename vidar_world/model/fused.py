@@ -42,18 +42,6 @@ def _cflags() -> list[str]:
     return flags
 
 
-def _cpu_signature() -> str:
-    """The CPU's model name and instruction-set flags (Linux /proc/cpuinfo; elsewhere what `platform` knows)."""
-    import platform
-
-    try:
-        lines = Path("/proc/cpuinfo").read_text().splitlines()
-        keep = [ln for ln in lines if ln.split(":")[0].strip() in ("model name", "flags", "Features", "CPU part")]
-        return "\n".join(dict.fromkeys(keep)) or platform.processor()
-    except OSError:
-        return platform.processor() + platform.machine()
-
-
 def _build_name(flags: list[str]) -> str:
     """The extension's name: one per CPU where it is built with -march=native. torch's build cache
     (~/.cache/torch_extensions) is keyed by sources and flags only, and "-march=native" reads the
@@ -63,7 +51,9 @@ def _build_name(flags: list[str]) -> str:
         return "vidar_kernels"
     import hashlib
 
-    return "vidar_kernels_" + hashlib.sha1(_cpu_signature().encode()).hexdigest()[:10]
+    from vidar_world.precision import cpu_info
+
+    return "vidar_kernels_" + hashlib.sha1("\n".join(cpu_info()).encode()).hexdigest()[:10]
 
 
 def kernel():
