@@ -314,3 +314,19 @@ def test_native_kernel_builds_are_kept_apart_per_cpu(monkeypatch):
     name, flags = precision.cpu_info()
     assert name and (flags or not Path("/proc/cpuinfo").exists())
     assert precision.cpu_has_fast_bf16() == any(f in flags.split() for f in ("amx_bf16", "avx512_bf16")) or not flags
+
+
+def test_first_kernel_build_is_announced_once_on_stderr(tmp_path, capsys):
+    """A build that is not cached yet says so (it takes minutes); a cached one is silent."""
+    from types import SimpleNamespace
+
+    from vidar_world.model import fused
+
+    ext = SimpleNamespace(_get_build_directory=lambda name, verbose: str(tmp_path / name))
+    (tmp_path / "k").mkdir()
+    fused._announce_first_build(ext, "k")
+    err = capsys.readouterr().err
+    assert "building the fused CPU kernels" in err and str(tmp_path / "k") in err and len(err.splitlines()) == 1
+    (tmp_path / "k" / "k.so").write_bytes(b"")
+    fused._announce_first_build(ext, "k")
+    assert capsys.readouterr().err == ""

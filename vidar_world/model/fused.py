@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 import warnings
 from pathlib import Path
 
@@ -56,6 +57,18 @@ def _build_name(flags: list[str]) -> str:
     return "vidar_kernels_" + hashlib.sha1("\n".join(cpu_info()).encode()).hexdigest()[:10]
 
 
+def _announce_first_build(cpp_extension, name: str) -> None:
+    """One line on stderr before a build that is not cached yet: it takes 1-2 min on a 2-core CPU,
+    and without it the first `gym.make` or `make demo` would sit silent that long."""
+    try:
+        built = Path(cpp_extension._get_build_directory(name, verbose=False)) / f"{name}.so"
+    except Exception:  # a private helper of torch: if it moves, build without the notice
+        return
+    if not built.exists():
+        print(f"vidar_world: building the fused CPU kernels for this CPU, once (1-2 min on 2 cores; cached in "
+              f"{built.parent})", file=sys.stderr, flush=True)
+
+
 def kernel():
     """The compiled CPU kernels (`csrc/`), or None where they are off or cannot be built (warned once)."""
     global _KERNEL
@@ -68,7 +81,9 @@ def kernel():
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 flags = _cflags()
-                _KERNEL = cpp_extension.load(name=_build_name(flags), sources=[str(_CSRC / f) for f in _SOURCES],
+                name = _build_name(flags)
+                _announce_first_build(cpp_extension, name)
+                _KERNEL = cpp_extension.load(name=name, sources=[str(_CSRC / f) for f in _SOURCES],
                                              extra_cflags=flags, verbose=False)
         except Exception as e:  # no compiler, no ninja, read-only cache...
             warnings.warn(f"vidar_world: the fused CPU kernels could not be built ({type(e).__name__}: "
