@@ -58,12 +58,12 @@ def bench_vector(env_id, n, steps, seed=0, **kwargs):
     clock = getattr(model, "_bench_clock", {"model": 0.0})
     sim = venv.unwrapped.core.sim
     if model is not None and hasattr(sim, "readout"):
-        # the env reads its rig's rays with envs.readout.RigReadout instead of model.read_out: count it as model work
+        # the env reads its rig's rays with envs.readout.model_readout instead of model.read_out: count it as model work
         ro = sim.readout
 
-        def timed_readout(logits, _ro=ro):
+        def timed_readout(logits, steps=1, _ro=ro):
             t = time.perf_counter()
-            out = _ro(logits)
+            out = _ro(logits, steps)
             dt = time.perf_counter() - t
             clock["model"] += dt
             clock["read_out"] = clock.get("read_out", 0.0) + dt

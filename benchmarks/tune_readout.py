@@ -7,8 +7,9 @@ A model with a learned null logit returns a ray iff its peak logit beats `null +
 (`ViDAR.readout_threshold`). The offset is a choice of the read-out, not of the weights, so it is
 tuned after training: for each offset this scores what `ViDAR-Imagine-v0` returns
 (`evaluate.evaluate_simulator`, logged actions, 1 s of history) on validation clips (val towns,
-never used by the test tables) and prints a Markdown table. Ship the chosen value with
-`python -m vidar_world.checkpoints export SRC DST --readout readout_null_offset=X`.
+never used by the test tables), prints a Markdown table and the best offset overall and per horizon
+(`ModelConfig.readout_null_offset` takes one per future step). Ship the chosen value with
+`python -m vidar_world.checkpoints export SRC DST --readout readout_null_offset=X` (or `=[X1, X2, ...]`).
 """
 from __future__ import annotations
 
@@ -43,13 +44,26 @@ def main(argv=None) -> int:
           f"simulator CD (m^2) per horizon, return precision / recall per rig ray\n")
     print("| offset | " + " | ".join(f"{0.5 * (t + 1):g} s" for t in range(clips[0].num_future)) + " | mean | precision / recall |")
     print("|---:|" + "---:|" * clips[0].num_future + "---:|---|")
+    cds = []
     for off in args.offsets:
         model.config.readout_null_offset = float(off)
         r = evaluate_simulator(model, clips, wcfg, model.config.grid, ("logged",), batch_size=4)["ViDAR, logged"]
+        cds.append(r["cd"])
         cells = " | ".join(f"{v:.3f}" for v in r["cd"])
         print(f"| {off:+.2f} | {cells} | {np.nanmean(r['cd']):.3f} | {r['precision_all']:.3f} / {r['recall_all']:.3f} |",
               flush=True)
+    best, per_step = best_offsets(args.offsets, np.array(cds))
+    print(f"\none offset for every horizon: {best:+.2f}; one per horizon (each horizon's lowest CD): "
+          f"{', '.join(f'{o:+.2f}' for o in per_step)}")
+    print(f"ship the per-horizon ones with: python -m vidar_world.checkpoints export SRC DST --readout "
+          f"'readout_null_offset=[{', '.join(f'{o:g}' for o in per_step)}]'")
     return 0
+
+
+def best_offsets(offsets, cd) -> tuple[float, list[float]]:
+    """`cd [offsets, horizons]` -> (the offset of the lowest mean CD, the offset of the lowest CD per horizon)."""
+    cd = np.asarray(cd, dtype=np.float64)
+    return float(offsets[int(np.nanargmin(np.nanmean(cd, 1)))]), [float(offsets[i]) for i in np.nanargmin(cd, 0)]
 
 
 if __name__ == "__main__":

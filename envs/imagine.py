@@ -171,6 +171,7 @@ class ImagineSimulator:
             raise ValueError(f"collision_threshold must lie in (0, 1), got {collision_threshold}")
         self.collision_threshold = float(collision_threshold)
         self.state = None  # BEVState [B, ...]
+        self.steps = np.zeros(self.num_envs, np.int64)  # [B] decoder steps since each row's history was encoded
 
     def prepare_history(self, clip: Clip) -> Clip:
         """Make a caller's clip fit the model: images resized to `image_size` when they differ."""
@@ -217,6 +218,7 @@ class ImagineSimulator:
     def start(self, rows, clips, worlds) -> Frame:
         rows = np.asarray(rows, dtype=np.int64)
         self._splice(rows, self._encode([history_only(c) for c in clips]))
+        self.steps[rows] = 0
         pts, val = zip(*[resample_to_rig(c.history_points[-1], c.history_valid[-1], self.rig) for c in clips])
         b = len(rows)
         return Frame(np.stack(pts), np.stack(val), np.zeros(b, bool), np.zeros(b), None)
@@ -239,7 +241,8 @@ class ImagineSimulator:
             idx[rows] = self.num_envs + np.arange(b)
             self.state = type(state).cat([self.state, state]).index_select(torch.as_tensor(idx, device=self.device))
         logits = self.model.occupancy(state)
-        points, _, valid = self.readout(logits)
+        self.steps[rows] += 1
+        points, _, valid = self.readout(logits, self.steps[rows])
         logits = logits - occupancy_offset(self.model)  # as branch_rollout: 0 = as likely as no return
         prob = footprint_occupancy(logits, self.footprint)
         return Frame(points.cpu().numpy().astype(np.float32), valid.cpu().numpy().astype(bool),
@@ -293,12 +296,18 @@ class ImagineEnv(SharesModelInSpec, DrivingEnv, gym.Env):
 
     @property
     def state(self):
-        """The model's current `BEVState` (batch 1): hand it to `branch_rollout` to plan from here."""
+        """The model's current `BEVState` (batch 1): hand it to `branch_rollout` (with
+        `steps_done=env.steps_done`) to plan from here."""
         return self.core.sim.state
+
+    @property
+    def steps_done(self) -> int:
+        """Decoder steps since the history of this episode was encoded (the future step the last cloud is of)."""
+        return int(self.core.sim.steps[0])
 
 
 def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, lidar_to_ego=None,
-                   collision_threshold: float = 0.5, return_logits: bool = True) -> dict:
+                   collision_threshold: float = 0.5, return_logits: bool = True, steps_done: int = 0) -> dict:
     """Roll out K action sequences of length T from one encoded state, in one batch.
 
     model: a `ViDAR`; state: `BEVState` of batch 1 (repeated K times) or K;
@@ -309,6 +318,8 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
       model's `occupancy_offset`, so that 0 means "as likely as no return" for every model),
       rewards `[K, T]`, collision `[K, T]` bool, collision_prob `[K, T]`,
       action_clipped `[K, T]` bool.
+    steps_done: decoder steps `state` is past its history's encoding (0 for a fresh `encode_batch`; an
+    env's `steps` mid-episode), so that a read-out whose return threshold is per future step uses the right one.
     Actions are clipped to the physical bounds the envs clip to (`spaces.clip_ego_motion`), so
     a branch scores what stepping the env with the same actions scores.
     Rewards: `reward_fn(StepContext)` per (k, t) if given (ego_pose relative to "now"),
@@ -348,7 +359,7 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
     for t in range(T):
         state = model.step(state, a[:, t])
         logits = model.occupancy(state)
-        p, _, v = readout(logits)
+        p, _, v = readout(logits, steps_done + t + 1)
         pts.append(p)
         val.append(v)
         logits = logits - occupancy_offset(model)

@@ -102,7 +102,14 @@ class RigReadout:
         return self._A
 
     @torch.no_grad()
-    def __call__(self, logits: torch.Tensor):
+    def __call__(self, logits: torch.Tensor, min_logit=...):
+        """`min_logit`: this call's return threshold instead of the one built in: None, a number, or one
+        per batch row (`[B]`, e.g. envs at different future steps)."""
+        min_logit = self.min_logit if min_logit is ... else min_logit
+        if min_logit is not None and not isinstance(min_logit, (int, float)):
+            min_logit = torch.as_tensor(min_logit, dtype=torch.float32, device=logits.device).reshape(-1)
+            if len(min_logit) != logits.shape[0]:
+                raise ValueError(f"read-out: {len(min_logit)} thresholds for a batch of {logits.shape[0]}")
         g = self.grid
         if logits.dim() != 4 or tuple(logits.shape[1:]) != (g.z_bins, g.bev_size, g.bev_size):
             raise ValueError(f"read-out: logits must be [B, {g.z_bins}, {g.bev_size}, {g.bev_size}], got {tuple(logits.shape)}")
@@ -120,8 +127,10 @@ class RigReadout:
                 best, idx = lw.max(-1)
                 offset = raycast.soft_offset(lw, idx, self.window)
             ok = (idx != self.last) & torch.isfinite(best)
-            if self.min_logit is not None:
-                ok &= best >= self.min_logit
+            if isinstance(min_logit, torch.Tensor):
+                ok &= best >= min_logit[s:s + b, None]
+            elif min_logit is not None:
+                ok &= best >= min_logit
             dd = raycast.refined_depth(self.depth.expand(b, -1, -1), idx, offset)
             pts.append(dd[..., None] * self.dirs)
             dep.append(dd)
@@ -129,12 +138,24 @@ class RigReadout:
         return torch.cat(pts), torch.cat(dep), torch.cat(val)
 
 
-def model_readout(model, directions) -> RigReadout:
-    """The read-out the env applies to `model`'s logits on a rig: its ray step, return threshold
-    (`ViDAR.readout_threshold`: a learned null logit and/or `readout_min_logit`) and soft-argmax window."""
+def model_readout(model, directions):
+    """The read-out the env applies to `model`'s logits on a rig: its ray step, soft-argmax window and
+    return threshold (`ViDAR.readout_threshold`: a learned null logit and/or `readout_min_logit`), which
+    may depend on the future step. -> `read(logits [B, Z, H, W], steps) -> (points, depth, valid)`,
+    `steps` one future step (1 = the first after the history was encoded) or one per row."""
     cfg = model.config
     device = next(model.parameters()).device
-    return rig_readout(directions, cfg.grid, cfg.ray_step, model.readout_threshold(), device, cfg.readout_window)
+    rig = rig_readout(directions, cfg.grid, cfg.ray_step, None, device, cfg.readout_window)
+
+    def read(logits: torch.Tensor, steps=1):
+        if not (cfg.null_logit and isinstance(cfg.readout_null_offset, tuple)):  # the same threshold at every step
+            return rig(logits, model.readout_threshold())
+        rows = np.asarray(steps, dtype=np.int64).reshape(-1)
+        if len(set(rows.tolist())) == 1:
+            return rig(logits, model.readout_threshold(int(rows[0])))
+        return rig(logits, [model.readout_threshold(int(t)) for t in rows])
+
+    return read
 
 
 def occupancy_offset(model) -> float:

@@ -173,3 +173,8 @@ def test_export_sets_read_out_keys_only(tmp_path, capsys):
     assert "not read-out settings" in capsys.readouterr().err and not (tmp_path / "b.pt").exists()
     assert ck._main(["export", str(src), str(tmp_path / "c.pt"), "--readout", "readout_null_offset=nan"]) == 2
     assert "readout_null_offset must be finite" in capsys.readouterr().err and not (tmp_path / "c.pt").exists()
+    # one offset per future step, as JSON: read back as a tuple from the weights-only checkpoint
+    assert ck._main(["export", str(src), str(tmp_path / "d.pt"), "--readout", "readout_null_offset=[-1, -0.75, -0.5]"]) == 0
+    d = ck.load_model(tmp_path / "d.pt")
+    assert d.config.readout_null_offset == (-1.0, -0.75, -0.5)
+    assert d.readout_threshold(2) == pytest.approx(float(model.null.detach()) - 0.75, abs=1e-3)

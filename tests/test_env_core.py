@@ -433,3 +433,32 @@ def test_step_context_occupancy_is_offset_like_branch_rollout(model):
     torch.testing.assert_close(seen[0].occupancy, out["logits"][0, 0])
     torch.testing.assert_close(seen[0].occupancy, raw - 2.5)
     assert info["collision_prob"] == pytest.approx(float(out["collision_prob"][0, 0]), abs=1e-6)
+
+
+def test_per_step_readout_offset_follows_each_envs_own_step():
+    """`readout_null_offset` given per future step: each env of a vector env reads out with the offset of
+    its own step since its history was encoded (envs reset at different times), and so does branch_rollout."""
+    from vidar_world.model import ViDAR, preset
+
+    torch.manual_seed(0)
+    m = ViDAR(preset("tiny", null_logit=True, readout_null_offset=(-1e4, 1e4))).eval()  # step 1: every ray, then none
+    venv = gym.make_vec("ViDAR-Imagine-v0", num_envs=2, model=m, world_config=WC, town_seeds=TOWN, horizon=5)
+    venv.reset(seed=0)
+    zero = np.zeros((2, 3), np.float32)
+    obs = venv.step(zero)[0]
+    assert obs["valid"].reshape(2, -1).sum(1).min() > 0  # both at step 1
+    obs = venv.step(zero)[0]
+    assert not obs["valid"].any()  # both at step 2
+    venv.reset(options={"reset_mask": np.array([True, False])})
+    obs = venv.step(zero)[0]
+    returned = obs["valid"].reshape(2, -1).sum(1)
+    assert returned[0] > 0 and returned[1] == 0  # env 0 at step 1 again, env 1 at step 3
+    env = make_imagine(m, horizon=5)
+    env.reset(seed=0)
+    acts = torch.zeros(1, 2, 3)
+    out = branch_rollout(m, env.unwrapped.state, acts, directions=np.eye(3))
+    assert out["valid"][0, 0].any() and not out["valid"][0, 1].any()
+    env.step(np.zeros(3, np.float32))
+    assert env.unwrapped.steps_done == 1
+    out = branch_rollout(m, env.unwrapped.state, acts, directions=np.eye(3), steps_done=env.unwrapped.steps_done)
+    assert not out["valid"].any()  # its first step is the episode's second

@@ -299,3 +299,34 @@ def test_supervise_all_futures_is_the_mean_of_every_futures_loss():
     assert loss.item() == pytest.approx(sum(per) / 3, rel=1e-5)
     loss.backward()
     assert model.decoder.queries.grad.abs().sum() > 0
+
+
+def test_readout_null_offset_per_future_step():
+    """A tuple offset is one per future step (the last holds beyond); read-outs then need the step, and the
+    config refuses an empty or non-finite one and reads a list (a JSON config) as a tuple."""
+    from vidar_world.model import ViDAR, preset
+
+    torch.manual_seed(0)
+    model = ViDAR(preset("tiny", null_logit=True, readout_null_offset=[-1.0, -0.5])).eval()
+    assert model.config.readout_null_offset == (-1.0, -0.5)
+    null = float(model.null.detach())
+    assert [model.readout_threshold(t) for t in (1, 2, 6)] == pytest.approx([null - 1.0, null - 0.5, null - 0.5])
+    with pytest.raises(ValueError, match="per future step"):
+        model.readout_threshold()
+    dirs = torch.nn.functional.normalize(torch.randn(200, 3), dim=-1)
+    with torch.no_grad():
+        logits = model.occupancy(model.encode_batch(synthetic_batch_for(model)))
+        for t in (1, 2):
+            model.config.readout_null_offset = (-1.0, -0.5)
+            per_step = model.read_out(logits, dirs, step=t)[2]
+            model.config.readout_null_offset = (-1.0, -0.5)[t - 1]
+            assert torch.equal(per_step, model.read_out(logits, dirs)[2])
+    for bad in ((), (0.0, float("inf")), "x", None):
+        with pytest.raises(ValueError, match="readout_null_offset"):
+            preset("tiny", null_logit=True, readout_null_offset=bad)
+
+
+def synthetic_batch_for(model):
+    from vidar_world.model.synthetic import synthetic_batch
+
+    return synthetic_batch(model.config, 1, num_future=1, num_points=64)

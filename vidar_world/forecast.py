@@ -67,7 +67,7 @@ def forecast_batch(model, batch: Batch, actions: torch.Tensor, gt_points: torch.
         if getattr(model.config, "loss", "ray_ce") == "dvr":
             pts, depth, valid = dvr_read_out(logits, dirs, model.config.grid, model.config.ray_step)
         else:
-            pts, depth, valid = model.read_out(logits, dirs)
+            pts, depth, valid = model.read_out(logits, dirs, step=t + 1)
         keep = valid & gt_valid[:, t]
         for i in range(B):
             clouds[i][t] = pts[i][keep[i]].float().cpu().numpy()

@@ -43,8 +43,9 @@ class ModelConfig:
     ray_step: float = 1.0  # waypoint spacing along a ray, in voxel units (1 voxel = one cell in every axis)
     readout_min_logit: float | None = None  # read-out: rays whose max logit is below this are invalid (None: off)
     readout_window: int = 0  # read-out: soft-argmax over +-this many waypoints around the argmax (0: hard argmax)
-    readout_null_offset: float = 0.0  # read-out (null_logit models): a ray returns iff its peak beats null + this;
-    #                                   a choice of the read-out, tuned on validation clips (docs/fidelity.md)
+    readout_null_offset: float | tuple[float, ...] = 0.0  # read-out (null_logit models): a ray returns iff its
+    #   peak beats null + this; a tuple gives one offset per future step since the history was encoded (0.5 s,
+    #   1 s, ...; the last one holds beyond). A choice of the read-out, tuned on validation clips (docs/fidelity.md)
     # v2 recipe (defaults reproduce v1; see docs/fidelity.md for the matched comparisons):
     null_logit: bool = False  # a learned "no return inside the volume" logit: rays whose true point lies outside
     #                           the volume are trained towards it, and a ray returns iff its peak beats it
@@ -93,8 +94,16 @@ class ModelConfig:
             raise ValueError("ModelConfig.null_logit needs loss='ray_ce' (the DVR loss has no return class)")
         if self.ray_step <= 0:
             raise ValueError(f"ModelConfig.ray_step must be positive, got {self.ray_step}")
-        if not math.isfinite(float(self.readout_null_offset)):
-            raise ValueError(f"ModelConfig.readout_null_offset must be finite, got {self.readout_null_offset}")
+        off = self.readout_null_offset
+        try:
+            values = [float(v) for v in (off if isinstance(off, (list, tuple)) else (off,))]
+        except (TypeError, ValueError):
+            values = [math.nan]
+        if not values or not all(math.isfinite(v) for v in values):
+            raise ValueError(f"ModelConfig.readout_null_offset must be finite (a number, or a non-empty tuple of "
+                             f"numbers, one per future step), got {off}")
+        if isinstance(off, (list, tuple)):  # a config read back from JSON holds a list
+            self.readout_null_offset = tuple(values)
 
 
 def preset(name: str, **overrides) -> ModelConfig:

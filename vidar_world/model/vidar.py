@@ -158,21 +158,32 @@ class ViDAR(nn.Module):
         """State -> occupancy logits `[B, Z, H, W]` over the forecast volume."""
         return self.head(state.bev)
 
-    def readout_threshold(self) -> float | None:
-        """The peak logit a ray needs to return: the learned null logit plus `config.readout_null_offset` (if
-        the model has one) and/or `config.readout_min_logit`, whichever is higher; None when neither is set."""
-        ts = [float(self.null.detach()) + float(self.config.readout_null_offset)] if self.config.null_logit else []
+    def readout_threshold(self, step: int | None = None) -> float | None:
+        """The peak logit a ray needs to return at future `step` (1 = the first decoder step after the history
+        was encoded): the learned null logit plus `config.readout_null_offset` (its entry for `step` where it
+        is per step) if the model has one, and/or `config.readout_min_logit`, whichever is higher; None when
+        neither is set. `step` may be left out only where the offset is one number."""
+        ts = []
+        if self.config.null_logit:
+            off = self.config.readout_null_offset
+            if isinstance(off, tuple):
+                if step is None or int(step) < 1:
+                    raise ValueError(f"readout_threshold: the read-out offset is per future step {off}; pass step >= 1, "
+                                     f"got {step}")
+                off = off[min(int(step), len(off)) - 1]
+            ts.append(float(self.null.detach()) + float(off))
         if self.config.readout_min_logit is not None:
             ts.append(float(self.config.readout_min_logit))
         return max(ts) if ts else None
 
-    def read_out(self, logits: torch.Tensor, directions: torch.Tensor):
+    def read_out(self, logits: torch.Tensor, directions: torch.Tensor, step: int | None = None):
         """Argmax along rays from the LiDAR at the origin -> `(points [B, N, 3], depth [B, N], valid [B, N])`.
-        `directions [B, N, 3]` or `[N, 3]`. Validity rule: see `vidar_world.raycast.read_out`, with
-        `readout_threshold()` as its `min_logit` and `config.readout_window` as its soft-argmax window."""
+        `directions [B, N, 3]` or `[N, 3]`; `step`: the future step the logits are of (see `readout_threshold`).
+        Validity rule: see `vidar_world.raycast.read_out`, with `readout_threshold(step)` as its `min_logit`
+        and `config.readout_window` as its soft-argmax window."""
         cfg = self.config
         return raycast.read_out(logits, torch.as_tensor(directions, device=logits.device), cfg.grid, cfg.ray_step,
-                                self.readout_threshold(), cfg.readout_chunk, cfg.readout_window)
+                                self.readout_threshold(step), cfg.readout_chunk, cfg.readout_window)
 
     # ---------------------------------------------------------------- training
     def loss(self, batch, num_train_futures: int = 3, generator: torch.Generator | None = None,
