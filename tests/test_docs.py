@@ -95,13 +95,15 @@ def test_readme_results_table_is_generated_from_the_evaluation_files():
     assert len(lines) == 8  # header, rule, 3 models x 2 histories
 
 
-def test_fidelity_page_v4_table_is_generated_from_the_evaluation_files():
+@pytest.mark.parametrize("runs, labels", [(("v2", "v4"), ["v2", "v4"]),
+                                          (("v4", "v4_per_horizon"), ["v4 (-0.5)", "per horizon"])])
+def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labels):
     rt = _script("results_table")
-    files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in ("v2", "v4")]
-    lines = rt.horizon_table(files, ["v2", "v4"])
+    files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in runs]
+    lines = rt.horizon_table(files, labels)
     page = (ROOT / "docs" / "fidelity.md").read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in page]
-    assert len(lines) == 8 and not missing, f"docs/fidelity.md v4 table differs from the evaluation files: {missing}"
+    assert len(lines) == 8 and not missing, f"docs/fidelity.md table of {runs} differs from the evaluation files: {missing}"
 
 
 def test_planners_page_table_is_generated_from_the_planning_files():
