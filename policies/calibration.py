@@ -128,7 +128,7 @@ class OccupancyCalibration:
     near: float = 12.0
     obstacle_z: tuple = (0.4, 2.5)
     fitted_on: str = ""  # what data (towns, clips) the fit saw
-    checkpoint: str = ""  # sha256 (first 16 hex) of the checkpoint file the scores came from ("" unknown)
+    checkpoint: str = ""  # `checkpoint_id` of the checkpoint the scores came from ("" unknown)
 
     def __post_init__(self):
         so, fu = np.asarray(self.score_only, np.float64), np.asarray(self.full, np.float64)
@@ -170,10 +170,14 @@ class OccupancyCalibration:
         atomic_write_text(Path(path), json.dumps(self.to_dict(), indent=1) + "\n")
 
     def check_checkpoint(self, path) -> None:
-        """ValueError unless this calibration was fitted on the checkpoint file at `path` (when it records one)."""
-        if self.checkpoint and self.checkpoint != checkpoint_id(path):
+        """ValueError unless this calibration was fitted on the weights of the checkpoint at `path` (when it
+        records them; an older calibration records the file's sha256 and is checked against that)."""
+        if not self.checkpoint:
+            return
+        have = checkpoint_id(path) if self.checkpoint.startswith("weights:") else _file_id(path)
+        if self.checkpoint != have:
             raise ValueError(f"occupancy calibration fitted on checkpoint {self.checkpoint}, but {path} is "
-                             f"{checkpoint_id(path)}: refit it (python examples/calibrate_occupancy.py --checkpoint {path} --save ...)")
+                             f"{have}: refit it (python examples/calibrate_occupancy.py --checkpoint {path} --save ...)")
 
     @classmethod
     def load(cls, path) -> "OccupancyCalibration":
@@ -188,7 +192,27 @@ class OccupancyCalibration:
 
 
 def checkpoint_id(path) -> str:
-    """sha256 (first 16 hex digits) of a checkpoint file: what a calibration is tied to."""
+    """What a calibration is tied to: `"weights:"` + sha256 (first 16 hex digits) of the checkpoint's weights
+    and of its model config less the read-out settings (`checkpoints.READOUT_KEYS`). The calibration maps
+    logits, which a read-out change (a re-export with another return offset) leaves as they are."""
+    import hashlib
+
+    from vidar_world.checkpoints import READOUT_KEYS, load_checkpoint
+    from vidar_world.config_utils import to_dict
+
+    ckpt = load_checkpoint(path)
+    h = hashlib.sha256()
+    for name, t in sorted(ckpt["model"].items()):
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    cfg = {k: v for k, v in to_dict(ckpt["model_config"]).items() if k not in READOUT_KEYS}
+    h.update(json.dumps(cfg, sort_keys=True, default=str).encode())
+    return "weights:" + h.hexdigest()[:16]
+
+
+def _file_id(path) -> str:
+    """sha256 (first 16 hex digits) of the file: how calibrations were tied to checkpoints before `checkpoint_id`."""
     import hashlib
 
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]

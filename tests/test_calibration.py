@@ -252,16 +252,33 @@ def test_cvar_planner_takes_less_risk_than_the_expected_cost_planner():
 
 
 def test_calibration_refuses_another_checkpoint(tmp_path):
+    """A calibration is tied to the weights: another model is refused, a read-out-only re-export of the same
+    weights is not (its logits are the same), and an older file-sha256 record is still checked."""
+    import hashlib
+
+    from vidar_world import checkpoints as ck
+    from vidar_world.model import ViDAR, preset
     from vidar_world.policies.calibration import checkpoint_id
 
     a, b = tmp_path / "a.pt", tmp_path / "b.pt"
-    a.write_bytes(b"weights a")
-    b.write_bytes(b"weights b")
+    for seed, path in ((0, a), (1, b)):
+        torch.manual_seed(seed)
+        m = ViDAR(preset("tiny", null_logit=True))
+        ck.save_checkpoint(path, model=m, model_config=m.config, step=0)
+    ck.export_weights(a, tmp_path / "a_offset.pt", half=False, readout={"readout_null_offset": -0.5})
     scores, truth = _synthetic_maps(n=10)
     cal = fit_calibration(scores, truth, GRID, near=100.0, checkpoint=checkpoint_id(a))
     cal.check_checkpoint(a)
+    cal.check_checkpoint(tmp_path / "a_offset.pt")
     with pytest.raises(ValueError, match="refit"):
         cal.check_checkpoint(b)
+    ck.export_weights(a, tmp_path / "a_half.pt")  # fp16 weights are other weights
+    with pytest.raises(ValueError, match="refit"):
+        cal.check_checkpoint(tmp_path / "a_half.pt")
+    cal.checkpoint = hashlib.sha256(a.read_bytes()).hexdigest()[:16]  # a calibration of before the weights key
+    cal.check_checkpoint(a)
+    with pytest.raises(ValueError, match="refit"):
+        cal.check_checkpoint(tmp_path / "a_offset.pt")
 
 
 def test_shipped_calibration_belongs_to_the_shipped_checkpoint():
