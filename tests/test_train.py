@@ -153,3 +153,20 @@ def test_resume_drops_a_torn_last_log_line_and_names_a_bad_one(tmp_path):
 def test_bad_overrides_name_the_field(pair, match):
     with pytest.raises(ValueError, match=match):
         T.apply_overrides(T.get_preset("tiny"), [pair])
+
+
+def test_init_from_starts_a_fine_tune_from_a_checkpoints_weights(tmp_path):
+    """`init_from`: a run starts from another run's weights (a fresh optimizer and schedule), and a
+    checkpoint of another architecture is refused with a message that names it."""
+    T.train(tiny(steps=3, seed=1), tmp_path / "base", progress=False)
+    base = torch.load(tmp_path / "base" / "last.pt", weights_only=True)["model"]
+    T.train(tiny(steps=1, lr=1e-12, init_from=str(tmp_path / "base" / "last.pt")), tmp_path / "ft", progress=False)
+    ft = torch.load(tmp_path / "ft" / "last.pt", weights_only=True)
+    assert ft["step"] == 1 and ft["train_config"]["init_from"].endswith("last.pt")
+    assert all(torch.allclose(ft["model"][k], base[k], atol=1e-6) for k in base)  # lr 1e-12: still the base weights
+    T.train(tiny(steps=1, lr=1e-12), tmp_path / "scratch", progress=False)
+    scratch = torch.load(tmp_path / "scratch" / "last.pt", weights_only=True)["model"]
+    assert not all(torch.allclose(scratch[k], base[k], atol=1e-6) for k in base)  # the seed's init differs
+    with pytest.raises(ValueError, match="init_from.*do not match"):
+        T.train(tiny(steps=1, model_overrides={"embed_dim": 48}, init_from=str(tmp_path / "base" / "last.pt")),
+                tmp_path / "bad", progress=False)

@@ -70,6 +70,9 @@ class TrainConfig:
     # Train on random history lengths: each step keeps the last h frames, h uniform in
     # [min_history, the clips' num_history] from the step's seed (0: always the full history).
     min_history: int = 0
+    # Start from these weights (a checkpoint's model, fp16 exports included) instead of the seed's random
+    # init: a fine-tune, with a fresh optimizer and schedule. A resume of the run itself ignores it.
+    init_from: str | None = None
 
     def __post_init__(self):
         for name in ("train_clips", "val_clips", "batch_size", "steps", "num_train_futures", "ckpt_every", "log_every",
@@ -454,6 +457,11 @@ def train(
         start, schedule_changes = _restore(cfg, ckpt_path, model, opt, sched, dev, extend_schedule)
     elif resume and rank == 0:
         print(f"--resume: no checkpoint at {ckpt_path}, starting from step 0", file=sys.stderr)
+    if start == 0 and cfg.init_from:
+        from vidar_world.checkpoints import load_checkpoint, load_state_into
+
+        load_state_into(model, load_checkpoint(cfg.init_from, map_location=dev)["model"],
+                        where=f"TrainConfig.init_from {cfg.init_from}")
     if not resume and rank == 0 and (ckpt_path.exists() or (out / "log.jsonl").exists()):
         # Starting over would empty log.jsonl now and overwrite last.pt at the first checkpoint.
         raise FileExistsError(f"{out} already holds a run (last.pt / log.jsonl): add --resume to continue it, "
