@@ -199,3 +199,10 @@ def test_readme_counterfactual_and_world_rows_restate_their_result_files():
     lines = [ln for ln in _script("bench_world").table(world["rows"], world["setup"]) if ln.startswith("|")]
     page = (ROOT / "docs" / "world.md").read_text(encoding="utf-8").splitlines()
     assert lines and not [ln for ln in lines if ln not in page], "docs/world.md's speed table differs from bench_world.json"
+
+
+def test_fidelity_page_fine_tune_table_is_the_ablation_scripts_output():
+    """docs/fidelity.md's fine-tune table is the one benchmarks/ablate_recipe.py wrote (finetune_current_frame.md)."""
+    rows = [ln for ln in (ROOT / "docs" / "results" / "finetune_current_frame.md").read_text().splitlines() if ln.startswith("|")]
+    page = (ROOT / "docs" / "fidelity.md").read_text(encoding="utf-8").splitlines()
+    assert len(rows) >= 5 and not [ln for ln in rows if ln not in page]
