@@ -309,7 +309,10 @@ def test_native_kernel_builds_are_kept_apart_per_cpu(monkeypatch):
     monkeypatch.setattr(precision, "cpu_info", lambda: ("Intel Xeon", "fma avx avx2 avx512f amx_bf16"))
     avx512 = fused._build_name(["-O3", "-march=native"])
     assert avx2 != avx512 and avx2.startswith("vidar_kernels_") and avx2.isidentifier()
-    assert fused._build_name(["-O3"]) == "vidar_kernels"  # a portable build can be shared
+    portable = fused._build_name(["-O3"])
+    assert portable == fused._build_name(["-O3"]) and portable not in (avx2, avx512)  # no CPU in a portable build's name
+    monkeypatch.setattr(fused, "_CSRC", fused._CSRC.parent / "elsewhere")  # another checkout: its own build
+    assert fused._build_name(["-O3"]) != portable
     monkeypatch.undo()
     name, flags = precision.cpu_info()
     assert name and (flags or not Path("/proc/cpuinfo").exists())

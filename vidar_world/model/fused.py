@@ -44,17 +44,21 @@ def _cflags() -> list[str]:
 
 
 def _build_name(flags: list[str]) -> str:
-    """The extension's name: one per CPU where it is built with -march=native. torch's build cache
-    (~/.cache/torch_extensions) is keyed by sources and flags only, and "-march=native" reads the
-    same on every machine: a home folder shared by an AVX-512 and an AVX2 host (seen here: the
-    same checkout ran on both) would load AVX-512 code on the AVX2 one and die of SIGILL."""
-    if "-march=native" not in flags:
-        return "vidar_kernels"
+    """The extension's name: one per source folder, and per CPU where it is built with -march=native.
+    torch's build cache (~/.cache/torch_extensions) is keyed by sources and flags only, and
+    "-march=native" reads the same on every machine: a home folder shared by an AVX-512 and an AVX2
+    host (seen here: the same checkout ran on both) would load AVX-512 code on the AVX2 one and die
+    of SIGILL."""
     import hashlib
 
-    from vidar_world.precision import cpu_info
+    # The source folder too: torch rebuilds whenever the sources' paths change, so two checkouts on one
+    # machine sharing a name would rebuild each other's kernels (minutes, silently) at every switch.
+    key = [str(_CSRC.resolve())]
+    if "-march=native" in flags:
+        from vidar_world.precision import cpu_info
 
-    return "vidar_kernels_" + hashlib.sha1("\n".join(cpu_info()).encode()).hexdigest()[:10]
+        key += list(cpu_info())
+    return "vidar_kernels_" + hashlib.sha1("\n".join(key).encode()).hexdigest()[:10]
 
 
 def _announce_first_build(cpp_extension, name: str) -> None:
