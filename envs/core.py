@@ -249,7 +249,7 @@ class DrivingCore:
         motion, clipped, requested = checked if checked is not None else self.check_actions(rows, actions)
         new_poses = np.stack([apply_action(self.poses[r], motion[k]) for k, r in enumerate(rows)]) if len(rows) else np.zeros((0, 4, 4))
         new_times = np.array([frame_time(self.start_times[r], self.frame0[r] + self.t[r] + 1) for r in rows])
-        frame = self.sim.advance(rows, motion, new_poses, new_times)
+        frame = self.sim.advance(rows, motion, new_poses, new_times, steps=self.t[rows] + 1)
         obs = self._observations(frame)
         rewards = np.zeros(len(rows))
         terminated = np.zeros(len(rows), bool)

@@ -171,7 +171,6 @@ class ImagineSimulator:
             raise ValueError(f"collision_threshold must lie in (0, 1), got {collision_threshold}")
         self.collision_threshold = float(collision_threshold)
         self.state = None  # BEVState [B, ...]
-        self.steps = np.zeros(self.num_envs, np.int64)  # [B] decoder steps since each row's history was encoded
 
     def prepare_history(self, clip: Clip) -> Clip:
         """Make a caller's clip fit the model: images resized to `image_size` when they differ."""
@@ -218,13 +217,14 @@ class ImagineSimulator:
     def start(self, rows, clips, worlds) -> Frame:
         rows = np.asarray(rows, dtype=np.int64)
         self._splice(rows, self._encode([history_only(c) for c in clips]))
-        self.steps[rows] = 0
         pts, val = zip(*[resample_to_rig(c.history_points[-1], c.history_valid[-1], self.rig) for c in clips])
         b = len(rows)
         return Frame(np.stack(pts), np.stack(val), np.zeros(b, bool), np.zeros(b), None)
 
     @torch.no_grad()
-    def advance(self, rows, motions, poses=None, times=None) -> Frame:
+    def advance(self, rows, motions, poses=None, times=None, *, steps) -> Frame:
+        """One decoder step of `rows`; `steps [b]`: the future step each row reaches (1 = the first after its
+        history was encoded), for a read-out whose return threshold is per step."""
         rows = np.asarray(rows, dtype=np.int64)
         b = len(rows)
         if b == 0:
@@ -241,8 +241,7 @@ class ImagineSimulator:
             idx[rows] = self.num_envs + np.arange(b)
             self.state = type(state).cat([self.state, state]).index_select(torch.as_tensor(idx, device=self.device))
         logits = self.model.occupancy(state)
-        self.steps[rows] += 1
-        points, _, valid = self.readout(logits, self.steps[rows])
+        points, _, valid = self.readout(logits, steps)
         logits = logits - occupancy_offset(self.model)  # as branch_rollout: 0 = as likely as no return
         prob = footprint_occupancy(logits, self.footprint)
         return Frame(points.cpu().numpy().astype(np.float32), valid.cpu().numpy().astype(bool),
@@ -303,7 +302,7 @@ class ImagineEnv(SharesModelInSpec, DrivingEnv, gym.Env):
     @property
     def steps_done(self) -> int:
         """Decoder steps since the history of this episode was encoded (the future step the last cloud is of)."""
-        return int(self.core.sim.steps[0])
+        return int(self.core.t[0])
 
 
 def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, lidar_to_ego=None,

@@ -148,12 +148,11 @@ def model_readout(model, directions):
     rig = rig_readout(directions, cfg.grid, cfg.ray_step, None, device, cfg.readout_window)
 
     def read(logits: torch.Tensor, steps=1):
-        if not (cfg.null_logit and isinstance(cfg.readout_null_offset, tuple)):  # the same threshold at every step
-            return rig(logits, model.readout_threshold())
         rows = np.asarray(steps, dtype=np.int64).reshape(-1)
-        if len(set(rows.tolist())) == 1:
-            return rig(logits, model.readout_threshold(int(rows[0])))
-        return rig(logits, [model.readout_threshold(int(t)) for t in rows])
+        per_step = {t: model.readout_threshold(t) for t in set(rows.tolist())}
+        if len(set(per_step.values())) == 1:  # one threshold for the whole batch (always, for a one-number offset)
+            return rig(logits, next(iter(per_step.values())))
+        return rig(logits, [per_step[t] for t in rows.tolist()])
 
     return read
 

@@ -67,7 +67,7 @@ class TruthSimulator:
         f.collision_prob[:] = 0.0
         return f
 
-    def advance(self, rows, motions, poses, times) -> Frame:
+    def advance(self, rows, motions, poses, times, steps=None) -> Frame:  # steps: the imagined sim's; the truth needs none
         return self._frame(np.asarray(rows, dtype=np.int64), poses, times)
 
 

@@ -241,7 +241,7 @@ def imagine_on_rig(model, rig, clips: list, actions, return_collisions: bool = F
     sim.start(rows, [sim.prepare_history(c) for c in clips], [None] * B)
     pts, val, col = [], [], []
     for t in range(F):
-        frame = sim.advance(rows, a[:, t])
+        frame = sim.advance(rows, a[:, t], steps=np.full(B, t + 1))
         pts.append(frame.points)
         val.append(frame.valid)
         col.append(np.asarray(frame.collision, bool))
