@@ -13,6 +13,7 @@ branches (precision / recall of `P_crash > 0.5` and of the env's present rule).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -118,12 +119,16 @@ def main(argv=None) -> int:
     ap.add_argument("--near", type=float, default=12.0, help="cells within this many metres of the LiDAR count")
     ap.add_argument("--bins", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--history", type=int, default=None,
+                    help="camera frames of history per clip (default: the env's, 2); the planners' --history")
     ap.add_argument("--save", default=None, help="write the fitted calibration JSON here")
     ap.add_argument("--out", default="out/calibration")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     args = ap.parse_args(argv)
     if args.fit_clips < 1 or args.test_clips < 1:
         ap.error("--fit-clips and --test-clips must be >= 1")
+    if args.history is not None and args.history < 1:
+        ap.error("--history must be >= 1")
     torch.set_num_threads(max(1, args.threads))
     from vidar_world.envs.core import DEFAULT_TOWN_SEEDS
     from vidar_world.policies.calibration import (auroc, binary_entropy, expected_calibration_error, fit_calibration,
@@ -134,6 +139,8 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     model = load_model(args.checkpoint)
     wc = world_config_for(args.checkpoint, model)
+    if args.history is not None:
+        wc = dataclasses.replace(wc, num_history=args.history)
     grid = model.config.grid
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -156,6 +163,7 @@ def main(argv=None) -> int:
                        + torch.tensor([r[1] for r in cal.score_only]).view(-1, 1, 1))
     sel = lambda x, t: x[:, t][:, m].numpy().ravel()
     lines = [f"Occupancy calibration of `{args.checkpoint}`: fitted on {cal.fitted_on}; measured on {args.test_clips} clips x 3 "
+             f"({wc.num_history}-frame histories) "
              f"branches (logged, steady left, steady right) of the test towns {list(DEFAULT_TOWN_SEEDS)}, cells within "
              f"{args.near:.0f} m; ECE over {args.bins} equal-width bins.", "",
              "| horizon | obstacle rate | ECE raw sigmoid(logit - null) | ECE score only | ECE calibrated | Brier calibrated |"
@@ -197,7 +205,7 @@ def main(argv=None) -> int:
               f"| env today: sigmoid(logit - null) > 0.5 on the footprint | {pr_env['precision']:.2f} | {pr_env['recall']:.2f} | {pr_env['predicted']} |",
               "", f"{time.perf_counter() - t0:.0f} s, {args.threads} torch thread(s). "
               f"Command: `python examples/calibrate_occupancy.py --checkpoint {args.checkpoint} --fit-clips {args.fit_clips} "
-              f"--test-clips {args.test_clips}`."]
+              f"--test-clips {args.test_clips}" + (f" --history {args.history}" if args.history else "") + "`."]
     md = "\n".join(lines) + "\n"
     print(md)
     (out / "calibration.md").write_text(md)

@@ -53,6 +53,8 @@ def parse_args(argv=None):
     p.add_argument("--horizon", type=int, default=4, help="T planning steps of 0.5 s")
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--elites", type=int, default=4)
+    p.add_argument("--anchor-speeds", type=float, nargs="*", default=[],
+                   help="every planner also scores its mean's path at these constant speeds (m per 0.5 s step)")
     p.add_argument("--replan-every", type=int, default=1, help="execute this many actions of each plan")
     p.add_argument("--ppo-steps", type=int, default=1024, help="PPO environment steps in imagination")
     p.add_argument("--ppo-envs", type=int, default=8)
@@ -191,7 +193,7 @@ def make_policies(names, model, args, world_config):
     grid = model.config.grid
     cost_cfg = P.CostConfig() if args.logit_threshold is None else P.CostConfig(logit_threshold=float(args.logit_threshold))
     pc = P.PlannerConfig(num_samples=args.samples, horizon=args.horizon, iterations=args.iterations,
-                         num_elites=args.elites, seed=args.seed)
+                         num_elites=args.elites, seed=args.seed, anchor_speeds=tuple(args.anchor_speeds))
     lidar_height = float(world_config.lidar.mount[2])
     out = {}
     for n in names:
@@ -317,8 +319,9 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
         lines.append(f"| {name} | {e['success']}/{e['n']} [{lo:.2f}, {hi:.2f}] | {e['own']} / {e['unavoidable']} | {m:.1f} [{plo:.1f}, {phi:.1f}] "
                      f"| {share} | {per} | {f'{plan:.2f}' if plan else '-'} |")
     notes = (f"\n{args.episodes} episodes x {args.steps} steps (0.5 s) in SynthTown-v0, env seeds {args.seed}..{args.seed + args.episodes - 1}; "
-             f"planners K={args.samples} x T={args.horizon}, {args.iterations} iterations, replan every {args.replan_every}; "
-             f"checkpoint {args.checkpoint}; imagined map from "
+             f"planners K={args.samples} x T={args.horizon}, {args.iterations} iterations, replan every {args.replan_every}"
+             + (f", speed anchors {' / '.join(f'{v:g}' for v in args.anchor_speeds)} m per step; " if args.anchor_speeds else "; ")
+             + f"checkpoint {args.checkpoint}; imagined map from "
              + {"points": "the read-out (points)", "logits": "logits", "both": "read-out or logits"}[args.imagined_source]
              + ("" if args.imagined_source == "points" else
                 f" > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}")

@@ -42,6 +42,10 @@ class PlannerConfig:
     high: tuple[float, float, float] = (7.0, float(EGO_MOTION_HIGH[1]), float(EGO_MOTION_HIGH[2]))
     include_mean: bool = True  # sample 0 is the current mean (never worse than the warm start)
     include_stop: bool = True  # sample 1 is standing still (a safe fallback when everything ahead is blocked)
+    # Further anchors: the mean's path (its dy, dyaw) driven at each of these constant speeds dx (m per step).
+    # Random samples with a 2.5 m spread rarely hold one speed for T steps, so without them a cautious
+    # cost finds "slow everywhere" and standing still, not the fastest speed whose risk it accepts.
+    anchor_speeds: tuple[float, ...] = ()
     seed: int = 0
 
     def __post_init__(self):
@@ -54,6 +58,11 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.temperature must be > 0, got {self.temperature}")
         if not 0 <= self.momentum < 1:
             raise ValueError(f"PlannerConfig.momentum must be in [0, 1), got {self.momentum}")
+        anchors = int(self.include_mean) + int(self.include_stop) + len(self.anchor_speeds)
+        if anchors > self.num_samples:
+            raise ValueError(f"PlannerConfig: {anchors} anchor sequences (mean, stop, anchor_speeds) exceed num_samples={self.num_samples}")
+        if any(not np.isfinite(v) or v < 0 for v in self.anchor_speeds):
+            raise ValueError(f"PlannerConfig.anchor_speeds must be finite speeds >= 0, got {self.anchor_speeds}")
         for name in ("init_std", "min_std", "nominal", "low", "high"):
             if len(getattr(self, name)) != 3:
                 raise ValueError(f"PlannerConfig.{name} must have 3 entries (dx, dy, dyaw), got {getattr(self, name)}")
@@ -107,6 +116,12 @@ class SamplingPlanner:
             i += 1
         if self.cfg.include_stop and i < K:
             samples[i] = self.clamp(torch.zeros(T, 3))
+            i += 1
+        for v in self.cfg.anchor_speeds:
+            row = mean.clone()
+            row[:, 0] = float(v)
+            samples[i] = self.clamp(row)
+            i += 1
         return samples
 
     def _update(self, samples, costs, mean, std):  # -> (mean, std)

@@ -106,11 +106,15 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     assert len(lines) == 8 and not missing, f"docs/fidelity.md table of {runs} differs from the evaluation files: {missing}"
 
 
-def test_planners_page_table_is_generated_from_the_planning_files():
-    """docs/planners.md's summary is `benchmarks/planning_table.py` over docs/results/planning_safety_v{2,4}.json."""
+@pytest.mark.parametrize("runs, labels", [
+    (("planning_safety_v2", "planning_safety_v4"), ("v2", "v4")),  # v3 is on fidelity.md
+    (("planning_val_v4_no_anchors", "planning_val_v4_anchors"), ("no anchors", "speed anchors")),
+])
+def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
+    """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
     pt = _script("planning_table")
-    files = [ROOT / "docs" / "results" / f"planning_safety_{v}.json" for v in ("v2", "v4")]  # v3 is on fidelity.md
-    lines = pt.table(files, ["v2", "v4"])
+    files = [ROOT / "docs" / "results" / f"{v}.json" for v in runs]
+    lines = pt.table(files, list(labels))
     page = (ROOT / "docs" / "planners.md").read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in page]
     assert not missing, f"docs/planners.md planning table differs from the result files (regenerate it): {missing}"

@@ -60,6 +60,34 @@ def test_cem_improves_on_quadratic():
     assert res.cost < 0.25 * start
 
 
+def test_speed_anchors_drive_the_mean_path_at_each_speed():
+    cfg = PlannerConfig(anchor_speeds=(0.0, 3.0, 9.0), **SMALL)
+    mean = torch.tensor([[4.0, 0.2, 0.05], [4.0, -0.1, 0.0], [5.0, 0.0, -0.02], [5.0, 0.0, 0.0]])
+    samples = CEMPlanner(cfg).sample(mean, torch.ones(4, 3))
+    assert torch.equal(samples[0], mean) and torch.equal(samples[1], torch.zeros(4, 3))  # mean, stop
+    for row, v in zip(samples[2:5], (0.0, 3.0, cfg.high[0])):  # 9 m is clamped to the top speed
+        assert torch.allclose(row[:, 0], torch.full((4,), v)) and torch.equal(row[:, 1:], mean[:, 1:])
+    with pytest.raises(ValueError, match="anchor"):
+        PlannerConfig(num_samples=4, num_elites=2, anchor_speeds=(1.0, 2.0, 3.0))
+    with pytest.raises(ValueError, match="anchor_speeds"):
+        PlannerConfig(anchor_speeds=(-1.0,))
+
+
+def test_speed_anchors_find_the_fastest_admissible_speed():
+    # a speed limit of 3.05 m per step on every step, progress rewarded: random samples around the
+    # 4 m nominal almost never keep all four steps under it, the 3 m anchor does
+    def objective(actions):
+        dx = actions[..., 0]
+        c = -dx.sum(1) + 1000.0 * (dx.amax(1) > 3.05).float()
+        return c, {"progress": dx.sum(1)}
+
+    cfg = dict(num_samples=8, horizon=4, iterations=1, num_elites=2, seed=0)
+    plain = CEMPlanner(PlannerConfig(**cfg)).plan(objective)
+    anchored = CEMPlanner(PlannerConfig(anchor_speeds=(1.5, 3.0, 4.5), **cfg)).plan(objective)
+    assert anchored.cost == pytest.approx(-12.0) and np.allclose(anchored.actions[:, 0], 3.0)
+    assert plain.cost > -6.0  # without the ladder: standing still or a slow random sequence
+
+
 def test_mppi_weights_by_hand():
     w = mppi_weights(torch.tensor([1.0, 2.0, float("inf")]), temperature=1.0)
     e = np.exp(-1.0)

@@ -119,7 +119,7 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     from vidar_world.policies.calibration import OccupancyCalibration
 
     cal_path = tmp_path / "tiny.calibration.json"
-    rc = _example("calibrate_occupancy").main(["--checkpoint", "random-tiny", "--fit-clips", "2", "--test-clips", "1",
+    rc = _example("calibrate_occupancy").main(["--checkpoint", "random-tiny", "--fit-clips", "2", "--test-clips", "1", "--history", "3",
                                                "--threads", "1", "--save", str(cal_path), "--out", str(tmp_path / "cal")])
     assert rc == 0
     cal = OccupancyCalibration.load(cal_path)
@@ -129,8 +129,9 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     assert all(0 <= r["ece"] <= 1 and 0 <= r["ece_raw"] <= 1 for r in report["horizons"])
     assert all(0.1 <= r["map_threshold"] <= 0.9 for r in report["horizons"])
     assert (tmp_path / "cal" / "reliability.png").stat().st_size > 10_000
+    assert "(3-frame histories)" in (tmp_path / "cal" / "calibration.md").read_text()
     rc = _example("mbrl_rollouts").main(["--checkpoint", "random-tiny", "--episodes", "2", "--steps", "2", "--samples", "8",
-                                         "--horizon", "2", "--elites", "2", "--small-town", "--town-seeds", "3", "--threads", "1",
+                                         "--horizon", "2", "--elites", "2", "--anchor-speeds", "2", "4", "--small-town", "--town-seeds", "3", "--threads", "1",
                                          "--calibration", str(cal_path), "--out", str(tmp_path / "mbrl"),
                                          "--policies", "lane_keeping,cem_risk,mppi_risk,cem_truth"])
     assert rc == 0
@@ -138,6 +139,7 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     for name in ("lane_keeping", "cem_risk", "mppi_risk", "cem_truth"):
         assert f"| {name} | " in md
     assert "| cem_truth | " in md and "| 100% |" in md  # cem_truth's progress is its own reference
+    assert "speed anchors 2 / 4 m per step" in md
     rows = json.loads((tmp_path / "mbrl" / "mbrl_results.json").read_text())["results"]
     assert all((r["cause"] is None) == (not r["collision"]) for rs in rows.values() for r in rs)
     rc = _example("collision_agreement").main(["--checkpoint", "random-tiny", "--calibration", str(cal_path), "--episodes", "1",
