@@ -53,8 +53,9 @@ def parse_args(argv=None):
     p.add_argument("--horizon", type=int, default=4, help="T planning steps of 0.5 s")
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--elites", type=int, default=4)
-    p.add_argument("--anchor-speeds", type=float, nargs="*", default=[],
-                   help="every planner also scores its mean's path at these constant speeds (m per 0.5 s step)")
+    p.add_argument("--anchor-speeds", type=float, nargs="*", default=[1.5, 3.0, 4.5, 6.0],
+                   help="every planner also scores its mean's path at these constant speeds (m per 0.5 s step); "
+                        "give the flag with no value for none (the tables made before 2026-12-17)")
     p.add_argument("--replan-every", type=int, default=1, help="execute this many actions of each plan")
     p.add_argument("--ppo-steps", type=int, default=1024, help="PPO environment steps in imagination")
     p.add_argument("--ppo-envs", type=int, default=8)

@@ -109,6 +109,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
 @pytest.mark.parametrize("runs, labels", [
     (("planning_safety_v2", "planning_safety_v4"), ("v2", "v4")),  # v3 is on fidelity.md
     (("planning_val_v4_no_anchors", "planning_val_v4_anchors"), ("no anchors", "speed anchors")),
+    (("planning_safety_v4", "planning_safety_v4_anchors"), ("v4", "v4 + speed anchors")),
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
@@ -165,7 +166,7 @@ def _readme_row(start: str) -> str:
 
 
 def test_readme_summary_rows_restate_their_result_files():
-    """The README's speed and planning rows quote docs/results/bench_*.json and planning_safety_v4.json."""
+    """The README's speed and planning rows quote docs/results/bench_*.json and planning_safety_v4_anchors.json."""
     bt = json.loads((ROOT / "docs" / "results" / "bench_train.json").read_text())["times"]
     mean = {k: sum(v) / len(v) for k, v in bt.items()}
     v1, auto = next(iter(mean.values())), list(mean.values())[-1]
@@ -179,7 +180,7 @@ def test_readme_summary_rows_restate_their_result_files():
             f"an imagined step costs {ratio:.2f}x a true one" in _readme_row("| Imagined env steps"))
     from vidar_world.policies.scoring import episode_summary
 
-    runs = json.loads((ROOT / "docs" / "results" / "planning_safety_v4.json").read_text())["results"]
+    runs = json.loads((ROOT / "docs" / "results" / "planning_safety_v4_anchors.json").read_text())["results"]
     s = {k: episode_summary(v) for k, v in runs.items()}
     row = _readme_row("| Planning in")
     lo, hi = sorted(round(100 * s[k]["progress"] / s["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
