@@ -120,7 +120,7 @@ def main(argv=None) -> int:
     ap.add_argument("--bins", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--history", type=int, default=None,
-                    help="camera frames of history per clip (default: the env's, 2); the planners' --history")
+                    help="camera frames of history per clip (default: the env's 2, what the planners encode)")
     ap.add_argument("--save", default=None, help="write the fitted calibration JSON here")
     ap.add_argument("--out", default="out/calibration")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
@@ -162,9 +162,8 @@ def main(argv=None) -> int:
     p0 = torch.sigmoid(torch.tensor([r[0] for r in cal.score_only]).view(-1, 1, 1) * S
                        + torch.tensor([r[1] for r in cal.score_only]).view(-1, 1, 1))
     sel = lambda x, t: x[:, t][:, m].numpy().ravel()
-    lines = [f"Occupancy calibration of `{args.checkpoint}`: fitted on {cal.fitted_on}; measured on {args.test_clips} clips x 3 "
-             f"({wc.num_history}-frame histories) "
-             f"branches (logged, steady left, steady right) of the test towns {list(DEFAULT_TOWN_SEEDS)}, cells within "
+    lines = [f"Occupancy calibration of `{args.checkpoint}` ({wc.num_history}-frame histories): fitted on {cal.fitted_on}; "
+             f"measured on {args.test_clips} clips x 3 branches (logged, steady left, steady right) of the test towns {list(DEFAULT_TOWN_SEEDS)}, cells within "
              f"{args.near:.0f} m; ECE over {args.bins} equal-width bins.", "",
              "| horizon | obstacle rate | ECE raw sigmoid(logit - null) | ECE score only | ECE calibrated | Brier calibrated |"
              " AUROC error: entropy | AUROC error: occlusion | map F1 at p > 0.5 (precision / recall) |"
