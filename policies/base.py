@@ -110,18 +110,11 @@ class SamplingPlanner:
         K, T = self.cfg.num_samples, self.cfg.horizon
         noise = torch.randn((K, T, 3), generator=self.generator)
         samples = self.clamp(mean + std * noise)
-        i = 0
-        if self.cfg.include_mean and i < K:
-            samples[i] = self.clamp(mean)
-            i += 1
-        if self.cfg.include_stop and i < K:
-            samples[i] = self.clamp(torch.zeros(T, 3))
-            i += 1
-        for v in self.cfg.anchor_speeds:
-            row = mean.clone()
-            row[:, 0] = float(v)
-            samples[i] = self.clamp(row)
-            i += 1
+        anchors = ([mean] if self.cfg.include_mean else []) + ([torch.zeros(T, 3)] if self.cfg.include_stop else [])
+        for v in self.cfg.anchor_speeds:  # the mean's path at speed v
+            anchors.append(torch.cat([torch.full((T, 1), float(v)), mean[:, 1:]], 1))
+        if anchors:  # PlannerConfig checks that they fit in K
+            samples[: len(anchors)] = self.clamp(torch.stack(anchors))
         return samples
 
     def _update(self, samples, costs, mean, std):  # -> (mean, std)
