@@ -13,7 +13,9 @@ scenes) with ego-motion actions:
 - `cem_truth`: the same planner and cost with the true simulator as its model
   (SynthTown's obstacle boxes and collision check): the upper bound;
 - `ppo_imagined`: stable-baselines3 PPO trained only in `ViDAR-Imagine-v0`
-  (vector env, one batched forward for all envs), then scored here.
+  (vector env, one batched forward for all envs), then scored here;
+- `ppo_residual`: the same PPO, but as a residual on lane keeping (policies/learned.py:
+  it scales lane keeping's speed by 0.5-1.5x and nudges its steering).
 
 An episode succeeds when it drives `--steps` steps without a true collision.
 Collisions a policy could not have avoided (a car closing from behind a standing
@@ -37,8 +39,9 @@ import numpy as np
 import torch
 
 ALL = ("straight", "left", "right", "lane_keeping", "cem_imagined", "mppi_imagined", "cem_risk", "mppi_risk", "cem_truth",
-       "ppo_imagined")
+       "ppo_imagined", "ppo_residual")
 DEFAULT = ALL
+PPO_POLICIES = ("ppo_imagined", "ppo_residual")
 
 
 def parse_args(argv=None):
@@ -219,7 +222,7 @@ def make_policies(names, model, args, world_config):
                                        n, args.replan_every)
         elif n == "cem_truth":
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), TruthObjective(grid), n, args.replan_every)
-        elif n == "ppo_imagined":
+        elif n in PPO_POLICIES:
             out[n] = None  # trained below
         else:
             raise ValueError(f"--policies: unknown policy {n!r}; known: {', '.join(ALL)}")
@@ -244,20 +247,24 @@ def load_calibration(args):
     return cal
 
 
-def train_ppo(model, args, world_config, lidar_height):
-    """PPO in imagination only: `ViDAR-Imagine-v0` vector env, sector features, default reward (progress - predicted collision)."""
+def train_ppo(model, args, world_config, lidar_height, residual: bool = False):
+    """PPO in imagination only: `ViDAR-Imagine-v0` vector env, sector features, default reward (progress - predicted collision).
+
+    `residual`: the agent's action is a residual on lane keeping (`LaneKeepingResidual`).
+    """
     import dataclasses
 
     from stable_baselines3 import PPO
 
     from vidar_world.envs.sb3 import make_sb3_vec_env
-    from vidar_world.policies.learned import SB3Policy, make_feature_vec_env
+    from vidar_world.policies.learned import LaneKeepingResidual, ResidualSB3Policy, SB3Policy, make_feature_vec_env
 
     wc = dataclasses.replace(world_config, lidar=dataclasses.replace(world_config.lidar, azimuths=args.ppo_azimuths))
     venv = make_sb3_vec_env("ViDAR-Imagine-v0", num_envs=args.ppo_envs, model=model, world_config=wc, horizon=args.steps,
                             **town_kwargs(args))
     venv.seed(args.seed + 10_000)  # training scenes: other seeds than the scored episodes
-    venv = make_feature_vec_env(venv, lidar_height)
+    res = LaneKeepingResidual(lidar_height) if residual else None
+    venv = make_feature_vec_env(venv, lidar_height, residual=res)
     n_steps = max(8, args.ppo_steps // args.ppo_envs // 2)
     agent = PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=min(64, n_steps * args.ppo_envs), n_epochs=4,
                 learning_rate=3e-4, gamma=0.95, seed=args.seed, device="cpu", verbose=0)
@@ -265,7 +272,7 @@ def train_ppo(model, args, world_config, lidar_height):
     agent.learn(total_timesteps=args.ppo_steps)
     seconds = time.perf_counter() - t0
     venv.close()
-    return SB3Policy(agent, lidar_height), seconds
+    return (ResidualSB3Policy(agent, res) if residual else SB3Policy(agent, lidar_height)), seconds
 
 
 def town_kwargs(args) -> dict:
@@ -327,8 +334,9 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
              + ("" if args.imagined_source == "points" else
                 f" > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}")
              + f"; risk planners: calibrated occupancy, CVaR at alpha {args.cvar_alpha}.")
-    if "ppo_seconds" in extra:
-        notes += f" PPO: {args.ppo_steps} imagined steps ({args.ppo_envs} envs) in {extra['ppo_seconds']:.0f} s."
+    for name in PPO_POLICIES:
+        if f"{name}_seconds" in extra:
+            notes += f" {name}: {args.ppo_steps} imagined PPO steps ({args.ppo_envs} envs) in {extra[f'{name}_seconds']:.0f} s."
     notes += f" Total {extra['total_seconds']:.0f} s, {args.threads} torch thread(s)."
     return "\n".join(lines) + "\n" + notes + "\n"
 
@@ -360,9 +368,11 @@ def main(argv=None) -> int:
     elif args.logit_threshold == "auto":
         raise ValueError("--logit-threshold auto needs --calibrate N")
     policies = make_policies(names, model, args, world_config)
-    if "ppo_imagined" in policies:
-        print(f"training PPO in imagination: {args.ppo_steps} steps on {args.ppo_envs} envs ...", flush=True)
-        policies["ppo_imagined"], extra["ppo_seconds"] = train_ppo(model, args, world_config, float(world_config.lidar.mount[2]))
+    for name in PPO_POLICIES:
+        if name in policies:
+            print(f"training {name} in imagination: {args.ppo_steps} steps on {args.ppo_envs} envs ...", flush=True)
+            policies[name], extra[f"{name}_seconds"] = train_ppo(model, args, world_config, float(world_config.lidar.mount[2]),
+                                                                 residual=name == "ppo_residual")
     results = {}
     with tqdm(total=len(policies) * args.episodes * args.steps, desc="mbrl", unit="step") as bar:
         for name, pol in policies.items():

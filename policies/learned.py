@@ -6,6 +6,13 @@ in `sectors` angular sectors around the ego, from returns in the obstacle
 height band. The same function reads imagined clouds (training, in
 `ViDAR-Imagine-v0`) and true ones (scoring, in `SynthTown-v0`), and any rig
 density, so the agent transfers without seeing a single true step.
+
+`LaneKeepingResidual` is the residual form (residual policy learning, Silver et
+al. 2018): PPO does not drive from scratch but scales lane keeping's speed and
+nudges its steering, and sees lane keeping's action beside the sectors. Its
+initial mean action is exactly lane keeping, and where lane keeping stops
+(`dx = 0`) no residual can make it go: the learned part can only trade speed
+for safety inside the scripted controller's envelope.
 """
 from __future__ import annotations
 
@@ -13,7 +20,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .base import Policy
-from .scripted import from_normalized
+from .scripted import LaneKeepingPolicy, from_normalized, to_normalized
 
 
 def sector_features(points, valid, lidar_height: float = 1.8, sectors: int = 16, max_range: float = 30.0,
@@ -45,26 +52,82 @@ def feature_space(sectors: int = 16) -> spaces.Box:
     return spaces.Box(0.0, 1.0, (sectors,), np.float32)
 
 
-def make_feature_vec_env(venv, lidar_height: float = 1.8, sectors: int = 16):
-    """Wrap a stable-baselines3 VecEnv of the driving envs so observations become `sector_features`."""
+class LaneKeepingResidual:
+    """Lane keeping plus a learned residual `r` in [-1, 1]^3 (the agent's normalised action).
+
+    `dx = base_dx * (1 + speed_scale * r0)`, `dy = base_dy + dy_scale * r1`,
+    `dyaw = base_dyaw + dyaw_scale * r2`, clipped to the ego-motion box. The
+    agent observes `[sectors]` features followed by the base action, normalised.
+    """
+
+    def __init__(self, lidar_height: float = 1.8, sectors: int = 16, speed_scale: float = 0.5,
+                 dy_scale: float = 0.25, dyaw_scale: float = 0.1):
+        if not 0.0 <= speed_scale <= 1.0:
+            raise ValueError(f"LaneKeepingResidual: speed_scale must be in [0, 1] (dx keeps its sign), got {speed_scale}")
+        self.base = LaneKeepingPolicy(lidar_height=lidar_height)
+        self.lidar_height, self.sectors = lidar_height, sectors
+        self.scale = np.array([speed_scale, dy_scale, dyaw_scale])
+
+    def space(self) -> spaces.Box:
+        return spaces.Box(-1.0, 1.0, (self.sectors + 3,), np.float32)
+
+    def base_actions(self, points, valid) -> np.ndarray:
+        """Clouds `[B, N, 3]` (or flat `[B, 3N]`), `valid [B, N]` -> lane keeping's ego-motions `[B, 3]`."""
+        p, v = np.asarray(points, np.float32), np.asarray(valid)
+        p = p.reshape(p.shape[0], -1, 3)
+        return np.stack([self.base.act({"points": p[b], "valid": v[b]}) for b in range(p.shape[0])])
+
+    def features(self, points, valid, base: np.ndarray) -> np.ndarray:
+        """`[B, sectors + 3]` float32: the sectors, then the base action normalised to [-1, 1]."""
+        f = sector_features(points, valid, self.lidar_height, self.sectors)
+        return np.concatenate([2.0 * f - 1.0, np.clip(to_normalized(base), -1, 1)], axis=1).astype(np.float32)
+
+    def combine(self, base: np.ndarray, residual: np.ndarray) -> np.ndarray:
+        """Base ego-motions `[B, 3]` and residuals `[B, 3]` (clipped to [-1, 1]) -> ego-motions `[B, 3]`."""
+        from vidar_world.geometry import EGO_MOTION_HIGH, EGO_MOTION_LOW
+
+        r = np.clip(np.asarray(residual, np.float64).reshape(base.shape), -1.0, 1.0)
+        out = base + self.scale * r
+        out[:, 0] = base[:, 0] * (1.0 + self.scale[0] * r[:, 0])
+        return np.clip(out, EGO_MOTION_LOW, EGO_MOTION_HIGH)
+
+
+def make_feature_vec_env(venv, lidar_height: float = 1.8, sectors: int = 16, residual: LaneKeepingResidual | None = None):
+    """Wrap a stable-baselines3 VecEnv of the driving envs (normalised actions) so observations become `sector_features`.
+
+    With `residual`, the agent's action is a residual on lane keeping (`LaneKeepingResidual`):
+    the wrapper computes lane keeping's action from each env's last cloud and steps the
+    combined one; observations gain the base action.
+    """
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
     class SectorFeatures(VecEnvWrapper):
         def __init__(self, env):
-            super().__init__(env, observation_space=feature_space(sectors))
+            super().__init__(env, observation_space=residual.space() if residual else feature_space(sectors))
+            self._base = None
 
-        def _f(self, obs):
-            return sector_features(obs["points"], obs["valid"], lidar_height, sectors)
+        def _f(self, obs, remember: bool = True):
+            if residual is None:
+                return sector_features(obs["points"], obs["valid"], lidar_height, sectors)
+            base = residual.base_actions(obs["points"], obs["valid"])
+            if remember:
+                self._base = base
+            return residual.features(obs["points"], obs["valid"], base)
 
         def reset(self):
             return self._f(self.venv.reset())
+
+        def step_async(self, actions):
+            if residual is not None:
+                actions = to_normalized(residual.combine(self._base, actions)).astype(np.float32)
+            self.venv.step_async(actions)
 
         def step_wait(self):
             obs, rew, done, infos = self.venv.step_wait()
             for info in infos:
                 if "terminal_observation" in info:
                     t = info["terminal_observation"]
-                    info["terminal_observation"] = self._f({k: np.asarray(t[k])[None] for k in ("points", "valid")})[0]
+                    info["terminal_observation"] = self._f({k: np.asarray(t[k])[None] for k in ("points", "valid")}, False)[0]
             return self._f(obs), rew, done, infos
 
     return SectorFeatures(venv)
@@ -82,4 +145,17 @@ class SB3Policy(Policy):
         return from_normalized(np.asarray(a).reshape(-1, 3)[0])
 
 
-__all__ = ["sector_features", "feature_space", "make_feature_vec_env", "SB3Policy"]
+class ResidualSB3Policy(Policy):
+    """A trained stable-baselines3 model acting as a residual on lane keeping (`LaneKeepingResidual`)."""
+
+    def __init__(self, model, residual: LaneKeepingResidual, name: str = "ppo_residual"):
+        self.model, self.residual, self.name = model, residual, name
+
+    def act(self, obs: dict, env=None) -> np.ndarray:
+        p, v = np.asarray(obs["points"])[None], np.asarray(obs["valid"])[None]
+        base = self.residual.base_actions(p, v)
+        a, _ = self.model.predict(self.residual.features(p, v, base), deterministic=True)
+        return self.residual.combine(base, np.asarray(a).reshape(1, 3))[0]
+
+
+__all__ = ["sector_features", "feature_space", "make_feature_vec_env", "SB3Policy", "LaneKeepingResidual", "ResidualSB3Policy"]

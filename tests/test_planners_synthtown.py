@@ -79,11 +79,12 @@ def test_mbrl_script_smoke(tmp_path):
     rc = mod.main(["--checkpoint", "random-tiny", "--episodes", "1", "--steps", "2", "--samples", "8", "--horizon", "2",
                    "--elites", "2", "--ppo-steps", "16", "--ppo-envs", "2", "--ppo-azimuths", "32", "--small-town",
                    "--town-seeds", "3", "--threads", "1", "--out", str(tmp_path), "--calibrate", "1",
-                   "--policies", "straight,lane_keeping,cem_imagined,cem_truth,ppo_imagined"])
+                   "--policies", "straight,lane_keeping,cem_imagined,cem_truth,ppo_imagined,ppo_residual"])
     assert rc == 0
     md = (tmp_path / "mbrl_table.md").read_text()
-    for name in ("straight", "lane_keeping", "cem_imagined", "cem_truth", "ppo_imagined"):
+    for name in ("straight", "lane_keeping", "cem_imagined", "cem_truth", "ppo_imagined", "ppo_residual"):
         assert f"| {name} |" in md
+    assert "ppo_residual: 16 imagined PPO steps" in md
     assert "| read-out (points) |" in md and "| true LiDAR (reference) |" in md
 
 

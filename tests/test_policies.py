@@ -170,6 +170,95 @@ def test_sector_features_by_hand():
     assert np.array_equal(flat, f)
 
 
+def _wall_ahead(distance: float, n: int = 8) -> dict:
+    """A cloud (LiDAR 1.8 m up) with `n` obstacle returns `distance` m straight ahead and one invalid point."""
+    pts = np.zeros((n + 1, 3), np.float32)
+    pts[:n, 0], pts[:n, 1], pts[:n, 2] = distance, np.linspace(-0.5, 0.5, n), -0.8
+    return {"points": pts, "valid": np.arange(n + 1) < n}
+
+
+def test_lane_keeping_residual_by_hand():
+    from vidar_world.policies.learned import LaneKeepingResidual
+
+    res = LaneKeepingResidual(lidar_height=1.8, sectors=4)
+    base = np.array([[4.0, 0.1, 0.05], [0.0, 0.0, 0.0]])
+    assert np.array_equal(res.combine(base, np.zeros((2, 3))), base)  # the initial mean action is lane keeping
+    out = res.combine(base, np.array([[1.0, -1.0, 0.5], [1.0, 0.4, 3.0]]))
+    assert np.allclose(out[0], [6.0, 0.1 - 0.25, 0.05 + 0.05])  # 1.5x speed, dy - 0.25, dyaw + 0.1 * 0.5
+    assert out[1, 0] == 0.0 and np.allclose(out[1, 1:], [0.1, 0.1])  # a stopped base stays stopped; r clipped to 1
+    obs = _wall_ahead(10.0)
+    b = res.base_actions(obs["points"][None], obs["valid"][None])
+    assert np.allclose(b[0], LaneKeepingPolicy(lidar_height=1.8).act(obs))
+    assert b[0, 0] == pytest.approx(2.0)  # stops 6 m short at 2 m per step: (10 - 6) / 2
+    f = res.features(obs["points"].reshape(1, -1), obs["valid"][None], b)
+    assert f.shape == (1, 7) and res.space().contains(f[0])
+    assert f[0, 0] == pytest.approx(2 * 10.0 / 30.0 - 1, abs=1e-4)  # sector ahead: 10 of 30 m, mapped to [-1, 1]
+    assert np.allclose(f[0, 4:], to_normalized(b[0]))
+    with pytest.raises(ValueError, match="speed_scale"):
+        LaneKeepingResidual(speed_scale=1.5)
+
+
+def test_residual_wrapper_steps_the_combined_action_and_the_policy_matches_it():
+    from gymnasium import spaces
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+    from vidar_world.policies.learned import LaneKeepingResidual, ResidualSB3Policy, make_feature_vec_env
+
+    clouds = [_wall_ahead(10.0), _wall_ahead(40.0)]
+
+    class FakeVecEnv(VecEnv):  # two envs that always see the same clouds and record the actions they get
+        def __init__(self):
+            n = len(clouds[0]["valid"])
+            obs_space = spaces.Dict({"points": spaces.Box(-100, 100, (3 * n,)), "valid": spaces.MultiBinary(n)})
+            super().__init__(2, obs_space, spaces.Box(-1, 1, (3,)))
+            self.received = []
+
+        def _obs(self):
+            return {"points": np.stack([c["points"].reshape(-1) for c in clouds]), "valid": np.stack([c["valid"] for c in clouds])}
+
+        def reset(self):
+            return self._obs()
+
+        def step_async(self, actions):
+            self.received.append(np.asarray(actions))
+
+        def step_wait(self):
+            return self._obs(), np.zeros(2, np.float32), np.zeros(2, bool), [{}, {}]
+
+        def close(self):
+            pass
+
+        def get_attr(self, *a, **k):
+            return [None, None]
+
+        set_attr = env_method = get_attr
+
+        def env_is_wrapped(self, *a, **k):
+            return [False, False]
+
+    res = LaneKeepingResidual(lidar_height=1.8)
+    fake = FakeVecEnv()
+    venv = make_feature_vec_env(fake, 1.8, residual=res)
+    obs = venv.reset()
+    assert obs.shape == (2, 19)
+    r = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], np.float32)
+    venv.step_async(r)
+    venv.step_wait()
+    base = np.stack([LaneKeepingPolicy(lidar_height=1.8).act(c) for c in clouds])
+    assert base[0, 0] == pytest.approx(2.0) and base[1, 0] == pytest.approx(4.0)
+    sent = from_normalized(fake.received[0])
+    assert np.allclose(sent[:, 0], [3.0, 2.0])  # 1.5 x 2 m and 0.5 x 4 m
+    assert np.allclose(sent[:, 1:], base[:, 1:])
+
+    class FixedAgent:
+        def predict(self, obs, deterministic=True):
+            assert deterministic and np.allclose(obs, venv._f(fake._obs(), False)[:1])
+            return r[:1], None
+
+    policy = ResidualSB3Policy(FixedAgent(), res)
+    assert np.allclose(policy.act(clouds[0]), sent[0], atol=1e-5)  # the scoring policy drives what training stepped
+
+
 def test_objective_unions_several_maps():
     from vidar_world.policies.rollouts import make_objective
 
