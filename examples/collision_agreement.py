@@ -10,6 +10,8 @@ exceeds `--threshold`, under three rules:
 - calibrated (union): the same with `1 - prod(1 - p)` over the footprint cells;
 - env today: `sigmoid(logit - null)` on the footprint, its max over the steps: with `--threshold 0.5`
   exactly `ViDAR-Imagine-v0`'s flag (its `collision_threshold`, default 0.5), at any step.
+A second table sweeps the threshold (precision / recall of each rule at 0.1 ... 0.9), so a
+threshold can be chosen on validation starts (`--seed 1000`) and read on the test ones.
 
     python examples/collision_agreement.py --episodes 16
 """
@@ -29,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from mbrl_rollouts import load_calibration, load_model, world_config_for  # noqa: E402
 
 SPEEDS = (2.5, 5.0, 7.5)  # m per 0.5 s
+SWEEP = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 YAWS = (0.0, 0.12, -0.12)  # rad per 0.5 s
 STEPS = 6
 
@@ -94,22 +97,29 @@ def main(argv=None) -> int:
              f"x {len(fan())} constant ego-motions over {STEPS * 0.5:.0f} s ({int(true.sum())} of {len(true)} branches truly collide); "
              f"checkpoint `{args.checkpoint}`, a branch predicted to collide when its crash probability > {args.threshold}.", "",
              "| rule | precision | recall | predicted | ECE of the crash probability |", "|---|---:|---:|---:|---:|"]
-    results = {}
+    results, probs = {}, {}
     for name in per[0]["rules"]:
-        prob = np.concatenate([e["rules"][name] for e in per])
+        prob = probs[name] = np.concatenate([e["rules"][name] for e in per])
         pr = precision_recall(prob > args.threshold, true)
         pr["ece"] = expected_calibration_error(prob, true, 5) if name != "env today" else float("nan")
+        pr["sweep"] = {f"{th:g}": precision_recall(prob > th, true) for th in SWEEP}
         results[name] = pr
         ece = f"{pr['ece']:.3f}" if name != "env today" else "- (a flag)"
         lines.append(f"| {name} | {pr['precision']:.2f} | {pr['recall']:.2f} | {pr['predicted']} | {ece} |")
+    lines += ["", "Precision / recall per threshold (a branch predicted to collide when its probability > threshold):", "",
+              "| threshold | " + " | ".join(results) + " |", "|---:|" + "---|" * len(results)]
+    for th in SWEEP:
+        cells = (results[n]["sweep"][f"{th:g}"] for n in results)
+        lines.append(f"| {th:g} | " + " | ".join(f"{c['precision']:.2f} / {c['recall']:.2f}" for c in cells) + " |")
     lines += ["", f"{time.perf_counter() - t0:.0f} s, {args.threads} torch thread(s). Command: "
-              f"`python examples/collision_agreement.py --checkpoint {args.checkpoint} --episodes {args.episodes}`."]
+              f"`python examples/collision_agreement.py --checkpoint {args.checkpoint} --episodes {args.episodes} --seed {args.seed}`."]
     md = "\n".join(lines) + "\n"
     print(md)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "collision_agreement.md").write_text(md)
-    (out / "collision_agreement.json").write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
+    branches = {"true": true.tolist(), **{n: p.round(4).tolist() for n, p in probs.items()}}
+    (out / "collision_agreement.json").write_text(json.dumps({"args": vars(args), "results": results, "branches": branches}, indent=1))
     return 0
 
 
