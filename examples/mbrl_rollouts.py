@@ -74,7 +74,9 @@ def parse_args(argv=None):
     p.add_argument("--calibration", default=None,
                    help="occupancy calibration JSON of the risk planners (default: the one beside the checkpoint, "
                         "<checkpoint>.calibration.json; fit one with examples/calibrate_occupancy.py)")
-    p.add_argument("--cvar-alpha", type=float, default=0.2, help="CVaR level of the risk planners' crash cost")
+    p.add_argument("--cvar-alpha", type=float, default=0.25,
+                   help="CVaR level of the risk planners' crash cost (0.25: chosen on the validation episodes, env seeds "
+                        "1000-1015; the tables made before 2026-12-17 used 0.2)")
     p.add_argument("--risk-steps", type=int, default=None,
                    help="risk planners: only the first N steps of a plan carry the CVaR charge, later ones the expected cost")
     p.add_argument("--footprint-union", action="store_true",

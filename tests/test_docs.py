@@ -166,7 +166,7 @@ def _readme_row(start: str) -> str:
 
 
 def test_readme_summary_rows_restate_their_result_files():
-    """The README's speed and planning rows quote docs/results/bench_*.json and planning_safety_v4_anchors.json."""
+    """The README's speed and planning rows quote docs/results/bench_*.json and planning_safety_v4_{anchors,alpha025}.json."""
     bt = json.loads((ROOT / "docs" / "results" / "bench_train.json").read_text())["times"]
     mean = {k: sum(v) / len(v) for k, v in bt.items()}
     v1, auto = next(iter(mean.values())), list(mean.values())[-1]
@@ -180,12 +180,16 @@ def test_readme_summary_rows_restate_their_result_files():
             f"an imagined step costs {ratio:.2f}x a true one" in _readme_row("| Imagined env steps"))
     from vidar_world.policies.scoring import episode_summary
 
-    runs = json.loads((ROOT / "docs" / "results" / "planning_safety_v4_anchors.json").read_text())["results"]
+    res = ROOT / "docs" / "results"
+    runs = json.loads((res / "planning_safety_v4_anchors.json").read_text())["results"]  # cem_imagined: no CVaR
+    runs.update(json.loads((res / "planning_safety_v4_alpha025.json").read_text())["results"])  # the CVaR default
     s = {k: episode_summary(v) for k, v in runs.items()}
     row = _readme_row("| Planning in")
     lo, hi = sorted(round(100 * s[k]["progress"] / s["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
     for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM"), ("cem_imagined", "CEM on the imagined points")):
         assert f"{name} {s[k]['success']}/16" in row, k
+    for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM")):
+        assert f"{name} {s[k]['success']}/16" in row and f"({s[k]['own']} own" in row.split(f"{name} {s[k]['success']}/16")[1][:40], k
     assert f"at {lo}-{hi}% of the true-world planner's progress" in row
 
 
