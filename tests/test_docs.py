@@ -110,6 +110,8 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v2", "planning_safety_v4"), ("v2", "v4")),  # v3 is on fidelity.md
     (("planning_val_v4_no_anchors", "planning_val_v4_anchors"), ("no anchors", "speed anchors")),
     (("planning_safety_v4", "planning_safety_v4_anchors"), ("v4", "v4 + speed anchors")),
+    (("planning_safety_v4_anchors", "planning_safety_v4_alpha025"), ("CVaR 0.2", "CVaR 0.25")),
+    (("planning_ppo16k_v4", "planning_ppo_residual16k_v4"), ("PPO", "residual PPO")),
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
@@ -191,6 +193,10 @@ def test_readme_summary_rows_restate_their_result_files():
     for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM")):
         assert f"{name} {s[k]['success']}/16" in row and f"({s[k]['own']} own" in row.split(f"{name} {s[k]['success']}/16")[1][:40], k
     assert f"at {lo}-{hi}% of the true-world planner's progress" in row
+    ppo = {k: episode_summary(v) for k, v in json.loads((res / "planning_ppo_residual16k_v4.json").read_text())["results"].items()}
+    r, lk = ppo["ppo_residual"], ppo["lane_keeping"]
+    assert (f"residual on lane keeping {r['success']}/16 ({r['own']} own, {r['unavoidable']} unavoidable) at "
+            f"{r['progress']:.1f} m against lane keeping's {lk['progress']:.1f} m") in row
 
 
 def test_readme_counterfactual_and_world_rows_restate_their_result_files():
