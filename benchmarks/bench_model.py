@@ -73,7 +73,7 @@ def _timeit(fn, repeats):
 
 def phase(name: str, args) -> dict:
     torch = _setup(args.threads)
-    from vidar_world.model import ViDAR, preset
+    from vidar_world.model import ViDAR
     from vidar_world.model.synthetic import synthetic_batch
 
     if name in ("matmul", "matmul_bf16"):
@@ -83,7 +83,7 @@ def phase(name: str, args) -> dict:
         r = _timeit(lambda: a @ b, 20)
         return {"flops_per_s": 2 * n ** 3 / r["cpu_s"]}
     torch.manual_seed(0)
-    cfg = preset(args.config)
+    cfg = model_config(args)
     model = ViDAR(cfg)
     if name == "params":
         return {"params": sum(p.numel() for p in model.parameters())}
@@ -139,6 +139,16 @@ def phase(name: str, args) -> dict:
     return r
 
 
+def model_config(args):
+    """The preset of `--config`, with `--bev-size` cells per side over the same volume if given."""
+    import dataclasses
+
+    from vidar_world.model import preset
+
+    cfg = preset(args.config)
+    return dataclasses.replace(cfg, grid=dataclasses.replace(cfg.grid, bev_size=args.bev_size)) if args.bev_size else cfg
+
+
 def seed_for(torch, s, T=3):
     for seed in range(100):
         if int(torch.randint(T, (1,), generator=torch.Generator().manual_seed(seed))) + 1 == s:
@@ -184,6 +194,8 @@ def markdown(res: dict, rows) -> list[str]:
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="cpu", help="ModelConfig preset: tiny | cpu | gpu")
+    ap.add_argument("--bev-size", type=int, default=None,
+                    help="BEV cells per side over the preset's volume (e.g. 128: the cost of a finer grid)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--train-batch", type=int, default=2, help="the shipped recipe trains at batch 2")
@@ -207,7 +219,9 @@ def main():
     res = {n: run_phase(n, argv) for n in names}
     peak = res["matmul"]["flops_per_s"]
     B = args.large_batch
-    print(f"ViDAR benchmark: config={args.config}, threads={args.threads}, {os.cpu_count()} CPUs visible")
+    grid = model_config(args).grid
+    print(f"ViDAR benchmark: config={args.config}, BEV {grid.bev_size}^2 cells of {grid.cell_xy:.2f} m, "
+          f"threads={args.threads}, {os.cpu_count()} CPUs visible")
     from vidar_world.precision import precision_name, resolve_precision
 
     bf16_peak = res["matmul_bf16"]["flops_per_s"]

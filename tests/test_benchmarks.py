@@ -1,0 +1,27 @@
+"""The benchmark scripts' own logic (their timings are not asserted: speed is measured, not tested)."""
+import argparse
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_bench_model_bev_size_refines_the_grid_over_the_same_volume():
+    from vidar_world.model import preset
+
+    mc = _script("bench_model").model_config
+    base = preset("cpu")
+    assert mc(argparse.Namespace(config="cpu", bev_size=None)) == base
+    fine = mc(argparse.Namespace(config="cpu", bev_size=2 * base.grid.bev_size))
+    assert fine.grid.bev_size == 2 * base.grid.bev_size
+    assert fine.grid.cell_xy == pytest.approx(base.grid.cell_xy / 2) and fine.grid.xy_range == base.grid.xy_range
+    assert fine.grid.z_bins == base.grid.z_bins and fine.embed_dim == base.embed_dim  # only the grid changes
