@@ -179,14 +179,16 @@ def markdown(res: dict, rows) -> list[str]:
     """The Markdown table of the timed phases `rows` [(key, label)] (docs/performance.md holds it, generated
     from the `--json` file: tests/test_docs.py). FLOP/s per CPU second, against the measured matmul peaks."""
     fp32, bf16 = res["matmul"]["flops_per_s"], res["matmul_bf16"]["flops_per_s"]
-    out = [f"| phase | cpu s | GFLOP | GFLOP/s | of fp32 peak ({fp32 / 1e9:.0f}) | of bf16 peak ({bf16 / 1e9:.0f}) |",
+    native_bf16 = bf16 > fp32  # without AMX / AVX512-BF16, bf16 matmuls are emulated and no peak to compare with
+    out = [f"| phase | cpu s | GFLOP | GFLOP/s | of fp32 peak ({fp32 / 1e9:.0f}) | of bf16 peak "
+           f"({f'{bf16 / 1e9:.0f}' if native_bf16 else f'none: emulated, {bf16 / 1e9:.1f}'}) |",
            "|---|---:|---:|---:|---:|---:|"]
     for key, label in rows:
         r = res[key]
         gf = r.get("flops", 0) / 1e9
         rate = gf / r["cpu_s"] if r["cpu_s"] > 0 else 0.0
-        cells = (f"{gf:.2f} | {rate:.1f} | {rate * 1e9 / fp32:.1%} | {rate * 1e9 / bf16:.1%}" if gf > 0
-                 else "- | - | - | -")
+        of_bf16 = f"{rate * 1e9 / bf16:.1%}" if native_bf16 else "-"
+        cells = f"{gf:.2f} | {rate:.1f} | {rate * 1e9 / fp32:.1%} | {of_bf16}" if gf > 0 else "- | - | - | -"
         out.append(f"| {label} | {r['cpu_s']:.3f} | {cells} |")
     return out
 

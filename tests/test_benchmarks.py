@@ -25,3 +25,12 @@ def test_bench_model_bev_size_refines_the_grid_over_the_same_volume():
     assert fine.grid.bev_size == 2 * base.grid.bev_size
     assert fine.grid.cell_xy == pytest.approx(base.grid.cell_xy / 2) and fine.grid.xy_range == base.grid.xy_range
     assert fine.grid.z_bins == base.grid.z_bins and fine.embed_dim == base.embed_dim  # only the grid changes
+
+
+def test_bench_model_table_has_no_bf16_share_without_native_bf16():
+    md = _script("bench_model").markdown
+    phases = {"matmul": {"flops_per_s": 72e9}, "step": {"cpu_s": 0.05, "flops": 0.9e9}}
+    emulated = md({**phases, "matmul_bf16": {"flops_per_s": 0.9e9}}, [("step", "decoder step")])
+    assert "none: emulated, 0.9" in emulated[0] and emulated[2] == "| decoder step | 0.050 | 0.90 | 18.0 | 25.0% | - |"
+    native = md({**phases, "matmul_bf16": {"flops_per_s": 360e9}}, [("step", "decoder step")])
+    assert "of bf16 peak (360)" in native[0] and native[2].endswith("| 25.0% | 5.0% |")

@@ -138,6 +138,7 @@ def _script(name: str):
     ("bench_model", lambda m, d: m.markdown(d["phases"], d["rows"]), "bench_model"),
     ("bench_train_vs_commit", lambda m, d: m.table(d["times"], d["rounds"] * d["steps"]), "bench_train_amd"),
     ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_amd"),
+    ("bench_model", lambda m, d: m.markdown(d["phases"], d["rows"]), "bench_model_amd"),
 ])
 def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, render, result):
     """docs/performance.md's timing tables are the benchmarks' own tables over docs/results/bench_*.json."""
@@ -147,6 +148,14 @@ def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, r
     page = (ROOT / "docs" / "performance.md").read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in page]
     assert lines and not missing, f"docs/performance.md differs from docs/results/{short}.json (regenerate it): {missing}"
+
+
+def test_fidelity_page_128_table_is_the_benchmark_file():
+    """docs/fidelity.md's 128^2 cost table is bench_model's table over docs/results/bench_model_amd_bev128.json."""
+    d = json.loads((ROOT / "docs" / "results" / "bench_model_amd_bev128.json").read_text())
+    lines = ["  " + ln for ln in _script("bench_model").markdown(d["phases"], d["rows"])]
+    page = (ROOT / "docs" / "fidelity.md").read_text(encoding="utf-8").splitlines()
+    assert "--bev-size 128" in d["command"] and not [ln for ln in lines if ln not in page]
 
 
 def test_training_page_v1_tables_are_the_evaluate_tables_of_its_json():
