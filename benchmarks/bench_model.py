@@ -81,7 +81,9 @@ def phase(name: str, args) -> dict:
         dt = torch.bfloat16 if name == "matmul_bf16" else torch.float32
         a, b = torch.randn(n, n, dtype=dt), torch.randn(n, n, dtype=dt)
         r = _timeit(lambda: a @ b, 20)
-        return {"flops_per_s": 2 * n ** 3 / r["cpu_s"]}
+        from vidar_world.precision import cpu_has_fast_bf16
+
+        return {"flops_per_s": 2 * n ** 3 / r["cpu_s"], **({"native": cpu_has_fast_bf16()} if name == "matmul_bf16" else {})}
     torch.manual_seed(0)
     cfg = model_config(args)
     model = ViDAR(cfg)
@@ -179,7 +181,8 @@ def markdown(res: dict, rows) -> list[str]:
     """The Markdown table of the timed phases `rows` [(key, label)] (docs/performance.md holds it, generated
     from the `--json` file: tests/test_docs.py). FLOP/s per CPU second, against the measured matmul peaks."""
     fp32, bf16 = res["matmul"]["flops_per_s"], res["matmul_bf16"]["flops_per_s"]
-    native_bf16 = bf16 > fp32  # without AMX / AVX512-BF16, bf16 matmuls are emulated and no peak to compare with
+    # without AMX / AVX512-BF16, bf16 matmuls are emulated: no peak to compare with (files before 2026-12-17: by speed)
+    native_bf16 = res["matmul_bf16"].get("native", bf16 > fp32)
     out = [f"| phase | cpu s | GFLOP | GFLOP/s | of fp32 peak ({fp32 / 1e9:.0f}) | of bf16 peak "
            f"({f'{bf16 / 1e9:.0f}' if native_bf16 else f'none: emulated, {bf16 / 1e9:.1f}'}) |",
            "|---|---:|---:|---:|---:|---:|"]

@@ -118,7 +118,7 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "collision_agreement.md").write_text(md)
-    branches = {"true": true.tolist(), **{n: p.round(4).tolist() for n, p in probs.items()}}
+    branches = {"true": true.tolist(), **{n: p.tolist() for n, p in probs.items()}}  # unrounded: the sweep recounts exactly
     (out / "collision_agreement.json").write_text(json.dumps({"args": vars(args), "results": results, "branches": branches}, indent=1))
     return 0
 

@@ -9,10 +9,11 @@ density, so the agent transfers without seeing a single true step.
 
 `LaneKeepingResidual` is the residual form (residual policy learning, Silver et
 al. 2018): PPO does not drive from scratch but scales lane keeping's speed and
-nudges its steering, and sees lane keeping's action beside the sectors. Its
-initial mean action is exactly lane keeping, and where lane keeping stops
-(`dx = 0`) no residual can make it go: the learned part can only trade speed
-for safety inside the scripted controller's envelope.
+nudges its steering, and sees lane keeping's action beside the sectors. A zero
+residual is lane keeping (stable-baselines3 starts its action head near zero,
+gain 0.01), the speed can change by at most half either way, and where lane
+keeping stops (`dx = 0`) no residual can make it go forward (the lateral and
+yaw nudges remain).
 """
 from __future__ import annotations
 
@@ -101,6 +102,14 @@ def make_feature_vec_env(venv, lidar_height: float = 1.8, sectors: int = 16, res
     """
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
+    if residual is not None:
+        a = venv.action_space
+        if not (isinstance(a, spaces.Box) and a.shape == (3,) and np.all(a.low == -1) and np.all(a.high == 1)):
+            raise ValueError(f"make_feature_vec_env: the residual steps normalised actions Box(-1, 1, (3,)), the env has {a}")
+        if (residual.lidar_height, residual.sectors) != (lidar_height, sectors):
+            raise ValueError(f"make_feature_vec_env: lidar_height / sectors {lidar_height} / {sectors} differ from the "
+                             f"residual's {residual.lidar_height} / {residual.sectors}")
+
     class SectorFeatures(VecEnvWrapper):
         def __init__(self, env):
             super().__init__(env, observation_space=residual.space() if residual else feature_space(sectors))
@@ -119,6 +128,8 @@ def make_feature_vec_env(venv, lidar_height: float = 1.8, sectors: int = 16, res
 
         def step_async(self, actions):
             if residual is not None:
+                if self._base is None:
+                    raise RuntimeError("make_feature_vec_env: step_async() before reset()")
                 actions = to_normalized(residual.combine(self._base, actions)).astype(np.float32)
             self.venv.step_async(actions)
 

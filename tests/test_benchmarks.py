@@ -30,7 +30,10 @@ def test_bench_model_bev_size_refines_the_grid_over_the_same_volume():
 def test_bench_model_table_has_no_bf16_share_without_native_bf16():
     md = _script("bench_model").markdown
     phases = {"matmul": {"flops_per_s": 72e9}, "step": {"cpu_s": 0.05, "flops": 0.9e9}}
-    emulated = md({**phases, "matmul_bf16": {"flops_per_s": 0.9e9}}, [("step", "decoder step")])
+    emulated = md({**phases, "matmul_bf16": {"flops_per_s": 0.9e9, "native": False}}, [("step", "decoder step")])
     assert "none: emulated, 0.9" in emulated[0] and emulated[2] == "| decoder step | 0.050 | 0.90 | 18.0 | 25.0% | - |"
-    native = md({**phases, "matmul_bf16": {"flops_per_s": 360e9}}, [("step", "decoder step")])
+    native = md({**phases, "matmul_bf16": {"flops_per_s": 360e9, "native": True}}, [("step", "decoder step")])
     assert "of bf16 peak (360)" in native[0] and native[2].endswith("| 25.0% | 5.0% |")
+    slow_native = md({**phases, "matmul_bf16": {"flops_per_s": 50e9, "native": True}}, [("step", "decoder step")])
+    assert "of bf16 peak (50)" in slow_native[0]  # the CPU's flag decides, not the speed
+    assert "none: emulated" in md({**phases, "matmul_bf16": {"flops_per_s": 0.9e9}}, [("step", "s")])[0]  # older files

@@ -182,10 +182,10 @@ def test_lane_keeping_residual_by_hand():
 
     res = LaneKeepingResidual(lidar_height=1.8, sectors=4)
     base = np.array([[4.0, 0.1, 0.05], [0.0, 0.0, 0.0]])
-    assert np.array_equal(res.combine(base, np.zeros((2, 3))), base)  # the initial mean action is lane keeping
+    assert np.array_equal(res.combine(base, np.zeros((2, 3))), base)  # a zero residual is lane keeping
     out = res.combine(base, np.array([[1.0, -1.0, 0.5], [1.0, 0.4, 3.0]]))
     assert np.allclose(out[0], [6.0, 0.1 - 0.25, 0.05 + 0.05])  # 1.5x speed, dy - 0.25, dyaw + 0.1 * 0.5
-    assert out[1, 0] == 0.0 and np.allclose(out[1, 1:], [0.1, 0.1])  # a stopped base stays stopped; r clipped to 1
+    assert out[1, 0] == 0.0 and np.allclose(out[1, 1:], [0.1, 0.1])  # a stopped base does not go forward (nudges remain); r clipped to 1
     obs = _wall_ahead(10.0)
     b = res.base_actions(obs["points"][None], obs["valid"][None])
     assert np.allclose(b[0], LaneKeepingPolicy(lidar_height=1.8).act(obs))
@@ -204,26 +204,27 @@ def test_residual_wrapper_steps_the_combined_action_and_the_policy_matches_it():
 
     from vidar_world.policies.learned import LaneKeepingResidual, ResidualSB3Policy, make_feature_vec_env
 
-    clouds = [_wall_ahead(10.0), _wall_ahead(40.0)]
+    flat = lambda cs: {"points": np.stack([c["points"].reshape(-1) for c in cs]), "valid": np.stack([c["valid"] for c in cs])}
+    # walls ahead (m) -> lane keeping's dx: 10 -> 2, 40 -> 4, 16 -> 4, 12 -> 3, 7 -> 0.5 (stops 6 m short, 4 m top speed)
+    frames = [[_wall_ahead(10.0), _wall_ahead(40.0)], [_wall_ahead(16.0), _wall_ahead(12.0)]]
+    terminal = _wall_ahead(7.0)  # env 0's last cloud before the same-step auto-reset to frames[1][0]
 
-    class FakeVecEnv(VecEnv):  # two envs that always see the same clouds and record the actions they get
+    class FakeVecEnv(VecEnv):  # two envs: reset -> frames[0]; the first step ends env 0's episode (SB3 autoreset)
         def __init__(self):
-            n = len(clouds[0]["valid"])
+            n = len(terminal["valid"])
             obs_space = spaces.Dict({"points": spaces.Box(-100, 100, (3 * n,)), "valid": spaces.MultiBinary(n)})
             super().__init__(2, obs_space, spaces.Box(-1, 1, (3,)))
             self.received = []
 
-        def _obs(self):
-            return {"points": np.stack([c["points"].reshape(-1) for c in clouds]), "valid": np.stack([c["valid"] for c in clouds])}
-
         def reset(self):
-            return self._obs()
+            return flat(frames[0])
 
         def step_async(self, actions):
             self.received.append(np.asarray(actions))
 
         def step_wait(self):
-            return self._obs(), np.zeros(2, np.float32), np.zeros(2, bool), [{}, {}]
+            infos = [{"terminal_observation": {k: v[0] for k, v in flat([terminal]).items()}}, {}]
+            return flat(frames[1]), np.zeros(2, np.float32), np.array([True, False]), infos
 
         def close(self):
             pass
@@ -237,26 +238,37 @@ def test_residual_wrapper_steps_the_combined_action_and_the_policy_matches_it():
             return [False, False]
 
     res = LaneKeepingResidual(lidar_height=1.8)
+    lk = lambda c: LaneKeepingPolicy(lidar_height=1.8).act(c)
     fake = FakeVecEnv()
     venv = make_feature_vec_env(fake, 1.8, residual=res)
-    obs = venv.reset()
-    assert obs.shape == (2, 19)
+    with pytest.raises(RuntimeError, match="before reset"):
+        venv.step_async(np.zeros((2, 3), np.float32))
+    assert venv.reset().shape == (2, 19)
     r = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]], np.float32)
     venv.step_async(r)
-    venv.step_wait()
-    base = np.stack([LaneKeepingPolicy(lidar_height=1.8).act(c) for c in clouds])
-    assert base[0, 0] == pytest.approx(2.0) and base[1, 0] == pytest.approx(4.0)
+    obs, _, done, infos = venv.step_wait()
     sent = from_normalized(fake.received[0])
-    assert np.allclose(sent[:, 0], [3.0, 2.0])  # 1.5 x 2 m and 0.5 x 4 m
-    assert np.allclose(sent[:, 1:], base[:, 1:])
+    assert np.allclose(sent[:, 0], [3.0, 2.0])  # 1.5 x 2 m and 0.5 x 4 m, the reset clouds' lane keeping
+    assert np.allclose(sent[:, 1:], np.stack([lk(c) for c in frames[0]])[:, 1:])
+    base_term = np.array([lk(terminal)])
+    assert base_term[0, 0] == pytest.approx(0.5)
+    assert np.allclose(infos[0]["terminal_observation"], res.features(terminal["points"][None], terminal["valid"][None], base_term)[0])
+    venv.step_async(r)  # the next action acts on the auto-reset cloud, not on the terminal one nor the last step's
+    assert np.allclose(from_normalized(fake.received[1])[:, 0], [6.0, 1.5])  # 1.5 x 4 m and 0.5 x 3 m
 
     class FixedAgent:
-        def predict(self, obs, deterministic=True):
-            assert deterministic and np.allclose(obs, venv._f(fake._obs(), False)[:1])
+        def predict(self, features, deterministic=True):
+            assert deterministic and np.allclose(features, obs[:1])
             return r[:1], None
 
     policy = ResidualSB3Policy(FixedAgent(), res)
-    assert np.allclose(policy.act(clouds[0]), sent[0], atol=1e-5)  # the scoring policy drives what training stepped
+    assert np.allclose(policy.act(frames[1][0]), from_normalized(fake.received[1])[0], atol=1e-5)  # scoring = training
+    with pytest.raises(ValueError, match="normalised actions"):
+        fake.action_space = spaces.Box(-2, 10, (3,))
+        make_feature_vec_env(fake, 1.8, residual=res)
+    with pytest.raises(ValueError, match="sectors"):
+        fake.action_space = spaces.Box(-1, 1, (3,))
+        make_feature_vec_env(fake, 1.8, sectors=8, residual=res)
 
 
 def test_objective_unions_several_maps():
