@@ -88,8 +88,8 @@ class LaneKeepingResidual:
         from vidar_world.geometry import EGO_MOTION_HIGH, EGO_MOTION_LOW
 
         r = np.clip(np.asarray(residual, np.float64).reshape(base.shape), -1.0, 1.0)
-        out = base + self.scale * r
-        out[:, 0] = base[:, 0] * (1.0 + self.scale[0] * r[:, 0])
+        out = base + self.scale * r  # steering: added
+        out[:, 0] = base[:, 0] * (1.0 + self.scale[0] * r[:, 0])  # speed: scaled, so a stopped base stays at dx = 0
         return np.clip(out, EGO_MOTION_LOW, EGO_MOTION_HIGH)
 
 
