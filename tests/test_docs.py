@@ -112,6 +112,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v4", "planning_safety_v4_anchors"), ("v4", "v4 + speed anchors")),
     (("planning_safety_v4_anchors", "planning_safety_v4_alpha025"), ("CVaR 0.2", "CVaR 0.25")),
     (("planning_ppo16k_v4", "planning_ppo_residual16k_v4"), ("PPO", "residual PPO")),
+    (("planning_val_v4_mppi_alpha02", "planning_val_v4_mppi_alpha025"), ("MPPI, CVaR 0.2", "MPPI, CVaR 0.25")),
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
