@@ -83,6 +83,11 @@ class LaneKeepingResidual:
         f = sector_features(points, valid, self.lidar_height, self.sectors)
         return np.concatenate([2.0 * f - 1.0, np.clip(to_normalized(base), -1, 1)], axis=1).astype(np.float32)
 
+    def observe(self, points, valid) -> tuple[np.ndarray, np.ndarray]:
+        """Clouds -> `(base [B, 3], features [B, sectors + 3])`: what the agent sees and what its action modulates."""
+        base = self.base_actions(points, valid)
+        return base, self.features(points, valid, base)
+
     def combine(self, base: np.ndarray, residual: np.ndarray) -> np.ndarray:
         """Base ego-motions `[B, 3]` and residuals `[B, 3]` (clipped to [-1, 1]) -> ego-motions `[B, 3]`."""
         from vidar_world.geometry import EGO_MOTION_HIGH, EGO_MOTION_LOW
@@ -118,10 +123,10 @@ def make_feature_vec_env(venv, lidar_height: float = 1.8, sectors: int = 16, res
         def _f(self, obs, remember: bool = True):
             if residual is None:
                 return sector_features(obs["points"], obs["valid"], lidar_height, sectors)
-            base = residual.base_actions(obs["points"], obs["valid"])
+            base, features = residual.observe(obs["points"], obs["valid"])
             if remember:
                 self._base = base
-            return residual.features(obs["points"], obs["valid"], base)
+            return features
 
         def reset(self):
             return self._f(self.venv.reset())
@@ -163,9 +168,8 @@ class ResidualSB3Policy(Policy):
         self.model, self.residual, self.name = model, residual, name
 
     def act(self, obs: dict, env=None) -> np.ndarray:
-        p, v = np.asarray(obs["points"])[None], np.asarray(obs["valid"])[None]
-        base = self.residual.base_actions(p, v)
-        a, _ = self.model.predict(self.residual.features(p, v, base), deterministic=True)
+        base, features = self.residual.observe(np.asarray(obs["points"])[None], np.asarray(obs["valid"])[None])
+        a, _ = self.model.predict(features, deterministic=True)
         return self.residual.combine(base, np.asarray(a).reshape(1, 3))[0]
 
 

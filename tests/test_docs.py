@@ -199,9 +199,10 @@ def test_readme_summary_rows_restate_their_result_files():
     row = _readme_row("| Planning in")
     lo, hi = sorted(round(100 * s[k]["progress"] / s["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
     for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM"), ("cem_imagined", "CEM on the imagined points")):
-        assert f"{name} {s[k]['success']}/16" in row, k
-    for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM")):
-        assert f"{name} {s[k]['success']}/16" in row and f"({s[k]['own']} own" in row.split(f"{name} {s[k]['success']}/16")[1][:40], k
+        head = f"{name} {s[k]['success']}/16"
+        assert head in row, k
+        if k != "cem_imagined":  # the risk planners' own collisions follow their success
+            assert f"({s[k]['own']} own" in row.split(head)[1][:40], k
     assert f"at {lo}-{hi}% of the true-world planner's progress" in row
     ppo = {k: episode_summary(v) for k, v in json.loads((res / "planning_ppo_residual16k_v4.json").read_text())["results"].items()}
     r, lk = ppo["ppo_residual"], ppo["lane_keeping"]
