@@ -178,3 +178,38 @@ def test_export_sets_read_out_keys_only(tmp_path, capsys):
     d = ck.load_model(tmp_path / "d.pt")
     assert d.config.readout_null_offset == (-1.0, -0.75, -0.5)
     assert d.readout_threshold(2) == pytest.approx(float(model.null.detach()) - 0.75, abs=1e-3)
+
+
+def test_keep_decoder_layers_runs_the_kept_layers_in_order(tmp_path, capsys):
+    """`keep-decoder-layers SRC DST --keep 2 0` gives a 2-layer decoder whose step is the source's layer 2
+    then its layer 0 (run by hand below), with every other weight unchanged; bad layer lists are refused."""
+    from vidar_world.model import ViDAR, preset
+
+    torch.manual_seed(0)
+    src_model = ViDAR(preset("tiny", decoder_layers=3, decoder_residual=True)).eval()
+    src = ck.save_checkpoint(tmp_path / "src.pt", model=src_model, model_config=src_model.config, step=5)
+    assert ck._main(["keep-decoder-layers", str(src), str(tmp_path / "cut.pt"), "--keep", "2", "0"]) == 0
+    cut = ck.load_model(tmp_path / "cut.pt")
+    assert cut.config == dataclasses.replace(src_model.config, decoder_layers=2)
+    own = src_model.state_dict()
+    assert all(torch.equal(v, own[k]) for k, v in cut.state_dict().items() if not k.startswith("decoder.layers."))
+
+    dec = src_model.decoder
+    S, C = dec.cfg.grid.bev_size, dec.cfg.embed_dim
+    prev, action = torch.randn(1, C, S, S), torch.tensor([[1.0, 0.1, 0.05]])
+    lidar_to_ego = torch.eye(4)[None]
+    layers = dec.layers
+    with torch.no_grad():
+        dec.layers = torch.nn.ModuleList([layers[2], layers[0]])  # the same maths, by hand
+        want = dec(prev, action, lidar_to_ego)
+        dec.layers = layers
+        got = cut.decoder(prev, action, lidar_to_ego)
+        full = dec(prev, action, lidar_to_ego)
+    torch.testing.assert_close(got, want)
+    assert not torch.allclose(got, full, atol=1e-4)  # dropping a layer changes the step
+
+    for keep in (["3"], ["1", "1"]):
+        assert ck._main(["keep-decoder-layers", str(src), str(tmp_path / "bad.pt"), "--keep", *keep]) == 2
+        assert "distinct layers of the 3" in capsys.readouterr().err and not (tmp_path / "bad.pt").exists()
+    with pytest.raises(ValueError, match="same file"):
+        ck.keep_decoder_layers(src, src, [0])

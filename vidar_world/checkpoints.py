@@ -277,6 +277,45 @@ def export_weights(src, dst, half: bool = True, readout: dict | None = None) -> 
     )
 
 
+def keep_decoder_layers(src, dst, keep: list[int], half: bool = False) -> Path:
+    """Write a copy of checkpoint `src` whose Future Decoder keeps only layers `keep` (in that order).
+
+    The starting point of a lighter decoder: layer `keep[i]` of `src` becomes layer `i`, the model
+    config gets `decoder_layers=len(keep)`, every other weight is kept; fine-tune it with
+    `TrainConfig.init_from` and `model_overrides={"decoder_layers": len(keep)}` (docs/fidelity.md).
+    Without fine-tuning the shortened decoder is not a good model: its later layers were trained on
+    the dropped layers' output.
+    """
+    src, dst = Path(src), Path(dst)
+    if _same_file(src, dst):
+        raise ValueError(f"keep_decoder_layers: {dst} is the same file as {src}; write to another file")
+    ckpt = load_checkpoint(src)
+    n = ckpt["model_config"].decoder_layers
+    keep = [int(k) for k in keep]
+    if not keep or len(set(keep)) != len(keep) or not all(0 <= k < n for k in keep):
+        raise ValueError(f"keep_decoder_layers: keep must name distinct layers of the {n} in {src} "
+                         f"(0 to {n - 1}), got {keep}")
+    prefix = "decoder.layers."
+    state = {}
+    for name, value in ckpt["model"].items():
+        if not name.startswith(prefix):
+            state[name] = value
+            continue
+        layer, rest = name[len(prefix):].split(".", 1)
+        if int(layer) in keep:
+            state[f"{prefix}{keep.index(int(layer))}.{rest}"] = value
+    return save_checkpoint(
+        dst,
+        model=state,
+        model_config=dataclasses.replace(ckpt["model_config"], decoder_layers=len(keep)),
+        step=ckpt["step"],
+        train_config=ckpt.get("train_config"),
+        rng=False,
+        extra={"decoder_layers_kept_from": f"{src}: layers {keep} of {n}"},
+        half=half,
+    )
+
+
 def _number_or_null(text: str):
     """A --readout value: JSON (`-0.5`, `2`, `null`), else a float (`nan` reaches ModelConfig's check)."""
     try:
@@ -286,7 +325,19 @@ def _number_or_null(text: str):
 
 
 def _main(argv: list[str]) -> int:
-    usage = "usage: python -m vidar_world.checkpoints export SRC.pt DST.pt [--readout KEY=VALUE ...]"
+    usage = ("usage: python -m vidar_world.checkpoints export SRC.pt DST.pt [--readout KEY=VALUE ...]\n"
+             "       python -m vidar_world.checkpoints keep-decoder-layers SRC.pt DST.pt --keep I [J ...]")
+    if argv[:1] == ["keep-decoder-layers"]:
+        if len(argv) < 5 or argv[3] != "--keep":
+            print(usage, file=sys.stderr)
+            return 2
+        try:
+            out = keep_decoder_layers(argv[1], argv[2], [int(k) for k in argv[4:]])
+        except (ValueError, FileNotFoundError) as e:
+            print(f"vidar_world.checkpoints: error: {e}", file=sys.stderr)
+            return 2
+        print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
+        return 0
     if len(argv) < 3 or argv[0] != "export" or (len(argv) > 3 and argv[3] != "--readout"):
         print(usage, file=sys.stderr)
         return 2
