@@ -88,6 +88,29 @@ def bench_vector(env_id, n, steps, seed=0, **kwargs):
             "reset_ms_per_env": 1000 * t_reset / n}
 
 
+def load_bench_model(name: str, device: str):
+    """`(label, model)` for a `--model` value, timed (`timed_model`) and in eval mode."""
+    import vidar_world
+    from vidar_world.model import ViDAR, preset
+
+    label = name
+    if name == "shipped":
+        from vidar_world.checkpoints import DEFAULT_CHECKPOINT
+
+        if DEFAULT_CHECKPOINT.is_file():
+            model = vidar_world.load_pretrained(device=device)
+        else:
+            model, label = ViDAR(preset("cpu")), "cpu preset, random weights (no shipped checkpoint yet)"
+    elif name in ("cpu", "tiny", "gpu"):
+        torch.manual_seed(0)
+        model, label = ViDAR(preset(name)), f"{name} preset, random weights"
+    else:
+        from vidar_world.checkpoints import load_model
+
+        model = load_model(name)
+    return label, timed_model(model.to(device).eval(), {"model": 0.0})
+
+
 def table(rows) -> list[str]:
     """The Markdown table of `rows` [(env name, N, bench_vector result)] (docs/performance.md holds it,
     generated from the `--json` file: tests/test_docs.py)."""
@@ -108,7 +131,9 @@ def main(argv=None) -> int:
     p.add_argument("--sizes", type=int, nargs="+", default=[1, 8, 64])
     p.add_argument("--steps", type=int, default=None, help="timed vector steps per size (default: 16 / 6 / 3 for N=1 / 8 / 64)")
     p.add_argument("--truth-steps", type=int, default=16)
-    p.add_argument("--model", default="shipped", help="shipped | cpu | tiny | gpu (a random preset) | a checkpoint path")
+    p.add_argument("--model", nargs="+", default=["shipped"],
+                   help="shipped | cpu | tiny | gpu (a random preset) | a checkpoint path; several are timed in turn in "
+                        "one run, on the first one's rig (all must share the camera size), one row each")
     p.add_argument("--beams", type=int, default=None)
     p.add_argument("--azimuths", type=int, default=None)
     p.add_argument("--device", default="cpu")
@@ -118,24 +143,13 @@ def main(argv=None) -> int:
 
     import vidar_world  # noqa: F401
     from vidar_world.envs.core import default_world_config
-    from vidar_world.model import ViDAR, preset
 
-    label = args.model
-    if args.model == "shipped":
-        from vidar_world.checkpoints import DEFAULT_CHECKPOINT
-
-        if DEFAULT_CHECKPOINT.is_file():
-            model = vidar_world.load_pretrained(device=args.device)
-        else:
-            model, label = ViDAR(preset("cpu")), "cpu preset, random weights (no shipped checkpoint yet)"
-    elif args.model in ("cpu", "tiny", "gpu"):
-        torch.manual_seed(0)
-        model, label = ViDAR(preset(args.model)), f"{args.model} preset, random weights"
-    else:
-        from vidar_world.checkpoints import load_model
-
-        model = load_model(args.model)
-    model = timed_model(model.to(args.device).eval(), {"model": 0.0})
+    models = [load_bench_model(name, args.device) for name in args.model]
+    label = "; ".join(lab for lab, _ in models)
+    model = models[0][1]
+    sizes = {m.config.image_size for _, m in models}
+    if len(sizes) > 1:
+        p.error(f"--model: the models take different camera sizes {sorted(sizes)}; time them in separate runs")
     lidar = {k: v for k, v in (("beams", args.beams), ("azimuths", args.azimuths)) if v is not None}
     wc = default_world_config(model.config.image_size, lidar)
     rays = wc.lidar.beams * wc.lidar.azimuths
@@ -148,9 +162,11 @@ def main(argv=None) -> int:
     rows = []
     for n in args.sizes:
         steps = args.steps or (16 if n == 1 else 6 if n <= 8 else 3)
-        r = bench_vector("ViDAR-Imagine-v0", n, steps, model=model, world_config=wc)
-        rows.append(("ViDAR-Imagine-v0", n, r))
-        print(f"  imagine N={n}: {r['steps_per_s']:.1f} steps/s", file=sys.stderr)
+        for lab, m in models:
+            name = "ViDAR-Imagine-v0" + (f" ({lab})" if len(models) > 1 else "")
+            r = bench_vector("ViDAR-Imagine-v0", n, steps, model=m, world_config=wc)
+            rows.append((name, n, r))
+            print(f"  {name} N={n}: {r['steps_per_s']:.1f} steps/s", file=sys.stderr)
         if args.baseline:
             before = os.environ.get("VIDAR_FUSED")
             os.environ["VIDAR_FUSED"] = "0"  # read at every call by vidar_world.model.fused.kernel()

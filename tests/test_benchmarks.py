@@ -37,3 +37,35 @@ def test_bench_model_table_has_no_bf16_share_without_native_bf16():
     slow_native = md({**phases, "matmul_bf16": {"flops_per_s": 50e9, "native": True}}, [("step", "decoder step")])
     assert "of bf16 peak (50)" in slow_native[0]  # the CPU's flag decides, not the speed
     assert "none: emulated" in md({**phases, "matmul_bf16": {"flops_per_s": 0.9e9}}, [("step", "s")])[0]  # older files
+
+
+def test_bench_env_times_several_checkpoints_in_one_run(tmp_path):
+    """`--model A B` gives one imagined row per model and N, each with its own clock (the decoder shares
+    are each model's, so a share above the whole step would mean the clocks were mixed), and the truth
+    rows once; models with different camera sizes are refused."""
+    import json
+
+    import torch
+
+    from vidar_world.checkpoints import save_checkpoint
+    from vidar_world.model import ViDAR, preset
+
+    paths = []
+    for layers in (1, 3):
+        torch.manual_seed(0)
+        m = ViDAR(preset("tiny", decoder_layers=layers))
+        paths.append(str(save_checkpoint(tmp_path / f"d{layers}.pt", model=m, model_config=m.config)))
+    out = tmp_path / "bench.json"
+    bench = _script("bench_env")
+    assert bench.main(["--model", *paths, "--sizes", "1", "--steps", "2", "--truth-steps", "4",
+                       "--beams", "4", "--azimuths", "32", "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(name, n) for name, n, _ in rows] == [(f"ViDAR-Imagine-v0 ({paths[0]})", 1),
+                                                   (f"ViDAR-Imagine-v0 ({paths[1]})", 1), ("SynthTown-v0 (ray casts)", 1)]
+    for _, _, r in rows[:2]:
+        assert 0 < r["decoder_share"] < r["model_share"] <= 1
+    torch.manual_seed(0)
+    other = ViDAR(preset("tiny", image_size=(32, 64)))
+    odd = save_checkpoint(tmp_path / "odd.pt", model=other, model_config=other.config)
+    with pytest.raises(SystemExit):
+        bench.main(["--model", paths[0], str(odd), "--sizes", "1"])
