@@ -89,11 +89,11 @@ def bench_vector(env_id, n, steps, seed=0, **kwargs):
 
 
 def load_bench_model(name: str, device: str):
-    """`(label, model)` for a `--model` value, timed (`timed_model`) and in eval mode."""
+    """`(label, model)` for a `--model` value (`LABEL=VALUE` names its rows), timed (`timed_model`), in eval mode."""
     import vidar_world
     from vidar_world.model import ViDAR, preset
 
-    label = name
+    label, _, name = name.partition("=") if "=" in name else (name, "", name)
     if name == "shipped":
         from vidar_world.checkpoints import DEFAULT_CHECKPOINT
 
@@ -133,7 +133,7 @@ def main(argv=None) -> int:
     p.add_argument("--truth-steps", type=int, default=16)
     p.add_argument("--model", nargs="+", default=["shipped"],
                    help="shipped | cpu | tiny | gpu (a random preset) | a checkpoint path; several are timed in turn in "
-                        "one run, on the first one's rig (all must share the camera size), one row each")
+                        "one run, on the first one's rig (all must share the camera size), one row each; LABEL=VALUE names the rows")
     p.add_argument("--beams", type=int, default=None)
     p.add_argument("--azimuths", type=int, default=None)
     p.add_argument("--device", default="cpu")

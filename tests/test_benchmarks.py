@@ -57,11 +57,11 @@ def test_bench_env_times_several_checkpoints_in_one_run(tmp_path):
         paths.append(str(save_checkpoint(tmp_path / f"d{layers}.pt", model=m, model_config=m.config)))
     out = tmp_path / "bench.json"
     bench = _script("bench_env")
-    assert bench.main(["--model", *paths, "--sizes", "1", "--steps", "2", "--truth-steps", "4",
+    assert bench.main(["--model", paths[0], f"deep={paths[1]}", "--sizes", "1", "--steps", "2", "--truth-steps", "4",
                        "--beams", "4", "--azimuths", "32", "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
     assert [(name, n) for name, n, _ in rows] == [(f"ViDAR-Imagine-v0 ({paths[0]})", 1),
-                                                   (f"ViDAR-Imagine-v0 ({paths[1]})", 1), ("SynthTown-v0 (ray casts)", 1)]
+                                                   ("ViDAR-Imagine-v0 (deep)", 1), ("SynthTown-v0 (ray casts)", 1)]
     for _, _, r in rows[:2]:
         assert 0 < r["decoder_share"] < r["model_share"] <= 1
     torch.manual_seed(0)
