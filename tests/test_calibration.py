@@ -281,11 +281,13 @@ def test_calibration_refuses_another_checkpoint(tmp_path):
         cal.check_checkpoint(tmp_path / "a_offset.pt")
 
 
-def test_shipped_calibration_belongs_to_the_shipped_checkpoint():
-    from vidar_world.checkpoints import DEFAULT_CHECKPOINT
+@pytest.mark.parametrize("name", ["DEFAULT_CHECKPOINT", "FAST_CHECKPOINT"])
+def test_shipped_calibration_belongs_to_the_shipped_checkpoint(name):
+    from vidar_world import checkpoints
 
-    cal = OccupancyCalibration.load(DEFAULT_CHECKPOINT.with_suffix(".calibration.json"))
-    cal.check_checkpoint(DEFAULT_CHECKPOINT)
+    path = getattr(checkpoints, name)
+    cal = OccupancyCalibration.load(path.with_suffix(".calibration.json"))
+    cal.check_checkpoint(path)
     assert cal.horizons == 6
 
 

@@ -155,6 +155,17 @@ def test_shipped_checkpoint_loads_without_network():
     assert size_mb < 20, f"shipped checkpoint is {size_mb:.1f} MB"
 
 
+def test_fast_checkpoint_is_the_default_with_one_decoder_layer():
+    """The fast simulator differs from the default in its decoder depth only (the recipe, read-out and the
+    rest of the architecture are the default's), and its weights are its own, not a cut copy."""
+    default, fast = ck.load_model(ck.DEFAULT_CHECKPOINT), ck.load_model(ck.FAST_CHECKPOINT)
+    assert default.config.decoder_layers == 3 and fast.config.decoder_layers == 1
+    assert dataclasses.replace(fast.config, decoder_layers=3) == default.config
+    assert not torch.equal(fast.state_dict()["decoder.layers.0.ffn.net.0.weight"],
+                           default.state_dict()["decoder.layers.2.ffn.net.0.weight"])  # fine-tuned
+    assert ck.FAST_CHECKPOINT.stat().st_size / 1e6 < 5
+
+
 def test_export_sets_read_out_keys_only(tmp_path, capsys):
     """`export SRC DST --readout readout_null_offset=-0.5` changes that read-out setting of the shipped config
     and nothing else; a key that shapes the model, or a bad value, is refused with a message that names it."""
