@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -183,7 +184,7 @@ def main(argv=None) -> int:
     print("\n".join(table(rows)))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"setup": setup, "command": "bench_env.py " + " ".join(argv or sys.argv[1:]),
+        Path(args.json).write_text(json.dumps({"setup": setup, "command": "bench_env.py " + shlex.join(argv or sys.argv[1:]),
                                                "rows": [[name, n, r] for name, n, r in rows]}, indent=2))
     return 0
 

@@ -87,16 +87,17 @@ def test_link_checker_itself(tmp_path):
 def test_readme_results_table_is_generated_from_the_evaluation_files():
     """The front page's fidelity table is `benchmarks/results_table.py` over docs/results/eval_v*.json."""
     rt = _script("results_table")
-    files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in ("v1", "v2", "v4")]
-    lines = rt.table(files, ["v1", "v2", "v4"])
+    files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in ("v1", "v2", "v4", "v5_fast")]
+    lines = rt.table(files, ["v1", "v2", "v4", "fast (v5)"])
     readme = README.read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in readme]
     assert not missing, f"README results table differs from the evaluation files (regenerate it): {missing}"
-    assert len(lines) == 8  # header, rule, 3 models x 2 histories
+    assert len(lines) == 10  # header, rule, 4 models x 2 histories
 
 
 @pytest.mark.parametrize("runs, labels", [(("v2", "v4"), ["v2", "v4"]),
-                                          (("v4", "v4_per_horizon"), ["v4 (-0.5)", "per horizon"])])
+                                          (("v4", "v4_per_horizon"), ["v4 (-0.5)", "per horizon"]),
+                                          (("v4", "v5_fast"), ["v4", "v5"])])
 def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labels):
     rt = _script("results_table")
     files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in runs]
@@ -113,6 +114,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v4_anchors", "planning_safety_v4_alpha025"), ("CVaR 0.2", "CVaR 0.25")),
     (("planning_ppo16k_v4", "planning_ppo_residual16k_v4"), ("PPO", "residual PPO")),
     (("planning_val_v4_mppi_alpha02", "planning_val_v4_mppi_alpha025"), ("MPPI, CVaR 0.2", "MPPI, CVaR 0.25")),
+    (("planning_safety_v4_alpha025", "planning_safety_v5_fast"), ("v4", "fast (v5)")),
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
@@ -140,6 +142,7 @@ def _script(name: str):
     ("bench_train_vs_commit", lambda m, d: m.table(d["times"], d["rounds"] * d["steps"]), "bench_train_amd"),
     ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_amd"),
     ("bench_model", lambda m, d: m.markdown(d["phases"], d["rows"]), "bench_model_amd"),
+    ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_decoder_depth_amd"),
 ])
 def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, render, result):
     """docs/performance.md's timing tables are the benchmarks' own tables over docs/results/bench_*.json."""
@@ -208,6 +211,15 @@ def test_readme_summary_rows_restate_their_result_files():
     r, lk = ppo["ppo_residual"], ppo["lane_keeping"]
     assert (f"residual on lane keeping {r['success']}/16 ({r['own']} own, {r['unavoidable']} unavoidable) at "
             f"{r['progress']:.1f} m against lane keeping's {lk['progress']:.1f} m") in row
+    fast = {k: episode_summary(v) for k, v in json.loads((res / "planning_safety_v5_fast.json").read_text())["results"].items()}
+    for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM")):
+        f = fast[k]
+        share = round(100 * f["progress"] / fast["cem_truth"]["progress"])
+        assert f"fast {name} {f['success']}/16 ({f['own']} own) at {share}%" in row, k
+    depth = {name: r for name, n, r in json.loads((res / "bench_env_decoder_depth_amd.json").read_text())["rows"] if n == 1}
+    fast_ratio = (depth["ViDAR-Imagine-v0 (fast, 1 decoder layer)"]["ms_per_vec_step"]
+                  / depth["SynthTown-v0 (ray casts)"]["ms_per_vec_step"])
+    assert f"where the fast checkpoint's costs {fast_ratio:.1f}x" in _readme_row("| Imagined env steps")
 
 
 def test_readme_counterfactual_and_world_rows_restate_their_result_files():
