@@ -39,13 +39,12 @@ checkpoint: $(STAMP)
 # The fast simulator (vidar_world/assets/vidar_fast.pt, v5) from the shipped checkpoint: its Future Decoder cut
 # to the last of its 3 layers, fine-tuned 450 steps, then resumed to 1500 with the cosine re-timed
 # (docs/fidelity.md, "v5"), exported and its occupancy calibration refitted. About 41 min on one thread here.
-FAST_MODEL := {"null_logit": true, "ray_sampling": "voxel", "decoder_residual": true, "readout_window": 2, "readout_null_offset": -0.5, "decoder_layers": 1}
-FAST_FT := --config cpu-v2 --threads 1 --resume --set warmup_steps=20 lr=1e-4 init_from=runs/fast-cut.pt 'model_overrides=$(FAST_MODEL)'
 checkpoint-fast: $(STAMP)
 	[ -f runs/fast-cut.pt ] || $(BIN)/python -m vidar_world.checkpoints keep-decoder-layers vidar_world/assets/vidar_default.pt runs/fast-cut.pt --keep 2
-	OMP_NUM_THREADS=1 $(BIN)/vidar-world train $(FAST_FT) steps=450 --out runs/fast-450
-	[ -f runs/fast/last.pt ] || (mkdir -p runs/fast && cp runs/fast-450/last.pt runs/fast-450/log.jsonl runs/fast/)
-	OMP_NUM_THREADS=1 $(BIN)/vidar-world train $(FAST_FT) steps=1500 --out runs/fast --extend-schedule
+	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-fast --set steps=450 init_from=runs/fast-cut.pt --out runs/fast-450 --resume --threads 1
+	[ -f runs/fast/log.jsonl ] || (mkdir -p runs/fast && cp runs/fast-450/last.pt runs/fast/.last.tmp && \
+		mv runs/fast/.last.tmp runs/fast/last.pt && cp runs/fast-450/log.jsonl runs/fast/)
+	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-fast --set init_from=runs/fast-cut.pt --out runs/fast --resume --extend-schedule --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/fast/last.pt vidar_world/assets/vidar_fast.pt
 	OMP_NUM_THREADS=1 $(BIN)/python examples/calibrate_occupancy.py --checkpoint vidar_world/assets/vidar_fast.pt \
 		--fit-clips 32 --test-clips 16 --threads 1 --save vidar_world/assets/vidar_fast.calibration.json --out out/calibration-fast

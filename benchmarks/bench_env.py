@@ -89,27 +89,31 @@ def bench_vector(env_id, n, steps, seed=0, **kwargs):
             "reset_ms_per_env": 1000 * t_reset / n}
 
 
-def load_bench_model(name: str, device: str):
-    """`(label, model)` for a `--model` value (`LABEL=VALUE` names its rows), timed (`timed_model`), in eval mode."""
+def load_bench_model(value: str, device: str):
+    """`(label, model, named)` for a `--model` value, timed (`timed_model`), in eval mode. `LABEL=VALUE` names
+    the model's rows (`named` is then True); a value that is an existing file is a path even if it holds "="."""
     import vidar_world
     from vidar_world.model import ViDAR, preset
 
-    label, _, name = name.partition("=") if "=" in name else (name, "", name)
+    named = "=" in value and not Path(value).is_file()
+    label, name = value.split("=", 1) if named else (value, value)
     if name == "shipped":
         from vidar_world.checkpoints import DEFAULT_CHECKPOINT
 
         if DEFAULT_CHECKPOINT.is_file():
             model = vidar_world.load_pretrained(device=device)
         else:
-            model, label = ViDAR(preset("cpu")), "cpu preset, random weights (no shipped checkpoint yet)"
+            model, default = ViDAR(preset("cpu")), "cpu preset, random weights (no shipped checkpoint yet)"
+            label = label if named else default
     elif name in ("cpu", "tiny", "gpu"):
         torch.manual_seed(0)
-        model, label = ViDAR(preset(name)), f"{name} preset, random weights"
+        model = ViDAR(preset(name))
+        label = label if named else f"{name} preset, random weights"
     else:
         from vidar_world.checkpoints import load_model
 
         model = load_model(name)
-    return label, timed_model(model.to(device).eval(), {"model": 0.0})
+    return label, timed_model(model.to(device).eval(), {"model": 0.0}), named
 
 
 def table(rows) -> list[str]:
@@ -146,9 +150,9 @@ def main(argv=None) -> int:
     from vidar_world.envs.core import default_world_config
 
     models = [load_bench_model(name, args.device) for name in args.model]
-    label = "; ".join(lab for lab, _ in models)
+    label = "; ".join(lab for lab, _, _ in models)
     model = models[0][1]
-    sizes = {m.config.image_size for _, m in models}
+    sizes = {m.config.image_size for _, m, _ in models}
     if len(sizes) > 1:
         p.error(f"--model: the models take different camera sizes {sorted(sizes)}; time them in separate runs")
     lidar = {k: v for k, v in (("beams", args.beams), ("azimuths", args.azimuths)) if v is not None}
@@ -163,8 +167,8 @@ def main(argv=None) -> int:
     rows = []
     for n in args.sizes:
         steps = args.steps or (16 if n == 1 else 6 if n <= 8 else 3)
-        for lab, m in models:
-            name = "ViDAR-Imagine-v0" + (f" ({lab})" if len(models) > 1 else "")
+        for lab, m, named in models:
+            name = "ViDAR-Imagine-v0" + (f" ({lab})" if len(models) > 1 or named else "")
             r = bench_vector("ViDAR-Imagine-v0", n, steps, model=m, world_config=wc)
             rows.append((name, n, r))
             print(f"  {name} N={n}: {r['steps_per_s']:.1f} steps/s", file=sys.stderr)
@@ -175,7 +179,8 @@ def main(argv=None) -> int:
                 r = bench_vector("ViDAR-Imagine-v0", n, steps, model=model, world_config=wc)
             finally:
                 os.environ.pop("VIDAR_FUSED") if before is None else os.environ.__setitem__("VIDAR_FUSED", before)
-            rows.append(("ViDAR-Imagine-v0, plain PyTorch (VIDAR_FUSED=0)", n, r))
+            which = f" ({models[0][0]})" if len(models) > 1 or models[0][2] else ""
+            rows.append((f"ViDAR-Imagine-v0{which}, plain PyTorch (VIDAR_FUSED=0)", n, r))
     for n in (1, 8):
         if n in args.sizes:
             r = bench_vector("SynthTown-v0", n, max(4, args.truth_steps // n), world_config=wc)

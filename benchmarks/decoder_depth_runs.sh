@@ -1,5 +1,5 @@
 #!/bin/bash
-# docs/fidelity.md "A lighter decoder".
+# docs/fidelity.md, "v5: one decoder layer instead of three".
 #   bash benchmarks/decoder_depth_runs.sh        v4 with its Future Decoder cut to 2 layers (kept: 0, 2) and to
 #       1 layer (kept: 2), each fine-tuned 450 steps on the cpu-v2 recipe (same data, seeds and schedule), then
 #       scored beside v4 and the cut models before fine-tuning, on the 16 validation clips of the ablation.

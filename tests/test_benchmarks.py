@@ -39,10 +39,10 @@ def test_bench_model_table_has_no_bf16_share_without_native_bf16():
     assert "none: emulated" in md({**phases, "matmul_bf16": {"flops_per_s": 0.9e9}}, [("step", "s")])[0]  # older files
 
 
-def test_bench_env_times_several_checkpoints_in_one_run(tmp_path):
-    """`--model A B` gives one imagined row per model and N, each with its own clock (the decoder shares
-    are each model's, so a share above the whole step would mean the clocks were mixed), and the truth
-    rows once; models with different camera sizes are refused."""
+def test_bench_env_times_several_checkpoints_in_one_run(tmp_path, monkeypatch, capsys):
+    """`--model A LABEL=B` gives one imagined row per model and N, each timed with its own model (the row
+    named after B steps B's 3-layer decoder), and the truth rows once; models with different camera sizes
+    are refused with a message that says so."""
     import json
 
     import torch
@@ -57,15 +57,22 @@ def test_bench_env_times_several_checkpoints_in_one_run(tmp_path):
         paths.append(str(save_checkpoint(tmp_path / f"d{layers}.pt", model=m, model_config=m.config)))
     out = tmp_path / "bench.json"
     bench = _script("bench_env")
+    timed, run = [], bench.bench_vector
+
+    def bench_vector(env_id, n, steps, **kw):
+        timed.append(len(kw["model"].decoder.layers) if "model" in kw else None)
+        return run(env_id, n, steps, **kw)
+
+    monkeypatch.setattr(bench, "bench_vector", bench_vector)
     assert bench.main(["--model", paths[0], f"deep={paths[1]}", "--sizes", "1", "--steps", "2", "--truth-steps", "4",
                        "--beams", "4", "--azimuths", "32", "--json", str(out)]) == 0
     rows = json.loads(out.read_text())["rows"]
     assert [(name, n) for name, n, _ in rows] == [(f"ViDAR-Imagine-v0 ({paths[0]})", 1),
                                                    ("ViDAR-Imagine-v0 (deep)", 1), ("SynthTown-v0 (ray casts)", 1)]
-    for _, _, r in rows[:2]:
-        assert 0 < r["decoder_share"] < r["model_share"] <= 1
+    assert timed == [1, 3, None]
     torch.manual_seed(0)
     other = ViDAR(preset("tiny", image_size=(32, 64)))
     odd = save_checkpoint(tmp_path / "odd.pt", model=other, model_config=other.config)
     with pytest.raises(SystemExit):
         bench.main(["--model", paths[0], str(odd), "--sizes", "1"])
+    assert "different camera sizes" in capsys.readouterr().err

@@ -166,6 +166,19 @@ def test_fast_checkpoint_is_the_default_with_one_decoder_layer():
     assert ck.FAST_CHECKPOINT.stat().st_size / 1e6 < 5
 
 
+def test_cpu_fast_preset_is_the_recipe_the_fast_checkpoint_records():
+    """`make checkpoint-fast` trains the `cpu-fast` preset: it must be the run that made the shipped file
+    (its recorded train config, all but the name and where the cut weights lay) and build its model."""
+    from vidar_world.config_utils import to_dict
+    from vidar_world.train import get_preset, model_config
+
+    ckpt = ck.load_checkpoint(ck.FAST_CHECKPOINT)
+    preset = get_preset("cpu-fast")
+    differ = {k for k, v in to_dict(preset).items() if ckpt["train_config"].get(k) != v}
+    assert differ == {"name", "init_from"}, differ
+    assert model_config(preset) == ckpt["model_config"]
+
+
 def test_export_sets_read_out_keys_only(tmp_path, capsys):
     """`export SRC DST --readout readout_null_offset=-0.5` changes that read-out setting of the shipped config
     and nothing else; a key that shapes the model, or a bad value, is refused with a message that names it."""
@@ -222,5 +235,9 @@ def test_keep_decoder_layers_runs_the_kept_layers_in_order(tmp_path, capsys):
     for keep in (["3"], ["1", "1"]):
         assert ck._main(["keep-decoder-layers", str(src), str(tmp_path / "bad.pt"), "--keep", *keep]) == 2
         assert "distinct layers of the 3" in capsys.readouterr().err and not (tmp_path / "bad.pt").exists()
+    assert ck._main(["keep-decoder-layers", str(src), str(tmp_path / "bad.pt"), "--keep", "a"]) == 2
+    assert "must be layer numbers, got ['a']" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="layer numbers"):
+        ck.keep_decoder_layers(src, tmp_path / "bad.pt", [2.7])
     with pytest.raises(ValueError, match="same file"):
         ck.keep_decoder_layers(src, src, [0])

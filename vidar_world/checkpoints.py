@@ -287,13 +287,16 @@ def keep_decoder_layers(src, dst, keep: list[int], half: bool = False) -> Path:
     config gets `decoder_layers=len(keep)`, every other weight is kept; fine-tune it with
     `TrainConfig.init_from` and `model_overrides={"decoder_layers": len(keep)}` (docs/fidelity.md).
     Without fine-tuning the shortened decoder is not a good model: its later layers were trained on
-    the dropped layers' output.
+    the dropped layers' output. Writes weights and model config only: no optimizer, scheduler or train
+    config (the source's would describe the deeper model); `extra` records where the layers came from.
     """
     src, dst = Path(src), Path(dst)
     if _same_file(src, dst):
         raise ValueError(f"keep_decoder_layers: {dst} is the same file as {src}; write to another file")
     ckpt = load_checkpoint(src)
     n = ckpt["model_config"].decoder_layers
+    if not all(isinstance(k, int) or (isinstance(k, str) and k.strip().isdigit()) for k in keep):
+        raise ValueError(f"keep_decoder_layers: keep must be layer numbers, got {list(keep)}")
     keep = [int(k) for k in keep]
     if not keep or len(set(keep)) != len(keep) or not all(0 <= k < n for k in keep):
         raise ValueError(f"keep_decoder_layers: keep must name distinct layers of the {n} in {src} "
@@ -312,7 +315,6 @@ def keep_decoder_layers(src, dst, keep: list[int], half: bool = False) -> Path:
         model=state,
         model_config=dataclasses.replace(ckpt["model_config"], decoder_layers=len(keep)),
         step=ckpt["step"],
-        train_config=ckpt.get("train_config"),
         rng=False,
         extra={"decoder_layers_kept_from": f"{src}: layers {keep} of {n}"},
         half=half,
@@ -335,7 +337,7 @@ def _main(argv: list[str]) -> int:
             print(usage, file=sys.stderr)
             return 2
         try:
-            out = keep_decoder_layers(argv[1], argv[2], [int(k) for k in argv[4:]])
+            out = keep_decoder_layers(argv[1], argv[2], argv[4:])
         except (ValueError, FileNotFoundError) as e:
             print(f"vidar_world.checkpoints: error: {e}", file=sys.stderr)
             return 2
