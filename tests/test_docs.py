@@ -219,7 +219,7 @@ def test_readme_summary_rows_restate_their_result_files():
     depth = {name: r for name, n, r in json.loads((res / "bench_env_decoder_depth_amd.json").read_text())["rows"] if n == 1}
     fast_ratio = (depth["ViDAR-Imagine-v0 (fast, 1 decoder layer)"]["ms_per_vec_step"]
                   / depth["SynthTown-v0 (ray casts)"]["ms_per_vec_step"])
-    assert f"where the fast checkpoint's costs {fast_ratio:.1f}x" in _readme_row("| Imagined env steps")
+    assert f"where the fast checkpoint's step costs {fast_ratio:.1f}x" in _readme_row("| Imagined env steps")
 
 
 def test_readme_counterfactual_and_world_rows_restate_their_result_files():
