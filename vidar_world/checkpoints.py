@@ -329,33 +329,33 @@ def _number_or_null(text: str):
         return float(text)
 
 
-def _main(argv: list[str]) -> int:
-    usage = ("usage: python -m vidar_world.checkpoints export SRC.pt DST.pt [--readout KEY=VALUE ...]\n"
-             "       python -m vidar_world.checkpoints keep-decoder-layers SRC.pt DST.pt --keep I [J ...]")
-    if argv[:1] == ["keep-decoder-layers"]:
-        if len(argv) < 5 or argv[3] != "--keep":
-            print(usage, file=sys.stderr)
-            return 2
-        try:
-            out = keep_decoder_layers(argv[1], argv[2], argv[4:])
-        except (ValueError, FileNotFoundError) as e:
-            print(f"vidar_world.checkpoints: error: {e}", file=sys.stderr)
-            return 2
-        print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
-        return 0
-    if len(argv) < 3 or argv[0] != "export" or (len(argv) > 3 and argv[3] != "--readout"):
-        print(usage, file=sys.stderr)
-        return 2
+def _write(make) -> int:
+    """Run `make()` (which writes a checkpoint and returns its path): exit code 0 and its size, or 2 and the error."""
     try:
-        pairs = [a.split("=", 1) for a in argv[4:]]
-        if any(len(p) != 2 for p in pairs):
-            raise ValueError(f"--readout expects KEY=VALUE, got {argv[4:]}")
-        out = export_weights(argv[1], argv[2], readout={k: _number_or_null(v) for k, v in pairs} or None)
+        out = make()
     except (ValueError, FileNotFoundError) as e:
         print(f"vidar_world.checkpoints: error: {e}", file=sys.stderr)
         return 2
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
     return 0
+
+
+def _readout_pairs(args: list[str]) -> dict | None:
+    pairs = [a.split("=", 1) for a in args]
+    if any(len(p) != 2 for p in pairs):
+        raise ValueError(f"--readout expects KEY=VALUE, got {args}")
+    return {k: _number_or_null(v) for k, v in pairs} or None
+
+
+def _main(argv: list[str]) -> int:
+    usage = ("usage: python -m vidar_world.checkpoints export SRC.pt DST.pt [--readout KEY=VALUE ...]\n"
+             "       python -m vidar_world.checkpoints keep-decoder-layers SRC.pt DST.pt --keep I [J ...]")
+    if argv[:1] == ["keep-decoder-layers"] and len(argv) >= 5 and argv[3] == "--keep":
+        return _write(lambda: keep_decoder_layers(argv[1], argv[2], argv[4:]))
+    if argv[:1] == ["export"] and len(argv) >= 3 and (len(argv) == 3 or argv[3] == "--readout"):
+        return _write(lambda: export_weights(argv[1], argv[2], readout=_readout_pairs(argv[4:])))
+    print(usage, file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":
