@@ -29,7 +29,8 @@ test: $(STAMP)
 # phase resumes after a kill. `vidar-world make-cache` first (docs/fidelity.md) saves time.
 checkpoint: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v2 --out runs/cpu-v2 --resume --threads 1
-	[ -f runs/cpu-v4/last.pt ] || (mkdir -p runs/cpu-v4 && cp runs/cpu-v2/last.pt runs/cpu-v2/log.jsonl runs/cpu-v4/)
+	[ -f runs/cpu-v4/log.jsonl ] || (mkdir -p runs/cpu-v4 && cp runs/cpu-v2/last.pt runs/cpu-v4/.last.tmp && \
+		mv runs/cpu-v4/.last.tmp runs/cpu-v4/last.pt && cp runs/cpu-v2/log.jsonl runs/cpu-v4/)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v2 --set steps=6000 --out runs/cpu-v4 --resume --extend-schedule --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v4/last.pt vidar_world/assets/vidar_default.pt \
 		--readout readout_null_offset=-0.5

@@ -13,22 +13,21 @@ V=.venv/bin/vidar-world
 PY=.venv/bin/python
 V4=vidar_world/assets/vidar_default.pt
 BASE='"null_logit": true, "ray_sampling": "voxel", "decoder_residual": true, "readout_window": 2, "readout_null_offset": -0.5'
-COMMON="warmup_steps=20 lr=1e-4"
 mkdir -p runs/dd/v4 runs/dd/l2_cut runs/dd/l1_cut
 cp $V4 runs/dd/v4/last.pt
 [ -f runs/dd/l2_cut/last.pt ] || $PY -m vidar_world.checkpoints keep-decoder-layers $V4 runs/dd/l2_cut/last.pt --keep 0 2
 [ -f runs/dd/l1_cut/last.pt ] || $PY -m vidar_world.checkpoints keep-decoder-layers $V4 runs/dd/l1_cut/last.pt --keep 2
-$V train --config cpu-v2 --set steps=450 $COMMON "init_from=runs/dd/l1_cut/last.pt" "model_overrides={$BASE, \"decoder_layers\": 1}" \
-    --out runs/dd/l1 --threads 1 --resume --no-progress
+# Every run is the cpu-fast preset: cpu-v2 with BASE plus "decoder_layers": 1, warm-up 20, lr 1e-4 (2 layers: its override).
+$V train --config cpu-fast --set steps=450 init_from=runs/dd/l1_cut/last.pt --out runs/dd/l1 --threads 1 --resume --no-progress
 if [ "$1" != "long" ]; then
-    $V train --config cpu-v2 --set steps=450 $COMMON "init_from=runs/dd/l2_cut/last.pt" "model_overrides={$BASE, \"decoder_layers\": 2}" \
+    $V train --config cpu-fast --set steps=450 init_from=runs/dd/l2_cut/last.pt "model_overrides={$BASE, \"decoder_layers\": 2}" \
         --out runs/dd/l2 --threads 1 --resume --no-progress
     $PY benchmarks/ablate_recipe.py runs/dd/v4 runs/dd/l2 runs/dd/l1 runs/dd/l2_cut runs/dd/l1_cut --clips 16 --windows 2 \
         --out docs/results/decoder_depth.md
 else
     [ -f runs/dd/l1_long/last.pt ] || (mkdir -p runs/dd/l1_long && cp runs/dd/l1/last.pt runs/dd/l1/log.jsonl runs/dd/l1_long/)
-    $V train --config cpu-v2 --set steps=1500 $COMMON "init_from=runs/dd/l1_cut/last.pt" "model_overrides={$BASE, \"decoder_layers\": 1}" \
-        --out runs/dd/l1_long --threads 1 --resume --extend-schedule --no-progress
+    $V train --config cpu-fast --set init_from=runs/dd/l1_cut/last.pt --out runs/dd/l1_long --threads 1 --resume \
+        --extend-schedule --no-progress
     $PY benchmarks/ablate_recipe.py runs/dd/v4 runs/dd/l1 runs/dd/l1_long --clips 16 --windows 2 --out docs/results/decoder_depth_long.md
 fi
 echo DD DONE

@@ -127,21 +127,19 @@ PRESETS: dict[str, TrainConfig] = {
                                            "readout_window": 2, "supervise_all_futures": True},
                           world_overrides={"num_history": 6}, min_history=2, train_clips=1536, val_clips=8,
                           batch_size=2, steps=3200, warmup_steps=100, val_every=0, ckpt_every=50, num_workers=1),
-    # The fast simulator (vidar_world/assets/vidar_fast.pt; docs/fidelity.md, "v5"): the shipped v4 cut to its
-    # last decoder layer (`python -m vidar_world.checkpoints keep-decoder-layers`, passed as init_from) and
-    # fine-tuned on v2's data and seeds: 450 steps, then resumed to 1500 with --extend-schedule
-    # (`make checkpoint-fast`).
-    "cpu-fast": TrainConfig(name="cpu-fast", model="cpu", cache_dir="cache/synthtown",
-                            model_overrides={"null_logit": True, "ray_sampling": "voxel", "decoder_residual": True,
-                                             "readout_window": 2, "readout_null_offset": -0.5, "decoder_layers": 1},
-                            world_overrides={"num_history": 6}, min_history=2, train_clips=1536, val_clips=8,
-                            batch_size=2, steps=1500, warmup_steps=20, lr=1e-4, val_every=0, ckpt_every=50,
-                            num_workers=1),
     # One GPU (or torchrun over several): larger model, more data, paper-like schedule.
     "gpu": TrainConfig(name="gpu", model="gpu", cache_dir="cache/synthtown-gpu", train_clips=24000, val_clips=64,
                        batch_size=8, steps=60000, warmup_steps=500, val_every=2000, ckpt_every=500, log_every=50,
                        num_workers=4),
 }
+
+# The fast simulator (vidar_world/assets/vidar_fast.pt; docs/fidelity.md, "v5"): the shipped v4 cut to its last
+# decoder layer (`python -m vidar_world.checkpoints keep-decoder-layers`, passed as init_from) and fine-tuned with
+# cpu-v2's data and seeds: 450 steps, then resumed to 1500 with --extend-schedule (`make checkpoint-fast`).
+PRESETS["cpu-fast"] = dataclasses.replace(
+    PRESETS["cpu-v2"], name="cpu-fast", steps=1500, warmup_steps=20, lr=1e-4,
+    world_overrides=dict(PRESETS["cpu-v2"].world_overrides),
+    model_overrides={**PRESETS["cpu-v2"].model_overrides, "readout_null_offset": -0.5, "decoder_layers": 1})
 
 # Fields that may change between a run and its resume without changing what is computed.
 # precision: a resume on another machine may resolve "auto" differently; each log record names the one used.
