@@ -4,7 +4,7 @@
 #       1 layer (kept: 2), each fine-tuned 450 steps on the cpu-v2 recipe (same data, seeds and schedule), then
 #       scored beside v4 and the cut models before fine-tuning, on the 16 validation clips of the ablation.
 #   bash benchmarks/decoder_depth_runs.sh long   the 1-layer run resumed to 1500 steps (cosine re-timed from
-#       step 450: --extend-schedule), scored beside v4 and the 450-step run.
+#       step 450: --continue-from), scored beside v4 and the 450-step run.
 # Every run resumes after a kill.
 set -e
 cd "$(dirname "$0")/.."
@@ -25,9 +25,8 @@ if [ "$1" != "long" ]; then
     $PY benchmarks/ablate_recipe.py runs/dd/v4 runs/dd/l2 runs/dd/l1 runs/dd/l2_cut runs/dd/l1_cut --clips 16 --windows 2 \
         --out docs/results/decoder_depth.md
 else
-    [ -f runs/dd/l1_long/last.pt ] || (mkdir -p runs/dd/l1_long && cp runs/dd/l1/last.pt runs/dd/l1/log.jsonl runs/dd/l1_long/)
-    $V train --config cpu-fast --set init_from=runs/dd/l1_cut/last.pt --out runs/dd/l1_long --threads 1 --resume \
-        --extend-schedule --no-progress
+    $V train --config cpu-fast --set init_from=runs/dd/l1_cut/last.pt --continue-from runs/dd/l1 --out runs/dd/l1_long \
+        --threads 1 --no-progress
     $PY benchmarks/ablate_recipe.py runs/dd/v4 runs/dd/l1 runs/dd/l1_long --clips 16 --windows 2 --out docs/results/decoder_depth_long.md
 fi
 echo DD DONE

@@ -76,3 +76,36 @@ def test_bench_env_times_several_checkpoints_in_one_run(tmp_path, monkeypatch, c
     with pytest.raises(SystemExit):
         bench.main(["--model", paths[0], str(odd), "--sizes", "1"])
     assert "different camera sizes" in capsys.readouterr().err
+
+
+def test_cd_by_range_counts_recall_and_read_through_objects_per_bin():
+    import numpy as np
+
+    from vidar_world.geometry import ForecastGrid
+    from vidar_world.metrics import chamfer_distance
+
+    mod = _script("cd_by_range")
+    grid, ground_z = ForecastGrid(), -1.8
+    rng = np.random.default_rng(0)
+    # 60 true hits along azimuths: 20 on the ground 5 m out, 20 on a car side at 7 m (1 m up), 20 on a facade at 45 m
+    az = rng.uniform(0, 2 * np.pi, 60)
+    r = np.r_[np.full(20, 5.0), np.full(20, 7.0), np.full(20, 45.0)]
+    z = np.r_[np.full(20, ground_z), np.full(20, ground_z + 1.0), np.full(20, 0.0)]
+    true = np.c_[r * np.cos(az), r * np.sin(az), z]
+    tv = np.ones(60, bool)
+    pred, pv = true.copy(), tv.copy()
+    pred[20:30] *= 1.5  # half the car's rays read through it (7 m -> 10.5 m along the ray)
+    pv[50:] = False  # half the facade's rays return nothing
+    s = mod.frame_stats(pred, pv, true, tv, grid, ground_z)
+    assert s["true"].tolist() == [40, 0, 0, 0, 20] and s["recalled"].tolist() == [40, 0, 0, 0, 10]
+    assert s["obj"].tolist() == [20, 0, 0, 0, 10]  # the ground's hits are not above-ground ones
+    assert s["obj_through"].tolist() == [10, 0, 0, 0, 0]
+    assert s["obj_err"][0] == pytest.approx(10 * 0.5 * np.hypot(7.0, 0.8))  # depth along the ray
+    cd = chamfer_distance(pred[pv], true, grid)
+    assert s["pred_to_gt"].sum() + s["gt_to_pred"].sum() == pytest.approx(cd)
+    assert s["gt_to_pred"][4] > 0 and s["pred_to_gt"][4] == pytest.approx(0)  # the missing facade costs true -> pred
+    row = {"label": "m", "history": "1 s", "source": "ViDAR", "horizon": 0.5, "clips": 1,
+           **{k: v.tolist() for k, v in s.items()}}
+    md = mod.markdown([row]).splitlines()
+    assert md[4].endswith(f"| {cd:.3f} |")
+    assert "| 0.667 / 1.00 / +1.8 (50%) |" in md[-1] and md[-1].endswith("| 0.333 / 0.50 / +0.0 (0%) |")

@@ -93,3 +93,29 @@ def test_ground_plane_prior():
     assert np.allclose(pts[0], [2.0, 0.0, -2.0])
     with pytest.raises(ValueError):
         baselines.ground_plane_depth(dirs, -1.0)
+
+
+def test_chamfer_terms_by_range_split_the_distance_as_a_brute_force_does():
+    rng = np.random.default_rng(3)
+    grid = ForecastGrid()
+    p = rng.uniform(-60, 60, size=(300, 3)) * [1, 1, 0.05]  # some outside the volume: cropped, as the CD does
+    g = rng.uniform(-60, 60, size=(200, 3)) * [1, 1, 0.05]
+    edges = [0, 10, 25, 40, 80]
+    t = metrics.chamfer_terms_by_range(p, g, edges, grid)
+    assert t["pred_to_gt"].sum() + t["gt_to_pred"].sum() == pytest.approx(metrics.chamfer_distance(p, g, grid), rel=1e-10)
+    # each bin against the obvious loop: cropped points, dense distances, bin by horizontal range
+    P, G = metrics.crop_to_grid(p, grid), metrics.crop_to_grid(g, grid)
+    d = ((P[:, None] - G[None]) ** 2).sum(-1)
+    for k in range(len(edges) - 1):
+        rp, rg = np.hypot(P[:, 0], P[:, 1]), np.hypot(G[:, 0], G[:, 1])
+        ip, ig = (rp >= edges[k]) & (rp < edges[k + 1]), (rg >= edges[k]) & (rg < edges[k + 1])
+        assert t["pred_to_gt"][k] == pytest.approx(0.5 * d.min(1)[ip].sum() / len(P), rel=1e-10, abs=1e-12)
+        assert t["gt_to_pred"][k] == pytest.approx(0.5 * d.min(0)[ig].sum() / len(G), rel=1e-10, abs=1e-12)
+        assert (t["pred_count"][k], t["gt_count"][k]) == (ip.sum(), ig.sum())
+    # bins that leave points out leave their distance out; bad edges and one empty cloud are named
+    near = metrics.chamfer_terms_by_range(p, g, [0, 10], grid)
+    assert near["gt_to_pred"][0] == pytest.approx(t["gt_to_pred"][0])
+    with pytest.raises(ValueError, match="increasing"):
+        metrics.chamfer_terms_by_range(p, g, [10, 0], grid)
+    empty = metrics.chamfer_terms_by_range(p[:0], g, edges, grid)
+    assert np.isnan(empty["gt_to_pred"]).all() and empty["gt_count"].sum() == len(G)

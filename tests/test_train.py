@@ -106,6 +106,28 @@ def test_extend_schedule_on_resume(tmp_path):
         T.train(tiny(steps=5), tmp_path, resume=True, extend_schedule=True, progress=False)
 
 
+def test_continue_from_goes_on_in_a_new_folder_as_an_extended_resume_would(tmp_path):
+    T.train(tiny(steps=4), tmp_path / "short", progress=False)
+    before = (tmp_path / "short" / "last.pt").read_bytes()
+    # the same as copying the run by hand and resuming it with a longer schedule
+    (tmp_path / "by_hand").mkdir()
+    for name in ("last.pt", "log.jsonl"):
+        (tmp_path / "by_hand" / name).write_bytes((tmp_path / "short" / name).read_bytes())
+    want = T.train(tiny(steps=6), tmp_path / "by_hand", resume=True, extend_schedule=True, progress=False)
+    got = T.train(tiny(steps=6), tmp_path / "long", continue_from=tmp_path / "short", progress=False)
+    assert got.finished and got.step == 6 and got.losses == want.losses and [s for s, _ in got.losses] == [5, 6]
+    assert (tmp_path / "short" / "last.pt").read_bytes() == before  # the source stays the shorter run's record
+    ck = torch.load(tmp_path / "long" / "last.pt", weights_only=True)
+    assert ck["step"] == 6 and ck["extra"]["schedule_changes"] == [[4, 4, 6]]
+    steps = [json.loads(l)["step"] for l in (tmp_path / "long" / "log.jsonl").read_text().splitlines() if '"loss"' in l]
+    assert steps[0] == 1 and steps[-1] == 6  # the log goes on from the source's
+    # called again (after a kill, say), it resumes its own run and does not copy the source over it
+    again = T.train(tiny(steps=8), tmp_path / "long", continue_from=tmp_path / "short", progress=False)
+    assert [s for s, _ in again.losses] == [7, 8]
+    with pytest.raises(FileNotFoundError, match="no last.pt"):
+        T.train(tiny(steps=6), tmp_path / "other", continue_from=tmp_path / "nowhere", progress=False)
+
+
 def test_training_into_an_existing_run_without_resume_is_refused(tmp_path):
     cfg = tiny(steps=2, ckpt_every=1)
     T.train(cfg, tmp_path, progress=False)

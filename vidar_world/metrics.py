@@ -69,6 +69,41 @@ def chamfer_distance(pred, gt, grid: ForecastGrid | None = None, crop: bool = Tr
     return float(0.5 * (np.mean(d_pg**2) + np.mean(d_gp**2)))
 
 
+def chamfer_terms_by_range(pred, gt, edges, grid: ForecastGrid | None = None) -> dict[str, np.ndarray]:
+    """Where a Chamfer distance comes from: its two terms split by the horizontal range of the point
+    each nearest-neighbour distance is charged to.
+
+    `pred [N, 3]`, `gt [M, 3]` (sensor frame, cropped to `grid` as `chamfer_distance` does), `edges [K + 1]`
+    increasing range bin edges in metres (`sqrt(x^2 + y^2)`; a point outside every bin counts in none).
+    Returns `{"pred_to_gt": [K], "gt_to_pred": [K], "pred_count": [K], "gt_count": [K]}`: bin k's share of
+    `0.5 mean_p min_g |p - g|^2` (over its predicted points p) and of `0.5 mean_g min_p |g - p|^2` (over its
+    true points g), so that with bins covering the volume the sum of both terms over the bins is
+    `chamfer_distance(pred, gt, grid)`. Both terms are NaN (counts still given) where a cloud is empty.
+    """
+    p, g = _as_points(pred, "chamfer_terms_by_range pred"), _as_points(gt, "chamfer_terms_by_range gt")
+    p, g = crop_to_grid(p, grid), crop_to_grid(g, grid)
+    e = np.asarray(edges, dtype=np.float64)
+    if e.ndim != 1 or len(e) < 2 or np.any(np.diff(e) <= 0):
+        raise ValueError(f"chamfer_terms_by_range: edges must be increasing, at least two, got {e.tolist()}")
+    K = len(e) - 1
+
+    def split(points, d2, n_norm):
+        b = np.digitize(np.hypot(points[:, 0], points[:, 1]), e) - 1
+        inside = (b >= 0) & (b < K)
+        sums = np.bincount(b[inside], weights=d2[inside], minlength=K)
+        return 0.5 * sums / n_norm, np.bincount(b[inside], minlength=K).astype(np.int64)
+
+    if len(p) == 0 or len(g) == 0:
+        nan = np.full(K, np.nan)
+        return {"pred_to_gt": nan, "gt_to_pred": nan.copy(),
+                "pred_count": split(p, np.zeros(len(p)), 1)[1], "gt_count": split(g, np.zeros(len(g)), 1)[1]}
+    d_pg = cKDTree(g).query(p, k=1)[0] ** 2
+    d_gp = cKDTree(p).query(g, k=1)[0] ** 2
+    pg, pc = split(p, d_pg, len(p))
+    gp, gc = split(g, d_gp, len(g))
+    return {"pred_to_gt": pg, "gt_to_pred": gp, "pred_count": pc, "gt_count": gc}
+
+
 def depth_errors(pred_depth, gt_depth, valid=None) -> dict[str, float]:
     """Ray depth errors over rays `[N]` (any shape, flattened) where `valid` and `gt_depth > 0`.
 

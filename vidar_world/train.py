@@ -135,7 +135,7 @@ PRESETS: dict[str, TrainConfig] = {
 
 # The fast simulator (vidar_world/assets/vidar_fast.pt; docs/fidelity.md, "v5"): the shipped v4 cut to its last
 # decoder layer (`python -m vidar_world.checkpoints keep-decoder-layers`, passed as init_from) and fine-tuned with
-# cpu-v2's data and seeds: 450 steps, then resumed to 1500 with --extend-schedule (`make checkpoint-fast`).
+# cpu-v2's data and seeds: 450 steps, then continued to 1500 with --continue-from (`make checkpoint-fast`).
 PRESETS["cpu-fast"] = dataclasses.replace(
     PRESETS["cpu-v2"], name="cpu-fast", steps=1500, warmup_steps=20, lr=1e-4,
     world_overrides=dict(PRESETS["cpu-v2"].world_overrides),
@@ -371,6 +371,28 @@ def _restore(cfg: TrainConfig, ckpt_path: Path, model, opt, sched, dev, extend_s
     return start, changes
 
 
+def _copy_run(src: Path, out: Path) -> None:
+    """`src/last.pt` and `src/log.jsonl` into `out`, each through a temp file, the log first: a copy killed
+    half-way leaves no `last.pt`, so the next call copies again."""
+    from vidar_world.atomic import make_temp
+
+    if not (src / "last.pt").is_file():
+        raise FileNotFoundError(f"--continue-from {src}: no last.pt there to continue from")
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("log.jsonl", "last.pt"):
+        if not (src / name).is_file():
+            continue
+        fd, tmp = make_temp(out / name)
+        os.close(fd)
+        try:
+            shutil.copyfile(src / name, tmp)
+            os.replace(tmp, out / name)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+
 def _loader(cfg: TrainConfig, wcfg, start: int, rank: int, world: int, fixed_batch: bool):
     """The DataLoader of steps `start .. cfg.steps - 1` for this rank (`StepBatchSampler`)."""
     ds = make_dataset(cfg.data, "train", cfg.train_clips, wcfg, cfg.cache_dir, cfg.seed)
@@ -426,6 +448,7 @@ def train(
     fixed_batch: bool = False,
     snapshot_at: tuple = (),
     extend_schedule: bool = False,
+    continue_from=None,
 ) -> RunResult:
     """Run (or resume) training into folder `out`: `last.pt`, `log.jsonl`, `config.json`.
 
@@ -435,6 +458,9 @@ def train(
     `snapshot_at`: steps at which a copy `step<N>.pt` is kept (e.g. an equal-steps comparison).
     `extend_schedule`: on resume, accept another `steps` (>= the checkpoint's step) than the checkpoint's;
     the cosine is stretched or shortened from the current step on; recorded in `extra["schedule_changes"]`.
+    `continue_from`: another run folder to go on from in `out`, which keeps the source as the record of the
+    shorter run: where `out` has no `last.pt` yet, the source's `last.pt` and `log.jsonl` are copied there
+    (atomically), then the run resumes with `extend_schedule` (a longer `steps` re-times the cosine).
     """
     from tqdm import tqdm
 
@@ -461,6 +487,12 @@ def train(
     # ---- resume, or refuse to start over a run that is already there
     start, schedule_changes = 0, []
     ckpt_path = out / "last.pt"
+    if continue_from is not None:
+        resume = extend_schedule = True
+        if rank == 0 and not ckpt_path.is_file():
+            _copy_run(Path(continue_from), out)
+        if ddp:
+            dist.barrier()
     if resume and ckpt_path.is_file():
         start, schedule_changes = _restore(cfg, ckpt_path, model, opt, sched, dev, extend_schedule)
     elif resume and rank == 0:
@@ -653,6 +685,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--snapshot-at", type=int, nargs="*", default=[], help="keep a copy step<N>.pt at these steps")
     parser.add_argument("--extend-schedule", action="store_true",
                         help="with --resume: accept another steps (>= the step reached) than the checkpoint's; re-times the cosine")
+    parser.add_argument("--continue-from", default=None, metavar="DIR",
+                        help="go on from the run in DIR in --out (DIR is left as it was): copies its last.pt and "
+                             "log.jsonl where --out has no last.pt yet, then resumes with --extend-schedule")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process")
     parser.add_argument("--device", default=None, help="cpu or cuda[:i] (default: cuda:LOCAL_RANK if available)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -676,8 +711,8 @@ def run(args) -> int:
     try:
         res = train(cfg, out, resume=args.resume, max_minutes=args.max_minutes, max_steps=args.max_steps,
                     device=args.device, progress=not args.no_progress, snapshot_at=tuple(args.snapshot_at),
-                    extend_schedule=args.extend_schedule)
-    except (TrainingDiverged, FileExistsError) as e:
+                    extend_schedule=args.extend_schedule, continue_from=args.continue_from)
+    except (TrainingDiverged, FileExistsError, FileNotFoundError) as e:
         print(f"vidar-world train: {e}", file=sys.stderr)
         return 1
     if int(os.environ.get("RANK", "0")) == 0:
