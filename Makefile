@@ -6,6 +6,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test bench clean checkpoint checkpoint-fast
 
+# The occupancy calibration shipped beside a checkpoint: $(call calibrate,<asset name>,<report folder>)
+calibrate = OMP_NUM_THREADS=1 $(BIN)/python examples/calibrate_occupancy.py --checkpoint vidar_world/assets/$(1).pt \
+	--fit-clips 32 --test-clips 16 --threads 1 --save vidar_world/assets/$(1).calibration.json --out $(2)
+
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
@@ -32,8 +36,7 @@ checkpoint: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v2 --set steps=6000 --continue-from runs/cpu-v2 --out runs/cpu-v4 --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v4/last.pt vidar_world/assets/vidar_default.pt \
 		--readout readout_null_offset=-0.5
-	OMP_NUM_THREADS=1 $(BIN)/python examples/calibrate_occupancy.py --checkpoint vidar_world/assets/vidar_default.pt \
-		--fit-clips 32 --test-clips 16 --threads 1 --save vidar_world/assets/vidar_default.calibration.json --out out/calibration
+	$(call calibrate,vidar_default,out/calibration)
 
 # The fast simulator (vidar_world/assets/vidar_fast.pt, v5) from the shipped checkpoint: its Future Decoder cut
 # to the last of its 3 layers, fine-tuned 450 steps, then continued to 1500 with the cosine re-timed
@@ -47,8 +50,7 @@ checkpoint-fast: runs/fast-cut.pt
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-fast --set steps=450 init_from=runs/fast-cut.pt --out runs/fast-450 --resume --threads 1
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-fast --set init_from=runs/fast-cut.pt --continue-from runs/fast-450 --out runs/fast --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/fast/last.pt vidar_world/assets/vidar_fast.pt
-	OMP_NUM_THREADS=1 $(BIN)/python examples/calibrate_occupancy.py --checkpoint vidar_world/assets/vidar_fast.pt \
-		--fit-clips 32 --test-clips 16 --threads 1 --save vidar_world/assets/vidar_fast.calibration.json --out out/calibration-fast
+	$(call calibrate,vidar_fast,out/calibration-fast)
 
 clean:
 	rm -rf $(VENV) out

@@ -75,11 +75,24 @@ def score(model, clips, rig, grid, horizons) -> dict:
 
 
 def markdown(rows: list[dict], edges=EDGES) -> str:
-    """`rows`: dicts with label, history, source, horizon (s) and `score`'s sums -> two Markdown tables."""
+    """`rows`: dicts with label, history, source, horizon (s) and `score`'s sums -> three Markdown tables."""
     bins = [f"{edges[i]:g}-{edges[i + 1]:g} m" for i in range(len(edges) - 1)]
-    head = "| model | history | source | horizon | " + " | ".join(bins) + " | CD |"
-    out = ["CD terms by range (m^2, mean over clips; pred -> true + true -> pred, charged to the point's range):", "",
-           head, "|" + "---|" * 4 + "---:|" * (len(bins) + 1)]
+    key = "| model | history | source | horizon | "
+    far = f"{edges[-2]:g} m"
+    out = [f"Summary: the CD within {far} and beyond it (its share of the CD), the share of the true returns beyond "
+           f"{far} and their recall, and the share of the above-ground hits within {edges[1]:g} m read through:", "",
+           key + f"CD | within {far} | beyond {far} | true returns beyond | their recall | near hits read through |",
+           "|" + "---|" * 4 + "---:|" * 6]
+    for r in rows:
+        n, true = r["clips"], np.asarray(r["true"])
+        near = (sum(r["pred_to_gt"][:-1]) + sum(r["gt_to_pred"][:-1])) / n
+        beyond = (r["pred_to_gt"][-1] + r["gt_to_pred"][-1]) / n
+        out.append(f"| {r['label']} | {r['history']} | {r['source']} | {r['horizon']:g} s | {near + beyond:.3f} | {near:.3f} | "
+                   f"{beyond:.3f} ({beyond / (near + beyond):.0%}) | {true[-1] / max(true.sum(), 1):.3f} | "
+                   f"{r['recalled'][-1] / max(true[-1], 1):.2f} | {r['obj_through'][0] / max(r['obj'][0], 1):.0%} |")
+    head = key + " | ".join(bins) + " | CD |"
+    out += ["", "CD terms by range (m^2, mean over clips; pred -> true + true -> pred, charged to the point's range):", "",
+            head, "|" + "---|" * 4 + "---:|" * (len(bins) + 1)]
     for r in rows:
         n = r["clips"]
         pg, gp = np.asarray(r["pred_to_gt"]) / n, np.asarray(r["gt_to_pred"]) / n

@@ -1,24 +1,17 @@
 """The benchmark scripts' own logic (their timings are not asserted: speed is measured, not tested)."""
 import argparse
-import importlib.util
-from pathlib import Path
 
 import pytest
+from script_loader import load_script
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
-def _script(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_bench_model_bev_size_refines_the_grid_over_the_same_volume():
     from vidar_world.model import preset
 
-    mc = _script("bench_model").model_config
+    mc = load_script("benchmarks/bench_model.py").model_config
     base = preset("cpu")
     assert mc(argparse.Namespace(config="cpu", bev_size=None)) == base
     fine = mc(argparse.Namespace(config="cpu", bev_size=2 * base.grid.bev_size))
@@ -28,7 +21,7 @@ def test_bench_model_bev_size_refines_the_grid_over_the_same_volume():
 
 
 def test_bench_model_table_has_no_bf16_share_without_native_bf16():
-    md = _script("bench_model").markdown
+    md = load_script("benchmarks/bench_model.py").markdown
     phases = {"matmul": {"flops_per_s": 72e9}, "step": {"cpu_s": 0.05, "flops": 0.9e9}}
     emulated = md({**phases, "matmul_bf16": {"flops_per_s": 0.9e9, "native": False}}, [("step", "decoder step")])
     assert "none: emulated, 0.9" in emulated[0] and emulated[2] == "| decoder step | 0.050 | 0.90 | 18.0 | 25.0% | - |"
@@ -56,7 +49,7 @@ def test_bench_env_times_several_checkpoints_in_one_run(tmp_path, monkeypatch, c
         m = ViDAR(preset("tiny", decoder_layers=layers))
         paths.append(str(save_checkpoint(tmp_path / f"d{layers}.pt", model=m, model_config=m.config)))
     out = tmp_path / "bench.json"
-    bench = _script("bench_env")
+    bench = load_script("benchmarks/bench_env.py")
     timed, run = [], bench.bench_vector
 
     def bench_vector(env_id, n, steps, **kw):
@@ -84,7 +77,7 @@ def test_cd_by_range_counts_recall_and_read_through_objects_per_bin():
     from vidar_world.geometry import ForecastGrid
     from vidar_world.metrics import chamfer_distance
 
-    mod = _script("cd_by_range")
+    mod = load_script("benchmarks/cd_by_range.py")
     grid, ground_z = ForecastGrid(), -1.8
     rng = np.random.default_rng(0)
     # 60 true hits along azimuths: 20 on the ground 5 m out, 20 on a car side at 7 m (1 m up), 20 on a facade at 45 m
@@ -107,5 +100,30 @@ def test_cd_by_range_counts_recall_and_read_through_objects_per_bin():
     row = {"label": "m", "history": "1 s", "source": "ViDAR", "horizon": 0.5, "clips": 1,
            **{k: v.tolist() for k, v in s.items()}}
     md = mod.markdown([row]).splitlines()
-    assert md[4].endswith(f"| {cd:.3f} |")
+    far = s["pred_to_gt"][4] + s["gt_to_pred"][4]
+    assert md[4] == f"| m | 1 s | ViDAR | 0.5 s | {cd:.3f} | {cd - far:.3f} | {far:.3f} ({far / cd:.0%}) | 0.333 | 0.50 | 50% |"
+    assert md[10].endswith(f"| {cd:.3f} |")
     assert "| 0.667 / 1.00 / +1.8 (50%) |" in md[-1] and md[-1].endswith("| 0.333 / 0.50 / +0.0 (0%) |")
+
+
+def test_readout_variants_first_crossing_is_the_first_waypoint_whose_cumulative_mass_reaches_tau():
+    import torch
+
+    first = load_script("benchmarks/readout_variants.py").first_crossing
+    g = torch.Generator().manual_seed(0)
+    lw = torch.randn(5, 7, 9, generator=g) * 3
+    lw[0, 0, 6:] = float("-inf")  # waypoints outside the volume
+    for tau in (0.1, 0.3, 0.6):
+        idx, ok = first(lw, tau)
+        for b in range(5):
+            for n in range(7):
+                p = torch.softmax(torch.cat([lw[b, n], torch.zeros(1)]), 0)[:-1].tolist()  # the null competes at 0
+                cum, want = 0.0, None
+                for j, pj in enumerate(p):
+                    cum += pj
+                    if cum >= tau:
+                        want = j
+                        break
+                assert bool(ok[b, n]) == (want is not None)
+                if want is not None:
+                    assert int(idx[b, n]) == want

@@ -3,12 +3,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import importlib.util
 import re
 from pathlib import Path
 
 import numpy as np
 import pytest
+from script_loader import load_script
 
 from vidar_world.demo import BRANCHES, branch_actions, poses_from_actions
 from vidar_world.geometry import EGO_MOTION_HIGH, EGO_MOTION_LOW, se2_from_matrix
@@ -17,10 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _example():
-    spec = importlib.util.spec_from_file_location("counterfactual_example", ROOT / "examples" / "counterfactual.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("examples/counterfactual.py")
 
 
 def test_branch_actions_turn_the_named_way_within_bounds():

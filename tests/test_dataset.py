@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from script_loader import load_script
 import torch
 
 from vidar_world import cli
@@ -128,9 +129,7 @@ def test_world_benchmark_prints_the_table_of_its_json(tmp_path):
                         "--json", str(tmp_path / "w.json")], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     data = json.loads((tmp_path / "w.json").read_text())
-    spec = importlib.util.spec_from_file_location("bench_world", root / "benchmarks" / "bench_world.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("benchmarks/bench_world.py")
     assert r.stdout.strip().splitlines() == mod.table(data["rows"], data["setup"])
     wall = {row["what"].split(" (")[0]: row["wall_ms"] for row in data["rows"]}
     assert all(v > 0 for v in wall.values()) and data["setup"]["clip_mb"] > 0

@@ -15,6 +15,7 @@ from pathlib import Path
 from urllib.parse import unquote
 
 import pytest
+from script_loader import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 README = ROOT / "README.md"
@@ -86,7 +87,7 @@ def test_link_checker_itself(tmp_path):
 
 def test_readme_results_table_is_generated_from_the_evaluation_files():
     """The front page's fidelity table is `benchmarks/results_table.py` over docs/results/eval_v*.json."""
-    rt = _script("results_table")
+    rt = load_script("benchmarks/results_table.py")
     files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in ("v1", "v2", "v4", "v5_fast")]
     lines = rt.table(files, ["v1", "v2", "v4", "fast (v5)"])
     readme = README.read_text(encoding="utf-8").splitlines()
@@ -99,7 +100,7 @@ def test_readme_results_table_is_generated_from_the_evaluation_files():
                                           (("v4", "v4_per_horizon"), ["v4 (-0.5)", "per horizon"]),
                                           (("v4", "v5_fast"), ["v4", "v5"])])
 def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labels):
-    rt = _script("results_table")
+    rt = load_script("benchmarks/results_table.py")
     files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in runs]
     lines = rt.horizon_table(files, labels)
     page = (ROOT / "docs" / "fidelity.md").read_text(encoding="utf-8").splitlines()
@@ -118,7 +119,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
-    pt = _script("planning_table")
+    pt = load_script("benchmarks/planning_table.py")
     files = [ROOT / "docs" / "results" / f"{v}.json" for v in runs]
     lines = pt.table(files, list(labels))
     page = (ROOT / "docs" / "planners.md").read_text(encoding="utf-8").splitlines()
@@ -126,13 +127,6 @@ def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels
     assert not missing, f"docs/planners.md planning table differs from the result files (regenerate it): {missing}"
 
 
-def _script(name: str):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.mark.parametrize("bench, render, result", [
@@ -148,7 +142,7 @@ def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, r
     """docs/performance.md's timing tables are the benchmarks' own tables over docs/results/bench_*.json."""
     short = result
     data = json.loads((ROOT / "docs" / "results" / f"{short}.json").read_text())
-    lines = [ln for ln in render(_script(bench), data) if ln.startswith("|")]
+    lines = [ln for ln in render(load_script(f"benchmarks/{bench}.py"), data) if ln.startswith("|")]
     page = (ROOT / "docs" / "performance.md").read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in page]
     assert lines and not missing, f"docs/performance.md differs from docs/results/{short}.json (regenerate it): {missing}"
@@ -157,7 +151,7 @@ def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, r
 def test_fidelity_page_128_table_is_the_benchmark_file():
     """docs/fidelity.md's 128^2 cost table is bench_model's table over docs/results/bench_model_amd_bev128.json."""
     d = json.loads((ROOT / "docs" / "results" / "bench_model_amd_bev128.json").read_text())
-    lines = ["  " + ln for ln in _script("bench_model").markdown(d["phases"], d["rows"])]
+    lines = ["  " + ln for ln in load_script("benchmarks/bench_model.py").markdown(d["phases"], d["rows"])]
     page = (ROOT / "docs" / "fidelity.md").read_text(encoding="utf-8").splitlines()
     assert "--bev-size 128" in d["command"] and not [ln for ln in lines if ln not in page]
 
@@ -234,7 +228,7 @@ def test_readme_counterfactual_and_world_rows_restate_their_result_files():
     world = json.loads((ROOT / "docs" / "results" / "bench_world.json").read_text())
     clip = next(r for r in world["rows"] if r["what"].startswith("full clip"))
     assert f"{clip['wall_ms']:.0f} ms wall, {clip['cpu_ms']:.0f} ms CPU" in _readme_row("| SynthTown clip generation")
-    lines = [ln for ln in _script("bench_world").table(world["rows"], world["setup"]) if ln.startswith("|")]
+    lines = [ln for ln in load_script("benchmarks/bench_world.py").table(world["rows"], world["setup"]) if ln.startswith("|")]
     page = (ROOT / "docs" / "world.md").read_text(encoding="utf-8").splitlines()
     assert lines and not [ln for ln in lines if ln not in page], "docs/world.md's speed table differs from bench_world.json"
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from script_loader import load_script
 
 from vidar_world.clip import CAMERA_NAMES
 from vidar_world.data import nuscenes as nu
@@ -158,11 +159,7 @@ def test_real_keyframe_runs_the_shipped_model_and_env(real_clip):
 
 def test_real_keyframe_example_runs(tmp_path, capsys):
     """`examples/nuscenes_real_keyframe.py` (the docs' picture and domain-gap numbers) runs on the keyframe."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("nuscenes_real_keyframe", HERE.parent / "examples" / "nuscenes_real_keyframe.py")
-    ex = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ex)
+    ex = load_script("examples/nuscenes_real_keyframe.py")
     # the constant-velocity action from the six cameras' ego poses: ~9.2 m/s straight on in scene-0061
     ds = nu.NuScenesDataset(str(REAL), VERSION, "all", num_history=1, num_future=0)
     a = ex.constant_velocity_action(ds, ds[0])
