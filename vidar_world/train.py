@@ -143,7 +143,8 @@ PRESETS["cpu-fast"] = dataclasses.replace(
 
 # Fields that may change between a run and its resume without changing what is computed.
 # precision: a resume on another machine may resolve "auto" differently; each log record names the one used.
-_RESUME_FREE = {"val_every", "ckpt_every", "log_every", "num_workers", "cache_dir", "val_clips", "precision"}
+# name: a preset's label (the v5 runs were started as cpu-v2 with overrides before cpu-fast named them).
+_RESUME_FREE = {"name", "val_every", "ckpt_every", "log_every", "num_workers", "cache_dir", "val_clips", "precision"}
 
 
 def get_preset(name: str) -> TrainConfig:
