@@ -127,3 +127,24 @@ def test_readout_variants_first_crossing_is_the_first_waypoint_whose_cumulative_
                 assert bool(ok[b, n]) == (want is not None)
                 if want is not None:
                     assert int(idx[b, n]) == want
+
+
+def test_grid_oracle_fits_a_volume_whose_read_out_finds_the_true_returns():
+    import numpy as np
+    import torch
+
+    from vidar_world.envs.readout import RigReadout
+    from vidar_world.geometry import ForecastGrid
+
+    fit = load_script("benchmarks/grid_oracle.py").fit_volume
+    grid = ForecastGrid(bev_size=32, z_bins=4)  # 3.2 m cells, 2 m bins
+    # 8 returns 45 degrees apart (no ray crosses another's cells), one beyond the volume (the null's)
+    az = np.radians(10 + 45 * np.arange(8))
+    r = np.linspace(12, 40, 8)
+    true = np.c_[r * np.cos(az), r * np.sin(az), np.full(8, 0.5)]
+    points, valid = np.concatenate([true, [[80.0, 5.0, 0.0]]]), np.ones(9, bool)
+    logits, loss = fit(points, valid, grid, iters=300)
+    assert logits.shape == (1, 4, 32, 32) and loss < 0.5
+    _, depth, ok = RigReadout(points, grid, 1.0, 0.0)(logits)
+    assert ok[0, :8].all() and not ok[0, 8]  # every in-volume ray returns, the outside one does not
+    assert np.abs(depth[0, :8].numpy() - np.linalg.norm(true, axis=1)).max() < 3.2  # within a waypoint
