@@ -238,3 +238,15 @@ def test_fidelity_page_fine_tune_table_is_the_ablation_scripts_output():
     rows = [ln for ln in (ROOT / "docs" / "results" / "finetune_current_frame.md").read_text().splitlines() if ln.startswith("|")]
     page = (ROOT / "docs" / "fidelity.md").read_text(encoding="utf-8").splitlines()
     assert len(rows) >= 5 and not [ln for ln in rows if ln not in page]
+
+
+def test_fidelity_page_cd_diagnosis_tables_are_the_scripts_rows():
+    """The tables of "Where the simulator CD comes from" are rows that cd_by_range.py, readout_variants.py and
+    grid_oracle.py wrote (the first a subset of the summary's rows)."""
+    page = (ROOT / "docs" / "fidelity.md").read_text(encoding="utf-8")
+    section = page[page.index("## Where the simulator CD comes from"):page.index("### The training rays")]
+    rows = [ln for ln in section.splitlines() if ln.startswith("| ") and not ln.startswith("|---")]
+    written = set()
+    for name in ("cd_by_range", "readout_variants_v4", "grid_oracle"):
+        written |= set((ROOT / "docs" / "results" / f"{name}.md").read_text(encoding="utf-8").splitlines())
+    assert len(rows) >= 3 + 8 + 9 + 3 and not [ln for ln in rows if ln not in written]
