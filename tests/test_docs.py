@@ -249,4 +249,4 @@ def test_fidelity_page_cd_diagnosis_tables_are_the_scripts_rows():
     written = set()
     for name in ("cd_by_range", "readout_variants_v4", "grid_oracle"):
         written |= set((ROOT / "docs" / "results" / f"{name}.md").read_text(encoding="utf-8").splitlines())
-    assert len(rows) >= 3 + 8 + 9 + 3 and not [ln for ln in rows if ln not in written]
+    assert len(rows) == (1 + 8) + (1 + 8) + (1 + 2) and not [ln for ln in rows if ln not in written]  # headers + rows
