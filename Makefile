@@ -41,12 +41,14 @@ checkpoint: $(STAMP)
 # The fast simulator (vidar_world/assets/vidar_fast.pt, v5) from the shipped checkpoint: its Future Decoder cut
 # to the last of its 3 layers, fine-tuned 450 steps, then continued to 1500 with the cosine re-timed
 # (docs/fidelity.md, "v5"), exported and its occupancy calibration refitted. About 41 min on one thread here.
-# The cut is remade when the default checkpoint is newer; the runs resume, so after rebuilding v4 remove
-# runs/fast-450 and runs/fast first.
+# The cut is remade when the default checkpoint is newer; the runs resume, so a run older than its cut
+# stops the target (remove runs/fast-450 and runs/fast to retrain from the new cut).
 runs/fast-cut.pt: vidar_world/assets/vidar_default.pt | $(STAMP)
 	$(BIN)/python -m vidar_world.checkpoints keep-decoder-layers $< $@ --keep 2
 
 checkpoint-fast: runs/fast-cut.pt
+	@[ ! -f runs/fast-450/last.pt ] || [ runs/fast-450/last.pt -nt runs/fast-cut.pt ] || \
+		(echo "runs/fast-450 was trained from an older cut than runs/fast-cut.pt: remove runs/fast-450 and runs/fast" >&2; false)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-fast --set steps=450 init_from=runs/fast-cut.pt --out runs/fast-450 --resume --threads 1
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-fast --set init_from=runs/fast-cut.pt --continue-from runs/fast-450 --out runs/fast --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/fast/last.pt vidar_world/assets/vidar_fast.pt

@@ -32,8 +32,9 @@ THROUGH = 2.0  # metres: a predicted return this far beyond an above-ground hit 
 
 def frame_stats(pred_pts, pred_val, true_pts, true_val, grid, ground_z: float, edges=EDGES) -> dict:
     """One frame on the rig's N rays (`[N, 3]` points, `[N]` validity, sensor frame) -> per-bin arrays `[K]`:
-    the CD terms, true returns, true returns that also return in the prediction, and the summed signed
-    depth error and count of above-ground true hits (z > `ground_z` + 0.4 m) returning on both sides."""
+    the CD terms (0 where one cloud is empty, with `frames` 0 instead of 1), true returns, true returns that
+    also return in the prediction, and the summed signed depth error, count and count read through
+    (error > 2 m) of the above-ground true hits (z > `ground_z` + 0.4 m) returning on both sides."""
     from vidar_world.evaluate import _returns
     from vidar_world.metrics import chamfer_terms_by_range
 
@@ -47,7 +48,9 @@ def frame_stats(pred_pts, pred_val, true_pts, true_val, grid, ground_z: float, e
     obj = both & (true_pts[:, 2] > ground_z + ABOVE_GROUND)
     err = np.linalg.norm(pred_pts, axis=1) - np.linalg.norm(true_pts, axis=1)
     count = lambda m, w=None: np.bincount(b[m], weights=None if w is None else w[m], minlength=K)
-    return {"pred_to_gt": terms["pred_to_gt"], "gt_to_pred": terms["gt_to_pred"], "true": count(ok),
+    scored = bool(np.isfinite(terms["pred_to_gt"]).all())  # one cloud empty: no CD, as the simulator table
+    return {"pred_to_gt": np.nan_to_num(terms["pred_to_gt"]), "gt_to_pred": np.nan_to_num(terms["gt_to_pred"]),
+            "frames": np.array([float(scored)]), "true": count(ok),
             "recalled": count(both), "obj_err": count(obj, err), "obj": count(obj), "obj_through": count(obj & (err > THROUGH))}
 
 
@@ -74,6 +77,11 @@ def score(model, clips, rig, grid, horizons) -> dict:
     return {key: {**{n: v.tolist() for n, v in acc.items()}, "clips": len(clips)} for key, acc in sums.items()}
 
 
+def _frames(row: dict) -> float:
+    """Frames with a CD in a row (older result files: every clip had one)."""
+    return max(float(np.sum(row.get("frames", [row["clips"]]))), 1.0)
+
+
 def markdown(rows: list[dict], edges=EDGES) -> str:
     """`rows`: dicts with label, history, source, horizon (s) and `score`'s sums -> three Markdown tables."""
     bins = [f"{edges[i]:g}-{edges[i + 1]:g} m" for i in range(len(edges) - 1)]
@@ -84,7 +92,7 @@ def markdown(rows: list[dict], edges=EDGES) -> str:
            key + f"CD | within {far} | beyond {far} | true returns beyond | their recall | near hits read through |",
            "|" + "---|" * 4 + "---:|" * 6]
     for r in rows:
-        n, true = r["clips"], np.asarray(r["true"])
+        n, true = _frames(r), np.asarray(r["true"])
         near = (sum(r["pred_to_gt"][:-1]) + sum(r["gt_to_pred"][:-1])) / n
         beyond = (r["pred_to_gt"][-1] + r["gt_to_pred"][-1]) / n
         out.append(f"| {r['label']} | {r['history']} | {r['source']} | {r['horizon']:g} s | {near + beyond:.3f} | {near:.3f} | "
@@ -94,7 +102,7 @@ def markdown(rows: list[dict], edges=EDGES) -> str:
     out += ["", "CD terms by range (m^2, mean over clips; pred -> true + true -> pred, charged to the point's range):", "",
             head, "|" + "---|" * 4 + "---:|" * (len(bins) + 1)]
     for r in rows:
-        n = r["clips"]
+        n = _frames(r)
         pg, gp = np.asarray(r["pred_to_gt"]) / n, np.asarray(r["gt_to_pred"]) / n
         cells = [f"{a:.3f} + {b:.3f}" for a, b in zip(pg, gp)]
         out.append(f"| {r['label']} | {r['history']} | {r['source']} | {r['horizon']:g} s | " + " | ".join(cells)

@@ -2,8 +2,8 @@
 # docs/fidelity.md "Near obstacles": does the training rays' sampling decide whether the env's clouds read
 # through near obstacles? A fine-tune of v4 matched to runs/ft/a_plain (benchmarks/finetune_runs.sh: 400 steps,
 # same data / seeds / schedule) with rays drawn uniformly from the raw points (the rig's own ray density)
-# instead of one per 1 m cube, and one with half of each (ray_sampling "mixed"), then all scored by range on
-# the validation clips, with the planners' map and predicted collisions. Resumes after a kill.
+# instead of one per 1 m cube, then both scored by range on the validation clips, with the planners' map
+# and predicted collisions. Resumes after a kill.
 set -e
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
@@ -12,14 +12,13 @@ COMMON="steps=400 warmup_steps=20 lr=6e-5 init_from=vidar_world/assets/vidar_def
 UNIFORM='"null_logit": true, "ray_sampling": "uniform", "decoder_residual": true, "readout_window": 2, "readout_null_offset": -0.5'
 [ -f runs/ft/a_plain/last.pt ] || bash benchmarks/finetune_runs.sh
 $V train --config cpu-v2 --set $COMMON "model_overrides={$UNIFORM}" --out runs/ft/c_uniform --threads 1 --resume --no-progress
-$V train --config cpu-v2 --set $COMMON "model_overrides={${UNIFORM/uniform/mixed}}" --out runs/ft/d_mixed --threads 1 --resume --no-progress
 .venv/bin/python benchmarks/cd_by_range.py --split val --clips 16 --histories 2 --horizons 0.5 1 3 \
     --model v4=vidar_world/assets/vidar_default.pt voxel=runs/ft/a_plain/last.pt uniform=runs/ft/c_uniform/last.pt \
-    mixed=runs/ft/d_mixed/last.pt --out docs/results/ray_sampling_val.md
+    --out docs/results/ray_sampling_val.md
 # what the planners read: the calibrated occupancy map (fit towns; map F1 on the test towns) and the env's
 # predicted collisions from the 16 validation episode starts
-for run in uniform mixed; do
-    dir=$(ls -d runs/ft/?_$run)
+for run in uniform; do
+    dir=runs/ft/c_$run
     .venv/bin/python examples/calibrate_occupancy.py --checkpoint $dir/last.pt --fit-clips 32 --test-clips 16 --threads 1 \
         --save $dir/last.calibration.json --out out/cal-ft-$run
     cp out/cal-ft-$run/calibration.md docs/results/calibration_ft_$run.md

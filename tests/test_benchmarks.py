@@ -5,9 +5,6 @@ import pytest
 from script_loader import load_script
 
 
-
-
-
 def test_bench_model_bev_size_refines_the_grid_over_the_same_volume():
     from vidar_world.model import preset
 

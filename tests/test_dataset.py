@@ -121,7 +121,6 @@ def test_make_cache_and_world_demo_commands(tmp_path, capsys):
 
 def test_world_benchmark_prints_the_table_of_its_json(tmp_path):
     """bench_world.py --json: its rows are timings of every stage, and what it prints is `table` over them."""
-    import importlib.util
     import json
 
     root = Path(__file__).resolve().parents[1]

@@ -107,19 +107,3 @@ def test_voxel_sampling_keeps_one_point_per_cube():
     assert ((kept[:, None] - obj[None]).abs().sum(-1) < 1e-6).any(1).sum() == 5
     uni, m2, _ = sample_gt_rays(pts, torch.ones(1, 205, dtype=torch.bool), GRID, 6, g)
     assert int(m2.sum()) == 6  # uniform draws: mostly ground
-
-
-def test_mixed_sampling_draws_half_at_the_sensors_density_and_then_the_cubes():
-    g = torch.Generator().manual_seed(1)
-    ground = torch.rand(200, 3, generator=g) * 0.9 + torch.tensor([2.05, 2.05, -1.95])  # one cube
-    obj = torch.tensor([[3.5, 0.5, 0.5], [4.5, 0.5, 0.5], [5.5, 0.5, 0.5], [3.5, 1.5, 0.5], [3.5, 0.5, 1.5]])
-    pts, ok = torch.cat([ground, obj])[None], torch.ones(1, 205, dtype=torch.bool)
-    rays, mask, _ = sample_gt_rays(pts, ok, GRID, 20, torch.Generator().manual_seed(2), sampling="mixed")
-    kept = rays[0, mask[0]]
-    assert len(kept) == 16  # 10 raw draws, then the 6 cubes' points (fewer than the 10 left)
-    # the raw half is the uniform draw of the same seed; every cube is represented after it
-    uni, um, _ = sample_gt_rays(pts, ok, GRID, 10, torch.Generator().manual_seed(2))
-    assert torch.equal(kept[:10], uni[0, um[0]])
-    assert ((kept[10:, None] - obj[None]).abs().sum(-1) < 1e-6).any(1).sum() == 5
-    capped, cm, _ = sample_gt_rays(pts, ok, GRID, 12, torch.Generator().manual_seed(2), sampling="mixed")
-    assert int(cm.sum()) == 12  # the budget caps the cubes' share

@@ -119,3 +119,5 @@ def test_chamfer_terms_by_range_split_the_distance_as_a_brute_force_does():
         metrics.chamfer_terms_by_range(p, g, [10, 0], grid)
     empty = metrics.chamfer_terms_by_range(p[:0], g, edges, grid)
     assert np.isnan(empty["gt_to_pred"]).all() and empty["gt_count"].sum() == len(G)
+    none = metrics.chamfer_terms_by_range(p[:0], g[:0], edges, grid)
+    assert (none["pred_to_gt"] == 0).all() and (none["gt_to_pred"] == 0).all()  # as chamfer_distance: 0.0

@@ -128,6 +128,12 @@ def test_continue_from_goes_on_in_a_new_folder_as_an_extended_resume_would(tmp_p
         T.train(tiny(steps=6), tmp_path / "other", continue_from=tmp_path / "nowhere", progress=False)
 
 
+def test_resume_accepts_a_renamed_preset(tmp_path):
+    T.train(tiny(steps=2), tmp_path, max_steps=1, progress=False)
+    res = T.train(tiny(steps=2, name="renamed"), tmp_path, resume=True, progress=False)  # a label only
+    assert res.finished and [s for s, _ in res.losses] == [2]
+
+
 def test_training_into_an_existing_run_without_resume_is_refused(tmp_path):
     cfg = tiny(steps=2, ckpt_every=1)
     T.train(cfg, tmp_path, progress=False)

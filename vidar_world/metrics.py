@@ -78,7 +78,8 @@ def chamfer_terms_by_range(pred, gt, edges, grid: ForecastGrid | None = None) ->
     Returns `{"pred_to_gt": [K], "gt_to_pred": [K], "pred_count": [K], "gt_count": [K]}`: bin k's share of
     `0.5 mean_p min_g |p - g|^2` (over its predicted points p) and of `0.5 mean_g min_p |g - p|^2` (over its
     true points g), so that with bins covering the volume the sum of both terms over the bins is
-    `chamfer_distance(pred, gt, grid)`. Both terms are NaN (counts still given) where a cloud is empty.
+    `chamfer_distance(pred, gt, grid)`. As there: both clouds empty -> zeros; one empty -> NaN terms (counts
+    still given).
     """
     p, g = _as_points(pred, "chamfer_terms_by_range pred"), _as_points(gt, "chamfer_terms_by_range gt")
     p, g = crop_to_grid(p, grid), crop_to_grid(g, grid)
@@ -94,7 +95,7 @@ def chamfer_terms_by_range(pred, gt, edges, grid: ForecastGrid | None = None) ->
         return 0.5 * sums / n_norm, np.bincount(b[inside], minlength=K).astype(np.int64)
 
     if len(p) == 0 or len(g) == 0:
-        nan = np.full(K, np.nan)
+        nan = np.full(K, 0.0 if len(p) == len(g) else np.nan)
         return {"pred_to_gt": nan, "gt_to_pred": nan.copy(),
                 "pred_count": split(p, np.zeros(len(p)), 1)[1], "gt_count": split(g, np.zeros(len(g)), 1)[1]}
     d_pg = cKDTree(g).query(p, k=1)[0] ** 2

@@ -377,16 +377,16 @@ def _copy_run(src: Path, out: Path) -> None:
     half-way leaves no `last.pt`, so the next call copies again."""
     from vidar_world.atomic import make_temp
 
-    if not (src / "last.pt").is_file():
-        raise FileNotFoundError(f"--continue-from {src}: no last.pt there to continue from")
     out.mkdir(parents=True, exist_ok=True)
     for name in ("log.jsonl", "last.pt"):
         if not (src / name).is_file():
             continue
         fd, tmp = make_temp(out / name)
-        os.close(fd)
         try:
-            shutil.copyfile(src / name, tmp)
+            with os.fdopen(fd, "wb") as f, open(src / name, "rb") as g:
+                shutil.copyfileobj(g, f)
+                f.flush()
+                os.fsync(f.fileno())  # as save_checkpoint: on disk before the name points to it
             os.replace(tmp, out / name)
         except BaseException:
             if os.path.exists(tmp):
@@ -490,8 +490,15 @@ def train(
     ckpt_path = out / "last.pt"
     if continue_from is not None:
         resume = extend_schedule = True
-        if rank == 0 and not ckpt_path.is_file():
-            _copy_run(Path(continue_from), out)
+        src = Path(continue_from)
+        if not (src / "last.pt").is_file():  # on every rank, before rank 0 copies and the others wait for it
+            raise FileNotFoundError(f"--continue-from {src}: no last.pt there to continue from")
+        if ckpt_path.is_file():
+            if rank == 0:
+                print(f"--continue-from: {out} already holds its own run (last.pt): resuming that, not {src}",
+                      file=sys.stderr)
+        elif rank == 0:
+            _copy_run(src, out)
         if ddp:
             dist.barrier()
     if resume and ckpt_path.is_file():
@@ -709,11 +716,14 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out or f"runs/{cfg.name}")
+    if args.continue_from and not (Path(args.continue_from) / "last.pt").is_file():
+        print(f"vidar-world train: --continue-from {args.continue_from}: no last.pt there to continue from", file=sys.stderr)
+        return 1
     try:
         res = train(cfg, out, resume=args.resume, max_minutes=args.max_minutes, max_steps=args.max_steps,
                     device=args.device, progress=not args.no_progress, snapshot_at=tuple(args.snapshot_at),
                     extend_schedule=args.extend_schedule, continue_from=args.continue_from)
-    except (TrainingDiverged, FileExistsError, FileNotFoundError) as e:
+    except (TrainingDiverged, FileExistsError) as e:
         print(f"vidar-world train: {e}", file=sys.stderr)
         return 1
     if int(os.environ.get("RANK", "0")) == 0:

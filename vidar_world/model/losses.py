@@ -36,15 +36,12 @@ def sample_gt_rays(points: torch.Tensor, valid: torch.Tensor, grid: ForecastGrid
     for b in range(B):
         idx = torch.nonzero(usable[b], as_tuple=False)[:, 0]
         idx = idx[torch.randperm(idx.numel(), generator=generator)]
-        if sampling in ("voxel", "mixed") and idx.numel():
-            raw = idx
+        if sampling == "voxel" and idx.numel():
             key = torch.floor(points[b, idx] / voxel).long()
             _, inv = torch.unique(key, dim=0, return_inverse=True)
             first = torch.full((int(inv.max()) + 1,), idx.numel(), dtype=torch.long)
             first.scatter_reduce_(0, inv, torch.arange(idx.numel()), reduce="amin")  # first point (in random order) per cube
             idx = idx[first.sort().values]
-            if sampling == "mixed":  # half the rays at the sensor's own density, then the cubes' points
-                idx = torch.cat([raw[: num // 2], idx])
         picks.append(idx[:num])
     R = max([p.numel() for p in picks] + [1])
     rays = torch.zeros(B, R, 3, dtype=points.dtype)
