@@ -372,6 +372,13 @@ def _restore(cfg: TrainConfig, ckpt_path: Path, model, opt, sched, dev, extend_s
     return start, changes
 
 
+def _continue_source(path) -> Path:
+    src = Path(path)
+    if not (src / "last.pt").is_file():
+        raise FileNotFoundError(f"--continue-from {src}: no last.pt there to continue from")
+    return src
+
+
 def _copy_run(src: Path, out: Path) -> None:
     """`src/last.pt` and `src/log.jsonl` into `out`, each through a temp file, the log first: a copy killed
     half-way leaves no `last.pt`, so the next call copies again."""
@@ -490,9 +497,7 @@ def train(
     ckpt_path = out / "last.pt"
     if continue_from is not None:
         resume = extend_schedule = True
-        src = Path(continue_from)
-        if not (src / "last.pt").is_file():  # on every rank, before rank 0 copies and the others wait for it
-            raise FileNotFoundError(f"--continue-from {src}: no last.pt there to continue from")
+        src = _continue_source(continue_from)  # on every rank, before rank 0 copies and the others wait for it
         if ckpt_path.is_file():
             if rank == 0:
                 print(f"--continue-from: {out} already holds its own run (last.pt): resuming that, not {src}",
@@ -716,9 +721,12 @@ def run(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     out = Path(args.out or f"runs/{cfg.name}")
-    if args.continue_from and not (Path(args.continue_from) / "last.pt").is_file():
-        print(f"vidar-world train: --continue-from {args.continue_from}: no last.pt there to continue from", file=sys.stderr)
-        return 1
+    if args.continue_from:
+        try:
+            _continue_source(args.continue_from)
+        except FileNotFoundError as e:  # only this one: other missing files keep their traceback
+            print(f"vidar-world train: {e}", file=sys.stderr)
+            return 1
     try:
         res = train(cfg, out, resume=args.resume, max_minutes=args.max_minutes, max_steps=args.max_steps,
                     device=args.device, progress=not args.no_progress, snapshot_at=tuple(args.snapshot_at),
