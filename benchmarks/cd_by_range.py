@@ -54,6 +54,17 @@ def frame_stats(pred_pts, pred_val, true_pts, true_val, grid, ground_z: float, e
             "recalled": count(both), "obj_err": count(obj, err), "obj": count(obj), "obj_through": count(obj & (err > THROUGH))}
 
 
+def clips_and_rig(path, model, split: str, n: int, history: int):
+    """The first `n` SynthTown clips of `split` in the world `path` was trained on, with `history` frames, and
+    the env's LiDAR rig for that world -> `(clips, rig)`."""
+    from vidar_world.evaluate import _world_of_checkpoint, lidar_rig
+    from vidar_world.train import make_dataset
+
+    wcfg = dataclasses.replace(_world_of_checkpoint(path, model), num_history=history)
+    ds = make_dataset("synthtown", split, n, wcfg, None)
+    return [ds[i] for i in range(len(ds))], lidar_rig(wcfg)
+
+
 def score(model, clips, rig, grid, horizons) -> dict:
     """Sums of `frame_stats` over clips, per source ("ViDAR", "LiDAR copy") and horizon index."""
     from vidar_world import baselines
@@ -134,22 +145,17 @@ def main(argv=None) -> int:
     import torch
 
     from vidar_world.checkpoints import load_model
-    from vidar_world.evaluate import _world_of_checkpoint, lidar_rig
-    from vidar_world.train import make_dataset
-
     torch.set_num_threads(args.threads)
     rows = []
     for spec in args.model:
         label, path = spec.split("=", 1) if "=" in spec else (Path(spec).stem, spec)
         model = load_model(path)
         for H in args.histories:
-            wcfg = dataclasses.replace(_world_of_checkpoint(path, model), num_history=H)
-            ds = make_dataset("synthtown", args.split, args.clips, wcfg, None)
-            clips = [ds[i] for i in range(len(ds))]
+            clips, rig = clips_and_rig(path, model, args.split, args.clips, H)
             hz = [int(round(h / 0.5)) - 1 for h in args.horizons]
             if min(hz) < 0 or max(hz) >= clips[0].num_future:
                 ap.error(f"--horizons must lie in 0.5 .. {0.5 * clips[0].num_future:g} s, got {args.horizons}")
-            res = score(model, clips, lidar_rig(wcfg), model.config.grid, hz)
+            res = score(model, clips, rig, model.config.grid, hz)
             for (src, t), acc in sorted(res.items(), key=lambda kv: (kv[0][0] != "ViDAR", kv[0][1])):
                 if src == "LiDAR copy" and spec != args.model[0]:
                     continue  # the copy does not depend on the model

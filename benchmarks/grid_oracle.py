@@ -48,19 +48,15 @@ def main(argv=None) -> int:
     ap.add_argument("--iters", type=int, default=300)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    from cd_by_range import frame_stats  # a sibling script: benchmarks/ is on the path when run as one
+    from cd_by_range import clips_and_rig, frame_stats  # a sibling script: benchmarks/ is on the path when run as one
 
     from vidar_world.checkpoints import DEFAULT_CHECKPOINT, load_model
     from vidar_world.envs.readout import RigReadout
-    from vidar_world.evaluate import _world_of_checkpoint, lidar_rig, truth_on_rig
-    from vidar_world.train import make_dataset
+    from vidar_world.evaluate import truth_on_rig
 
     torch.set_num_threads(1)
     model = load_model(DEFAULT_CHECKPOINT)  # only for the world its clips come from and its grid's volume
-    wcfg = dataclasses.replace(_world_of_checkpoint(DEFAULT_CHECKPOINT, model), num_history=2)
-    ds = make_dataset("synthtown", "val", args.clips, wcfg, None)
-    clips = [ds[i] for i in range(len(ds))]
-    rig = lidar_rig(wcfg)
+    clips, rig = clips_and_rig(DEFAULT_CHECKPOINT, model, "val", args.clips, 2)
     lines = [f"`benchmarks/grid_oracle.py {' '.join(argv if argv is not None else sys.argv[1:])}`: volumes fitted to "
              f"the true sweep 0.5 s ahead ({args.iters} Adam steps), {len(clips)} val clips, read out on the rig's rays", "",
              "| grid | cell | final loss | simulator CD | return recall | near hits read through |", "|---|---:|---:|---:|---:|---:|"]

@@ -23,7 +23,6 @@ the above-ground hits within 10 m read through at 0.5 s (as cd_by_range.py count
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -73,13 +72,12 @@ def main(argv=None) -> int:
     ap.add_argument("--taus", type=float, nargs="*", default=[0.2, 0.3, 0.4, 0.5])
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    from cd_by_range import frame_stats  # a sibling script: benchmarks/ is on the path when run as one
+    from cd_by_range import clips_and_rig, frame_stats  # a sibling script: benchmarks/ is on the path when run as one
 
     from vidar_world.checkpoints import load_model
     from vidar_world.envs.imagine import ImagineSimulator
     from vidar_world.envs.readout import rig_readout
-    from vidar_world.evaluate import _world_of_checkpoint, lidar_rig, truth_on_rig
-    from vidar_world.train import make_dataset
+    from vidar_world.evaluate import truth_on_rig
 
     torch.set_num_threads(1)
     model = load_model(args.checkpoint)
@@ -87,10 +85,8 @@ def main(argv=None) -> int:
     if not cfg.null_logit or isinstance(cfg.readout_null_offset, tuple):
         ap.error("needs a model with a null logit and one read-out offset")
     off = float(cfg.readout_null_offset)
-    wcfg = dataclasses.replace(_world_of_checkpoint(args.checkpoint, model), num_history=2)
-    ds = make_dataset("synthtown", args.split, args.clips, wcfg, None)
-    clips = [ds[i] for i in range(len(ds))]
-    rig, B = lidar_rig(wcfg), len(clips)
+    clips, rig = clips_and_rig(args.checkpoint, model, args.split, args.clips, 2)
+    B = len(clips)
     ro = rig_readout(rig.directions(), grid, cfg.ray_step, None, "cpu", cfg.readout_window)
     A, last, depth, dirs = ro._matrix(), ro.last, ro.depth, ro.dirs
     variants = [("argmax", off)] + [("far", off, o) for o in args.far_offsets] + [("first", t) for t in args.taus]
