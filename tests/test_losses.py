@@ -107,3 +107,31 @@ def test_voxel_sampling_keeps_one_point_per_cube():
     assert ((kept[:, None] - obj[None]).abs().sum(-1) < 1e-6).any(1).sum() == 5
     uni, m2, _ = sample_gt_rays(pts, torch.ones(1, 205, dtype=torch.bool), GRID, 6, g)
     assert int(m2.sum()) == 6  # uniform draws: mostly ground
+
+
+def test_mixed_sampling_raw_half_then_unheld_cubes_without_repeats():
+    # a dense ground patch (many points per cube), a car side (a few points per cube) and scattered points,
+    # some of them outside the volume (GRID: x, y in [-6.4, 6.4), z in [-2, 2))
+    g = torch.Generator().manual_seed(3)
+    ground = torch.rand(300, 3, generator=g) * torch.tensor([4.0, 4.0, 0.1]) + torch.tensor([1.0, -2.0, -1.9])
+    car = torch.rand(60, 3, generator=g) * torch.tensor([0.1, 3.0, 1.5]) + torch.tensor([5.0, -1.0, -1.0])
+    far = torch.rand(40, 3, generator=g) * torch.tensor([16.0, 16.0, 3.0]) - torch.tensor([8.0, 8.0, 1.5])
+    pts = torch.cat([ground, car, far])[None]
+    valid = torch.ones(1, pts.shape[1], dtype=torch.bool)
+    for num in (16, 64, 1000):
+        rays, mask, _ = sample_gt_rays(pts, valid, GRID, num, torch.Generator().manual_seed(9), sampling="mixed")
+        uni, umask, _ = sample_gt_rays(pts, valid, GRID, num, torch.Generator().manual_seed(9))
+        kept = rays[0, mask[0]]
+        half = min(num // 2, int(umask.sum()))
+        assert torch.equal(kept[:half], uni[0, :half])  # the first half is the uniform draw itself
+        assert torch.unique(kept, dim=0).shape[0] == kept.shape[0]  # no ray repeats
+        # brute force: the rest are distinct cubes, none held by the raw half, and (budget allowing) all such cubes
+        cube = lambda p: tuple(int(c) for c in torch.floor(p))
+        held = {cube(p) for p in kept[:half]}
+        rest = [cube(p) for p in kept[half:]]
+        assert len(set(rest)) == len(rest) and not held & set(rest)
+        inside = ((pts[0] >= torch.tensor(GRID.lower)) & (pts[0] < torch.tensor(GRID.upper))).all(-1)
+        all_cubes = {cube(p) for p in pts[0, inside]}
+        assert kept.shape[0] == min(num, half + len(all_cubes - held))
+        if num == 1000:
+            assert set(rest) == all_cubes - held

@@ -49,7 +49,8 @@ class ModelConfig:
     # v2 recipe (defaults reproduce v1; see docs/fidelity.md for the matched comparisons):
     null_logit: bool = False  # a learned "no return inside the volume" logit: rays whose true point lies outside
     #                           the volume are trained towards it, and a ray returns iff its peak beats it
-    ray_sampling: str = "uniform"  # "uniform": GT rays drawn from raw points; "voxel": one point per ray_voxel cube first
+    ray_sampling: str = "uniform"  # "uniform": GT rays drawn from raw points; "voxel": one point per ray_voxel cube first;
+    # "mixed": half the rays from the raw points, the rest one per cube that half does not hold
     ray_voxel: float = 1.0  # metres (the official code voxel-downsamples the truth at 1 m)
     current_frame_weight: float = 0.0  # ray CE on the encoder's BEV of the current sweep (official: always on)
     decoder_residual: bool = False  # F_t = LN(Dec(F_{t-1}, a_t) + warp(F_{t-1}, a_t)): the ego-warped state carries on
@@ -86,8 +87,8 @@ class ModelConfig:
             )
         if self.loss not in ("ray_ce", "dvr"):
             raise ValueError(f"ModelConfig.loss must be 'ray_ce' or 'dvr', got {self.loss!r}")
-        if self.ray_sampling not in ("uniform", "voxel"):
-            raise ValueError(f"ModelConfig.ray_sampling must be 'uniform' or 'voxel', got {self.ray_sampling!r}")
+        if self.ray_sampling not in ("uniform", "voxel", "mixed"):
+            raise ValueError(f"ModelConfig.ray_sampling must be 'uniform', 'voxel' or 'mixed', got {self.ray_sampling!r}")
         if self.ray_voxel <= 0 or self.current_frame_weight < 0 or int(self.readout_window) < 0:
             raise ValueError("ModelConfig: ray_voxel must be > 0, current_frame_weight and readout_window >= 0")
         if self.null_logit and self.loss != "ray_ce":

@@ -23,7 +23,9 @@ def sample_gt_rays(points: torch.Tensor, valid: torch.Tensor, grid: ForecastGrid
     R = min(num, max usable count). Usable: valid, not at the sensor, and inside the volume
     (or anywhere with `outside=True`; `inside` says which). `sampling="voxel"` first keeps one
     random point per `voxel`-metre cube, so that the ground (most raw points of a sweep) does not
-    outweigh cars, poles and far facades. The draw uses `generator` (torch's default when None).
+    outweigh cars, poles and far facades; `sampling="mixed"` draws the first `num // 2` rays from
+    the raw points (the sensor's density on near obstacles), then one point per cube that half
+    does not already hold, so no ray repeats. The draw uses `generator` (torch's default when None).
     """
     device = points.device
     points, valid = points.detach().cpu(), valid.cpu()  # index bookkeeping on CPU (the draw uses a CPU generator)
@@ -36,12 +38,18 @@ def sample_gt_rays(points: torch.Tensor, valid: torch.Tensor, grid: ForecastGrid
     for b in range(B):
         idx = torch.nonzero(usable[b], as_tuple=False)[:, 0]
         idx = idx[torch.randperm(idx.numel(), generator=generator)]
-        if sampling == "voxel" and idx.numel():
+        if sampling in ("voxel", "mixed") and idx.numel():
             key = torch.floor(points[b, idx] / voxel).long()
             _, inv = torch.unique(key, dim=0, return_inverse=True)
             first = torch.full((int(inv.max()) + 1,), idx.numel(), dtype=torch.long)
             first.scatter_reduce_(0, inv, torch.arange(idx.numel()), reduce="amin")  # first point (in random order) per cube
-            idx = idx[first.sort().values]
+            keep = first.sort().values  # positions in idx, one per cube
+            if sampling == "mixed":  # half at the sensor's density, then one per cube that half does not hold
+                raw = torch.arange(min(num // 2, idx.numel()))
+                held = torch.zeros(first.numel(), dtype=torch.bool)
+                held[inv[raw]] = True
+                keep = torch.cat([raw, keep[~held[inv[keep]]]])
+            idx = idx[keep]
         picks.append(idx[:num])
     R = max([p.numel() for p in picks] + [1])
     rays = torch.zeros(B, R, 3, dtype=points.dtype)
