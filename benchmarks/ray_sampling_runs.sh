@@ -21,8 +21,8 @@ done
     --out docs/results/ray_sampling_val.md
 # what the planners read: the calibrated occupancy map (fit towns; map F1 on the test towns) and the env's
 # predicted collisions from the 16 validation episode starts
-for run in uniform mixed; do
-    dir=runs/ft/c_$run
+for arm in voxel=runs/ft/a_plain uniform=runs/ft/c_uniform mixed=runs/ft/c_mixed; do
+    run=${arm%%=*} dir=${arm#*=}
     [ -f docs/results/collision_agreement_ft_${run}_val.md ] && [ docs/results/collision_agreement_ft_${run}_val.md -nt $dir/last.pt ] && continue
     .venv/bin/python examples/calibrate_occupancy.py --checkpoint $dir/last.pt --fit-clips 32 --test-clips 16 --threads 1 \
         --save $dir/last.calibration.json --out out/cal-ft-$run

@@ -99,7 +99,8 @@ def test_readme_results_table_is_generated_from_the_evaluation_files():
 @pytest.mark.parametrize("runs, labels", [(("v2", "v4"), ["v2", "v4"]),
                                           (("v4", "v4_per_horizon"), ["v4 (-0.5)", "per horizon"]),
                                           (("v4", "v5_fast"), ["v4", "v5"]),
-                                          (("v4", "v5_fast", "v5_fast3000"), ["v4", "v5", "v5, 3000 steps"])])
+                                          (("v4", "v5_fast", "v5_fast3000"), ["v4", "v5", "v5, 3000 steps"]),
+                                          (("v4", "ft_voxel", "ft_mixed"), ["v4", "+400 cubes", "+400 mixed"])])
 def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labels):
     rt = load_script("benchmarks/results_table.py")
     files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in runs]
