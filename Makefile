@@ -26,24 +26,29 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest tests
 
-# The shipped checkpoint (v4) from scratch: the cpu-v2 recipe for 3200 steps (that is v2), then the
-# same run continued to 6000 steps in runs/cpu-v4 with the cosine re-timed from step 3200 (--continue-from), exported
-# (fp16 weights, with the read-out offset tuned on validation clips: benchmarks/tune_readout.py) and its
-# occupancy calibration refitted. About 100 min on one thread here; every
-# phase resumes after a kill. `vidar-world make-cache` first (docs/fidelity.md) saves time.
+# The shipped checkpoint (v6) from scratch. v4 first: the cpu-v2 recipe for 3200 steps (that is v2), then the
+# same run continued to 6000 steps in runs/cpu-v4 with the cosine re-timed from step 3200 (--continue-from),
+# exported to vidar_world/assets/vidar_v4.pt (fp16 weights, with the read-out offset tuned on validation clips:
+# benchmarks/tune_readout.py). Then v6: v4 fine-tuned on 128 x 224 cameras (the cpu-v6 preset: 400 steps,
+# continued to 800), exported as the default, and its occupancy calibration refitted. About 100 + 35 min on one
+# thread here; every phase resumes after a kill. `vidar-world make-cache` first (docs/fidelity.md) saves time.
 checkpoint: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v2 --out runs/cpu-v2 --resume --threads 1
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v2 --set steps=6000 --continue-from runs/cpu-v2 --out runs/cpu-v4 --threads 1
-	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v4/last.pt vidar_world/assets/vidar_default.pt \
+	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v4/last.pt vidar_world/assets/vidar_v4.pt \
 		--readout readout_null_offset=-0.5
+	$(call calibrate,vidar_v4,out/calibration-v4)
+	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v6 --set steps=400 --out runs/cpu-v6-400 --resume --threads 1
+	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v6 --continue-from runs/cpu-v6-400 --out runs/cpu-v6 --threads 1
+	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v6/last.pt vidar_world/assets/vidar_default.pt
 	$(call calibrate,vidar_default,out/calibration)
 
-# The fast simulator (vidar_world/assets/vidar_fast.pt, v5) from the shipped checkpoint: its Future Decoder cut
+# The fast simulator (vidar_world/assets/vidar_fast.pt, v5) from v4: its Future Decoder cut
 # to the last of its 3 layers, fine-tuned 450 steps, then continued to 1500 with the cosine re-timed
 # (docs/fidelity.md, "v5"), exported and its occupancy calibration refitted. About 41 min on one thread here.
-# The cut is remade when the default checkpoint is newer; the runs resume, so a run older than its cut
+# The cut is remade when v4 is newer; the runs resume, so a run older than its cut
 # stops the target (remove runs/fast-450 and runs/fast to retrain from the new cut).
-runs/fast-cut.pt: vidar_world/assets/vidar_default.pt | $(STAMP)
+runs/fast-cut.pt: vidar_world/assets/vidar_v4.pt | $(STAMP)
 	$(BIN)/python -m vidar_world.checkpoints keep-decoder-layers $< $@ --keep 2
 
 checkpoint-fast: runs/fast-cut.pt

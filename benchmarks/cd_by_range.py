@@ -1,7 +1,7 @@
 """Where the simulator CD comes from: its two terms, the return recall and the depth error, by range.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/cd_by_range.py --clips 16 --histories 2 6 \\
-        --model v4=vidar_world/assets/vidar_default.pt fast=vidar_world/assets/vidar_fast.pt \\
+        --model v4=vidar_world/assets/vidar_v4.pt fast=vidar_world/assets/vidar_fast.pt \\
         --out docs/results/cd_by_range.md
 
 For each checkpoint and history length, what `ViDAR-Imagine-v0` returns on the LiDAR rig's rays
@@ -133,7 +133,7 @@ def markdown(rows: list[dict], edges=EDGES) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", nargs="+", default=["v4=vidar_world/assets/vidar_default.pt"],
+    ap.add_argument("--model", nargs="+", default=["shipped=vidar_world/assets/vidar_default.pt"],
                     help="LABEL=PATH (or PATH) of each checkpoint")
     ap.add_argument("--clips", type=int, default=16)
     ap.add_argument("--histories", type=int, nargs="+", default=[2, 6], help="history frames (2 Hz: 2 = 1 s, 6 = 3 s)")

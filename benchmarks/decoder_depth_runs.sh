@@ -12,7 +12,7 @@ cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
 V=.venv/bin/vidar-world
 PY=.venv/bin/python
-V4=vidar_world/assets/vidar_default.pt
+V4=vidar_world/assets/vidar_v4.pt
 BASE='"null_logit": true, "ray_sampling": "voxel", "decoder_residual": true, "readout_window": 2, "readout_null_offset": -0.5'
 mkdir -p runs/dd/v4 runs/dd/l2_cut runs/dd/l1_cut
 cp $V4 runs/dd/v4/last.pt

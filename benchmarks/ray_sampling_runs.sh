@@ -9,7 +9,7 @@ set -e
 cd "$(dirname "$0")/.."
 export OMP_NUM_THREADS=1
 V=.venv/bin/vidar-world
-COMMON="steps=400 warmup_steps=20 lr=6e-5 init_from=vidar_world/assets/vidar_default.pt"
+COMMON="steps=400 warmup_steps=20 lr=6e-5 init_from=vidar_world/assets/vidar_v4.pt"
 RECIPE='"null_logit": true, "decoder_residual": true, "readout_window": 2, "readout_null_offset": -0.5'
 [ -f runs/ft/a_plain/last.pt ] || bash benchmarks/finetune_runs.sh
 for run in uniform mixed; do
@@ -17,7 +17,7 @@ for run in uniform mixed; do
         --out runs/ft/c_$run --threads 1 --resume --no-progress
 done
 .venv/bin/python benchmarks/cd_by_range.py --split val --clips 16 --histories 2 --horizons 0.5 1 3 \
-    --model v4=vidar_world/assets/vidar_default.pt voxel=runs/ft/a_plain/last.pt uniform=runs/ft/c_uniform/last.pt mixed=runs/ft/c_mixed/last.pt \
+    --model v4=vidar_world/assets/vidar_v4.pt voxel=runs/ft/a_plain/last.pt uniform=runs/ft/c_uniform/last.pt mixed=runs/ft/c_mixed/last.pt \
     --out docs/results/ray_sampling_val.md
 # what the planners read: the calibrated occupancy map (fit towns; map F1 on the test towns) and the env's
 # predicted collisions from the 16 validation episode starts

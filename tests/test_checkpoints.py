@@ -155,27 +155,38 @@ def test_shipped_checkpoint_loads_without_network():
     assert size_mb < 20, f"shipped checkpoint is {size_mb:.1f} MB"
 
 
-def test_fast_checkpoint_is_the_default_with_one_decoder_layer():
-    """The fast simulator differs from the default in its decoder depth only (the recipe, read-out and the
-    rest of the architecture are the default's), and its weights are its own, not a cut copy."""
-    default, fast = ck.load_model(ck.DEFAULT_CHECKPOINT), ck.load_model(ck.FAST_CHECKPOINT)
-    assert default.config.decoder_layers == 3 and fast.config.decoder_layers == 1
-    assert dataclasses.replace(fast.config, decoder_layers=3) == default.config
+def test_fast_checkpoint_is_v4_with_one_decoder_layer():
+    """The fast simulator differs from v4, its parent, in its decoder depth only (the recipe, read-out and the
+    rest of the architecture are v4's), and its weights are its own, not a cut copy."""
+    v4, fast = ck.load_model(ck.V4_CHECKPOINT), ck.load_model(ck.FAST_CHECKPOINT)
+    assert v4.config.decoder_layers == 3 and fast.config.decoder_layers == 1
+    assert dataclasses.replace(fast.config, decoder_layers=3) == v4.config
     assert not torch.equal(fast.state_dict()["decoder.layers.0.ffn.net.0.weight"],
-                           default.state_dict()["decoder.layers.2.ffn.net.0.weight"])  # fine-tuned
+                           v4.state_dict()["decoder.layers.2.ffn.net.0.weight"])  # fine-tuned
     assert ck.FAST_CHECKPOINT.stat().st_size / 1e6 < 5
 
 
-def test_cpu_fast_preset_is_the_recipe_the_fast_checkpoint_records():
-    """`make checkpoint-fast` trains the `cpu-fast` preset: it must be the run that made the shipped file
-    (its recorded train config, all but the name and where the cut weights lay) and build its model."""
+def test_default_checkpoint_is_v4_fine_tuned_on_larger_cameras():
+    """v6 is v4's architecture on 128 x 224 cameras (nothing else differs), and its weights moved."""
+    v4, v6 = ck.load_model(ck.V4_CHECKPOINT), ck.load_model(ck.DEFAULT_CHECKPOINT)
+    assert v4.config.image_size == (64, 112) and v6.config.image_size == (128, 224)
+    assert dataclasses.replace(v6.config, image_size=(64, 112)) == v4.config
+    name = "backbone.stem.0.weight"
+    assert not torch.equal(v4.state_dict()[name], v6.state_dict()[name])
+
+
+@pytest.mark.parametrize("checkpoint, preset_name", [("FAST_CHECKPOINT", "cpu-fast"), ("DEFAULT_CHECKPOINT", "cpu-v6")])
+def test_make_targets_train_the_recipe_the_shipped_checkpoints_record(checkpoint, preset_name):
+    """`make checkpoint` trains `cpu-v6` and `make checkpoint-fast` `cpu-fast`: each must be the run that made the
+    shipped file (its recorded train config, all but the name and where its initial weights lay; the workers only
+    render clips) and build its model."""
     from vidar_world.config_utils import to_dict
     from vidar_world.train import get_preset, model_config
 
-    ckpt = ck.load_checkpoint(ck.FAST_CHECKPOINT)
-    preset = get_preset("cpu-fast")
+    ckpt = ck.load_checkpoint(getattr(ck, checkpoint))
+    preset = get_preset(preset_name)
     differ = {k for k, v in to_dict(preset).items() if ckpt["train_config"].get(k) != v}
-    assert differ == {"name", "init_from"}, differ
+    assert differ <= {"name", "init_from", "num_workers"}, differ
     assert model_config(preset) == ckpt["model_config"]
 
 

@@ -88,19 +88,20 @@ def test_link_checker_itself(tmp_path):
 def test_readme_results_table_is_generated_from_the_evaluation_files():
     """The front page's fidelity table is `benchmarks/results_table.py` over docs/results/eval_v*.json."""
     rt = load_script("benchmarks/results_table.py")
-    files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in ("v1", "v2", "v4", "v5_fast")]
-    lines = rt.table(files, ["v1", "v2", "v4", "fast (v5)"])
+    files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in ("v1", "v2", "v4", "v6", "v5_fast")]
+    lines = rt.table(files, ["v1", "v2", "v4", "v6", "fast (v5)"])
     readme = README.read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in readme]
     assert not missing, f"README results table differs from the evaluation files (regenerate it): {missing}"
-    assert len(lines) == 10  # header, rule, 4 models x 2 histories
+    assert len(lines) == 12  # header, rule, 5 models x 2 histories
 
 
 @pytest.mark.parametrize("runs, labels", [(("v2", "v4"), ["v2", "v4"]),
                                           (("v4", "v4_per_horizon"), ["v4 (-0.5)", "per horizon"]),
                                           (("v4", "v5_fast"), ["v4", "v5"]),
                                           (("v4", "v5_fast", "v5_fast3000"), ["v4", "v5", "v5, 3000 steps"]),
-                                          (("v4", "ft_voxel", "ft_mixed"), ["v4", "+400 cubes", "+400 mixed"])])
+                                          (("v4", "ft_voxel", "ft_mixed"), ["v4", "+400 cubes", "+400 mixed"]),
+                                          (("v4", "ft_cam128", "v6"), ["v4", "+400 at 128 x 224", "v6"])])
 def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labels):
     rt = load_script("benchmarks/results_table.py")
     files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in runs]
@@ -219,9 +220,9 @@ def test_readme_summary_rows_restate_their_result_files():
 
 
 def test_readme_counterfactual_and_world_rows_restate_their_result_files():
-    """The README's counterfactual row quotes the demo's cd.json (docs/results/counterfactual_v4.json), its clip
+    """The README's counterfactual row quotes the demo's cd.json (docs/results/counterfactual_v6.json), its clip
     generation row and docs/world.md's speed table quote docs/results/bench_world.json."""
-    cf = json.loads((ROOT / "docs" / "results" / "counterfactual_v4.json").read_text())
+    cf = json.loads((ROOT / "docs" / "results" / "counterfactual_v6.json").read_text())
     row = _readme_row("| Counterfactuals")
     off = [c for k, r in enumerate(cf["cross_mean_cd"]) for j, c in enumerate(r) if j != k]
     assert f"test town {cf['clip']['town_seed']}, clip {cf['clip']['index']}" in row

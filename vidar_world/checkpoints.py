@@ -35,8 +35,10 @@ from vidar_world.config_utils import from_dict, to_dict
 FORMAT = "vidar-world-checkpoint"
 VERSION = 1
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "vidar_default.pt"
-# The fast simulator (v5): the default's weights with a 1-layer Future Decoder, fine-tuned; an imagined step
-# costs about half of the default's, its clouds are up to 11 % further from the truth (docs/fidelity.md, "v5").
+# v4, the default until v6 (docs/fidelity.md): v6 and the fast simulator were both fine-tuned from it.
+V4_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vidar_v4.pt")
+# The fast simulator (v5): v4's weights with a 1-layer Future Decoder, fine-tuned; an imagined step costs about
+# half of v4's, its clouds are up to 11 % further from the truth than v4's (docs/fidelity.md, "v5").
 FAST_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vidar_fast.pt")
 _REQUIRED = ("format", "version", "step", "model_config", "model")
 # ModelConfig keys added after the v1 checkpoints (vidar_world/assets/*.pt were written without them) whose
