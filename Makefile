@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean checkpoint checkpoint-fast
+.PHONY: demo test bench clean checkpoint checkpoint-v4 checkpoint-fast
 
 # The occupancy calibration shipped beside a checkpoint: $(call calibrate,<asset name>,<report folder>)
 calibrate = OMP_NUM_THREADS=1 $(BIN)/python examples/calibrate_occupancy.py --checkpoint vidar_world/assets/$(1).pt \
@@ -26,18 +26,26 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest tests
 
-# The shipped checkpoint (v6) from scratch. v4 first: the cpu-v2 recipe for 3200 steps (that is v2), then the
-# same run continued to 6000 steps in runs/cpu-v4 with the cosine re-timed from step 3200 (--continue-from),
-# exported to vidar_world/assets/vidar_v4.pt (fp16 weights, with the read-out offset tuned on validation clips:
-# benchmarks/tune_readout.py). Then v6: v4 fine-tuned on 128 x 224 cameras (the cpu-v6 preset: 400 steps,
-# continued to 800), exported as the default, and its occupancy calibration refitted. About 100 + 35 min on one
-# thread here; every phase resumes after a kill. `vidar-world make-cache` first (docs/fidelity.md) saves time.
-checkpoint: $(STAMP)
+# v4 from scratch (vidar_world/assets/vidar_v4.pt, the start of v6 and of the fast model): the cpu-v2 recipe for
+# 3200 steps (that is v2), then the same run continued to 6000 steps in runs/cpu-v4 with the cosine re-timed from
+# step 3200 (--continue-from), exported (fp16 weights, with the read-out offset tuned on validation clips:
+# benchmarks/tune_readout.py) and its occupancy calibration refitted. About 100 min on one thread here; every
+# phase resumes after a kill. `vidar-world make-cache` first (docs/fidelity.md) saves time.
+checkpoint-v4: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v2 --out runs/cpu-v2 --resume --threads 1
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v2 --set steps=6000 --continue-from runs/cpu-v2 --out runs/cpu-v4 --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v4/last.pt vidar_world/assets/vidar_v4.pt \
 		--readout readout_null_offset=-0.5
 	$(call calibrate,vidar_v4,out/calibration-v4)
+
+# The shipped checkpoint (v6) from vidar_world/assets/vidar_v4.pt (the shipped one, or the one `make checkpoint-v4`
+# rebuilt; `make checkpoint-v4 checkpoint` is everything from scratch): v4 fine-tuned on 128 x 224 cameras (the
+# cpu-v6 preset: 400 steps, continued to 800; the clips render on the fly into their own cache folder), exported
+# as the default and its occupancy calibration refitted. About 40 min on one thread here; both phases resume, so
+# a run older than v4's file stops the target (remove runs/cpu-v6-400 and runs/cpu-v6 to retrain).
+checkpoint: $(STAMP)
+	@[ ! -f runs/cpu-v6-400/last.pt ] || [ runs/cpu-v6-400/last.pt -nt vidar_world/assets/vidar_v4.pt ] || \
+		(echo "runs/cpu-v6-400 was trained from an older vidar_v4.pt: remove runs/cpu-v6-400 and runs/cpu-v6" >&2; false)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v6 --set steps=400 --out runs/cpu-v6-400 --resume --threads 1
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v6 --continue-from runs/cpu-v6-400 --out runs/cpu-v6 --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v6/last.pt vidar_world/assets/vidar_default.pt

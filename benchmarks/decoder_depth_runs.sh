@@ -7,13 +7,7 @@
 #       step 450: --continue-from), scored beside v4 and the 450-step run.
 #   bash benchmarks/decoder_depth_runs.sh longer   that run (v5) continued to 3000 steps, scored beside v4 and v5.
 # Every run resumes after a kill.
-set -e
-cd "$(dirname "$0")/.."
-export OMP_NUM_THREADS=1
-V=.venv/bin/vidar-world
-PY=.venv/bin/python
-V4=vidar_world/assets/vidar_v4.pt
-BASE='"null_logit": true, "ray_sampling": "voxel", "decoder_residual": true, "readout_window": 2, "readout_null_offset": -0.5'
+source "$(dirname "$0")/finetune_common.sh"
 mkdir -p runs/dd/v4 runs/dd/l2_cut runs/dd/l1_cut
 cp $V4 runs/dd/v4/last.pt
 [ -f runs/dd/l2_cut/last.pt ] || $PY -m vidar_world.checkpoints keep-decoder-layers $V4 runs/dd/l2_cut/last.pt --keep 0 2

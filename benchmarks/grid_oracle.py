@@ -50,13 +50,15 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     from cd_by_range import clips_and_rig, frame_stats  # a sibling script: benchmarks/ is on the path when run as one
 
-    from vidar_world.checkpoints import DEFAULT_CHECKPOINT, load_model
+    from vidar_world.checkpoints import V4_CHECKPOINT, load_model
     from vidar_world.envs.readout import RigReadout
     from vidar_world.evaluate import truth_on_rig
 
     torch.set_num_threads(1)
-    model = load_model(DEFAULT_CHECKPOINT)  # only for the world its clips come from and its grid's volume
-    clips, rig = clips_and_rig(DEFAULT_CHECKPOINT, model, "val", args.clips, 2)
+    # only for the world its clips come from and its grid's volume: v4's, whose 64 x 112 cameras render fastest
+    # (the LiDAR, all this uses, is the same for v6)
+    model = load_model(V4_CHECKPOINT)
+    clips, rig = clips_and_rig(V4_CHECKPOINT, model, "val", args.clips, 2)
     lines = [f"`benchmarks/grid_oracle.py {' '.join(argv if argv is not None else sys.argv[1:])}`: volumes fitted to "
              f"the true sweep 0.5 s ahead ({args.iters} Adam steps), {len(clips)} val clips, read out on the rig's rays", "",
              "| grid | cell | final loss | simulator CD | return recall | near hits read through |", "|---|---:|---:|---:|---:|---:|"]

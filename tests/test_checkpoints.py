@@ -175,18 +175,19 @@ def test_default_checkpoint_is_v4_fine_tuned_on_larger_cameras():
     assert not torch.equal(v4.state_dict()[name], v6.state_dict()[name])
 
 
-@pytest.mark.parametrize("checkpoint, preset_name", [("FAST_CHECKPOINT", "cpu-fast"), ("DEFAULT_CHECKPOINT", "cpu-v6")])
-def test_make_targets_train_the_recipe_the_shipped_checkpoints_record(checkpoint, preset_name):
+@pytest.mark.parametrize("checkpoint, preset_name, free", [("FAST_CHECKPOINT", "cpu-fast", {"name", "init_from"}),
+                                                          ("DEFAULT_CHECKPOINT", "cpu-v6", {"name"})])
+def test_make_targets_train_the_recipe_the_shipped_checkpoints_record(checkpoint, preset_name, free):
     """`make checkpoint` trains `cpu-v6` and `make checkpoint-fast` `cpu-fast`: each must be the run that made the
-    shipped file (its recorded train config, all but the name and where its initial weights lay; the workers only
-    render clips) and build its model."""
+    shipped file (its recorded train config, all but the preset's label and, for the fast one, where the cut
+    weights lay: the Makefile passes them) and build its model."""
     from vidar_world.config_utils import to_dict
     from vidar_world.train import get_preset, model_config
 
     ckpt = ck.load_checkpoint(getattr(ck, checkpoint))
     preset = get_preset(preset_name)
     differ = {k for k, v in to_dict(preset).items() if ckpt["train_config"].get(k) != v}
-    assert differ <= {"name", "init_from", "num_workers"}, differ
+    assert differ == free, differ
     assert model_config(preset) == ckpt["model_config"]
 
 

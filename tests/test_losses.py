@@ -118,9 +118,12 @@ def test_mixed_sampling_raw_half_then_unheld_cubes_without_repeats():
     far = torch.rand(40, 3, generator=g) * torch.tensor([16.0, 16.0, 3.0]) - torch.tensor([8.0, 8.0, 1.5])
     pts = torch.cat([ground, car, far])[None]
     valid = torch.ones(1, pts.shape[1], dtype=torch.bool)
-    for num in (16, 64, 1000):
-        rays, mask, _ = sample_gt_rays(pts, valid, GRID, num, torch.Generator().manual_seed(9), sampling="mixed")
-        uni, umask, _ = sample_gt_rays(pts, valid, GRID, num, torch.Generator().manual_seed(9))
+    inside = ((pts[0] >= torch.tensor(GRID.lower)) & (pts[0] < torch.tensor(GRID.upper))).all(-1)
+    assert int(inside.sum()) > 200  # so that at num=400 the raw half does not take every point
+    for num, outside in ((16, False), (64, False), (400, False), (400, True)):
+        g1, g2 = torch.Generator().manual_seed(9), torch.Generator().manual_seed(9)
+        rays, mask, _ = sample_gt_rays(pts, valid, GRID, num, g1, sampling="mixed", outside=outside)
+        uni, umask, _ = sample_gt_rays(pts, valid, GRID, num, g2, outside=outside)
         kept = rays[0, mask[0]]
         half = min(num // 2, int(umask.sum()))
         assert torch.equal(kept[:half], uni[0, :half])  # the first half is the uniform draw itself
@@ -130,8 +133,8 @@ def test_mixed_sampling_raw_half_then_unheld_cubes_without_repeats():
         held = {cube(p) for p in kept[:half]}
         rest = [cube(p) for p in kept[half:]]
         assert len(set(rest)) == len(rest) and not held & set(rest)
-        inside = ((pts[0] >= torch.tensor(GRID.lower)) & (pts[0] < torch.tensor(GRID.upper))).all(-1)
-        all_cubes = {cube(p) for p in pts[0, inside]}
+        all_cubes = {cube(p) for p in (pts[0] if outside else pts[0, inside])}
         assert kept.shape[0] == min(num, half + len(all_cubes - held))
-        if num == 1000:
+        if num == 400:  # a budget that holds every cube: the rest are exactly the cubes the raw half missed
+            assert half == 200 and len(all_cubes - held) > 0 and half + len(all_cubes - held) <= num
             assert set(rest) == all_cubes - held

@@ -152,7 +152,9 @@ PRESETS["cpu-v6"] = dataclasses.replace(
 # Fields that may change between a run and its resume without changing what is computed.
 # precision: a resume on another machine may resolve "auto" differently; each log record names the one used.
 # name: a preset's label (the v5 runs were started as cpu-v2 with overrides before cpu-fast named them).
-_RESUME_FREE = {"name", "val_every", "ckpt_every", "log_every", "num_workers", "cache_dir", "val_clips", "precision"}
+# init_from: read at step 0 only (v4's file was renamed from vidar_default.pt to vidar_v4.pt under its fine-tunes).
+_RESUME_FREE = {"name", "val_every", "ckpt_every", "log_every", "num_workers", "cache_dir", "val_clips", "precision",
+                "init_from"}
 
 
 def get_preset(name: str) -> TrainConfig:
