@@ -48,6 +48,12 @@ def test_resume_with_a_different_config_is_refused(tmp_path):
     T.train(tiny(steps=2), tmp_path, progress=False)
     with pytest.raises(ValueError, match=r"different config in \['lr'\]"):
         T.train(tiny(steps=2, lr=1e-3), tmp_path, resume=True, progress=False)
+    # where the initial weights lay is read at step 0 only: a resume that names another file (v4's was renamed)
+    # goes on, and its weights are the run's own, not that file's
+    other = tmp_path / "elsewhere.pt"
+    torch.save({"not": "read"}, other)
+    res = T.train(tiny(steps=3, init_from=str(other)), tmp_path, resume=True, extend_schedule=True, progress=False)
+    assert res.step == 3 and res.finished
 
 
 def test_configs_and_overrides():
