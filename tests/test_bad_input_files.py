@@ -182,10 +182,8 @@ def test_incomplete_or_missing_model_config_is_refused(tmp_path, tiny_vidar):
     assert m.config == tiny_vidar.config
 
 
-@pytest.mark.parametrize("name", sorted(os.listdir(os.path.join(os.path.dirname(ck.__file__), "assets"))))
+@pytest.mark.parametrize("name", sorted(p.name for p in ck.DEFAULT_CHECKPOINT.parent.glob("*.pt")))
 def test_shipped_checkpoints_still_load(name):
-    if not name.endswith(".pt"):
-        pytest.skip("not a checkpoint")
     m = ck.load_model(ck.DEFAULT_CHECKPOINT.parent / name)
     assert isinstance(m, ViDAR) and not m.training
 
