@@ -6,6 +6,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test bench clean checkpoint checkpoint-v4 checkpoint-fast
 
+# A resumable run must be newer than the weights it started from: $(call refuse_stale,<run folder>,<start file>,<folders to remove>)
+refuse_stale = @[ ! -f $(1)/last.pt ] || [ $(1)/last.pt -nt $(2) ] || \
+	(echo "$(1) was trained from an older $(2): remove $(3)" >&2; false)
+
 # The occupancy calibration shipped beside a checkpoint: $(call calibrate,<asset name>,<report folder>)
 calibrate = OMP_NUM_THREADS=1 $(BIN)/python examples/calibrate_occupancy.py --checkpoint vidar_world/assets/$(1).pt \
 	--fit-clips 32 --test-clips 16 --threads 1 --save vidar_world/assets/$(1).calibration.json --out $(2)
@@ -44,8 +48,7 @@ checkpoint-v4: $(STAMP)
 # as the default and its occupancy calibration refitted. About 40 min on one thread here; both phases resume, so
 # a run older than v4's file stops the target (remove runs/cpu-v6-400 and runs/cpu-v6 to retrain).
 checkpoint: $(STAMP)
-	@[ ! -f runs/cpu-v6-400/last.pt ] || [ runs/cpu-v6-400/last.pt -nt vidar_world/assets/vidar_v4.pt ] || \
-		(echo "runs/cpu-v6-400 was trained from an older vidar_v4.pt: remove runs/cpu-v6-400 and runs/cpu-v6" >&2; false)
+	$(call refuse_stale,runs/cpu-v6-400,vidar_world/assets/vidar_v4.pt,runs/cpu-v6-400 and runs/cpu-v6)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v6 --set steps=400 --out runs/cpu-v6-400 --resume --threads 1
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v6 --continue-from runs/cpu-v6-400 --out runs/cpu-v6 --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v6/last.pt vidar_world/assets/vidar_default.pt
@@ -60,8 +63,7 @@ runs/fast-cut.pt: vidar_world/assets/vidar_v4.pt | $(STAMP)
 	$(BIN)/python -m vidar_world.checkpoints keep-decoder-layers $< $@ --keep 2
 
 checkpoint-fast: runs/fast-cut.pt
-	@[ ! -f runs/fast-450/last.pt ] || [ runs/fast-450/last.pt -nt runs/fast-cut.pt ] || \
-		(echo "runs/fast-450 was trained from an older cut than runs/fast-cut.pt: remove runs/fast-450 and runs/fast" >&2; false)
+	$(call refuse_stale,runs/fast-450,runs/fast-cut.pt,runs/fast-450 and runs/fast)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-fast --set steps=450 init_from=runs/fast-cut.pt --out runs/fast-450 --resume --threads 1
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-fast --set init_from=runs/fast-cut.pt --continue-from runs/fast-450 --out runs/fast --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/fast/last.pt vidar_world/assets/vidar_fast.pt
