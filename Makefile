@@ -10,6 +10,9 @@ STAMP := $(VENV)/.installed
 refuse_stale = @[ ! -f $(1)/last.pt ] || [ $(1)/last.pt -nt $(2) ] || \
 	(echo "$(1) was trained from an older $(2): remove $(3)" >&2; false)
 
+# Each export sets the env's collision threshold chosen for that checkpoint on 48 validation starts (the highest
+# min(precision, recall): examples/collision_agreement.py --checkpoint <asset> --episodes 48 --seed 1000).
+
 # The occupancy calibration shipped beside a checkpoint: $(call calibrate,<asset name>,<report folder>)
 calibrate = OMP_NUM_THREADS=1 $(BIN)/python examples/calibrate_occupancy.py --checkpoint vidar_world/assets/$(1).pt \
 	--fit-clips 32 --test-clips 16 --threads 1 --save vidar_world/assets/$(1).calibration.json --out $(2)
@@ -39,7 +42,7 @@ checkpoint-v4: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v2 --out runs/cpu-v2 --resume --threads 1
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v2 --set steps=6000 --continue-from runs/cpu-v2 --out runs/cpu-v4 --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v4/last.pt vidar_world/assets/vidar_v4.pt \
-		--readout readout_null_offset=-0.5
+		--readout readout_null_offset=-0.5 collision_threshold=0.45
 	$(call calibrate,vidar_v4,out/calibration-v4)
 
 # The shipped checkpoint (v6) from vidar_world/assets/vidar_v4.pt (the shipped one, or the one `make checkpoint-v4`
@@ -51,7 +54,8 @@ checkpoint: $(STAMP)
 	$(call refuse_stale,runs/cpu-v6-400,vidar_world/assets/vidar_v4.pt,runs/cpu-v6-400 and runs/cpu-v6)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v6 --set steps=400 --out runs/cpu-v6-400 --resume --threads 1
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v6 --continue-from runs/cpu-v6-400 --out runs/cpu-v6 --threads 1
-	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v6/last.pt vidar_world/assets/vidar_default.pt
+	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v6/last.pt vidar_world/assets/vidar_default.pt \
+		--readout collision_threshold=0.6
 	$(call calibrate,vidar_default,out/calibration)
 
 # The fast simulator (vidar_world/assets/vidar_fast.pt, v5) from v4: its Future Decoder cut
@@ -66,7 +70,8 @@ checkpoint-fast: runs/fast-cut.pt
 	$(call refuse_stale,runs/fast-450,runs/fast-cut.pt,runs/fast-450 and runs/fast)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-fast --set steps=450 init_from=runs/fast-cut.pt --out runs/fast-450 --resume --threads 1
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-fast --set init_from=runs/fast-cut.pt --continue-from runs/fast-450 --out runs/fast --threads 1
-	$(BIN)/python -m vidar_world.checkpoints export runs/fast/last.pt vidar_world/assets/vidar_fast.pt
+	$(BIN)/python -m vidar_world.checkpoints export runs/fast/last.pt vidar_world/assets/vidar_fast.pt \
+		--readout collision_threshold=0.55
 	$(call calibrate,vidar_fast,out/calibration-fast)
 
 clean:

@@ -150,7 +150,7 @@ class ImagineSimulator:
 
     imagined = True
 
-    def __init__(self, model, rig, num_envs: int, lidar_to_ego: np.ndarray, collision_threshold: float = 0.5,
+    def __init__(self, model, rig, num_envs: int, lidar_to_ego: np.ndarray, collision_threshold: float | None = None,
                  footprint: EgoFootprint = EgoFootprint()):
         self.model = model
         self.cfg = model_config(model)
@@ -167,9 +167,7 @@ class ImagineSimulator:
         # the same rays every step: precomputed trilinear weights (envs.readout), same rule as model.read_out
         self.readout = model_readout(model, rig.directions())
         self.footprint = torch.as_tensor(footprint_indices(self.grid, self.lidar_to_ego, footprint), device=self.device)
-        if not 0.0 < collision_threshold < 1.0:
-            raise ValueError(f"collision_threshold must lie in (0, 1), got {collision_threshold}")
-        self.collision_threshold = float(collision_threshold)
+        self.collision_threshold = resolve_collision_threshold(model, collision_threshold)
         self.state = None  # BEVState [B, ...]
 
     def prepare_history(self, clip: Clip) -> Clip:
@@ -248,7 +246,17 @@ class ImagineSimulator:
                      (prob > self.collision_threshold).cpu().numpy(), prob.cpu().numpy().astype(np.float64), logits)
 
 
-def build_imagine(model, world_config, num_envs: int, collision_threshold: float):
+def resolve_collision_threshold(model, collision_threshold: float | None) -> float:
+    """The predicted-collision threshold: the caller's, else the one tuned for the checkpoint
+    (`ModelConfig.collision_threshold`, 0.5 for checkpoints that have none)."""
+    if collision_threshold is None:
+        return float(model_config(model).collision_threshold)
+    if not 0.0 < collision_threshold < 1.0:
+        raise ValueError(f"collision_threshold must lie in (0, 1), got {collision_threshold}")
+    return float(collision_threshold)
+
+
+def build_imagine(model, world_config, num_envs: int, collision_threshold: float | None):
     """-> (ImagineSimulator, world config). The world config's cameras follow the model's image size
     when no config is given; its LiDAR rig is the env's rig."""
     from vidar_world.world.sensors import LidarRig
@@ -279,13 +287,14 @@ class ImagineEnv(SharesModelInSpec, DrivingEnv, gym.Env):
     reward_fn, termination_fn: see `envs.rewards` (default progress - collision penalty).
     bev: add the "bev" uint8 occupancy image to the observation.
     flat: 1-D "points" [N*3] and "range_image" [beams*azimuths] (for stable-baselines3).
-    collision_threshold: predicted collision when max sigmoid(logit) in the footprint exceeds it.
+    collision_threshold: predicted collision when max sigmoid(logit) in the footprint exceeds it (default:
+        the checkpoint's, tuned on validation starts: `ModelConfig.collision_threshold`).
     render_mode: "rgb_array" | "rerun" | None; rerun: `RerunLogger.open` keywords.
     """
 
     def __init__(self, model=None, world_config=None, *, town_seeds=DEFAULT_TOWN_SEEDS,
                  num_scenes: int = DEFAULT_NUM_SCENES, horizon: int = DEFAULT_HORIZON, action_mode: str = "normalized",
-                 reward_fn=None, termination_fn=None, bev: bool = False, flat: bool = False, collision_threshold: float = 0.5,
+                 reward_fn=None, termination_fn=None, bev: bool = False, flat: bool = False, collision_threshold: float | None = None,
                  render_mode: str | None = None, rerun: dict | None = None):
         sim, world_config = build_imagine(model, world_config, 1, collision_threshold)
         self.model = sim.model
@@ -306,7 +315,7 @@ class ImagineEnv(SharesModelInSpec, DrivingEnv, gym.Env):
 
 
 def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, lidar_to_ego=None,
-                   collision_threshold: float = 0.5, return_logits: bool = True, steps_done: int = 0) -> dict:
+                   collision_threshold: float | None = None, return_logits: bool = True, steps_done: int = 0) -> dict:
     """Roll out K action sequences of length T from one encoded state, in one batch.
 
     model: a `ViDAR`; state: `BEVState` of batch 1 (repeated K times) or K;
@@ -315,8 +324,8 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
     Returns a dict of tensors on the model's device:
       points `[K, T, N, 3]`, valid `[K, T, N]` bool, logits `[K, T, Z, H, W]` (if return_logits; minus the
       model's `occupancy_offset`, so that 0 means "as likely as no return" for every model),
-      rewards `[K, T]`, collision `[K, T]` bool, collision_prob `[K, T]`,
-      action_clipped `[K, T]` bool.
+      rewards `[K, T]`, collision `[K, T]` bool (collision_prob above `collision_threshold`, default the
+      checkpoint's as in the env), collision_prob `[K, T]`, action_clipped `[K, T]` bool.
     steps_done: decoder steps `state` is past its history's encoding (0 for a fresh `encode_batch`; an
     env's `steps` mid-episode), so that a read-out whose return threshold is per future step uses the right one.
     Actions are clipped to the physical bounds the envs clip to (`spaces.clip_ego_motion`), so
@@ -367,7 +376,7 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
             logs.append(logits)
     out = {"points": torch.stack(pts, 1), "valid": torch.stack(val, 1), "collision_prob": torch.stack(probs, 1),
            "action_clipped": clipped}
-    out["collision"] = out["collision_prob"] > collision_threshold
+    out["collision"] = out["collision_prob"] > resolve_collision_threshold(model, collision_threshold)
     if return_logits:
         out["logits"] = torch.stack(logs, 1)
     if reward_fn is None:

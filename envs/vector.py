@@ -170,7 +170,7 @@ def _split(kwargs):
     return {k: v for k, v in kwargs.items() if k in vec_keys}, {k: v for k, v in kwargs.items() if k not in vec_keys}
 
 
-def imagine_vector_entry_point(num_envs: int = 1, *, model=None, world_config=None, collision_threshold: float = 0.5,
+def imagine_vector_entry_point(num_envs: int = 1, *, model=None, world_config=None, collision_threshold: float | None = None,
                                rerun=None, **kwargs) -> DrivingVectorEnv:
     """`gym.make_vec("ViDAR-Imagine-v0", num_envs=N, **kwargs)`: the `ImagineEnv` keywords, plus `autoreset_mode`."""
     from .imagine import build_imagine

@@ -197,11 +197,12 @@ def main(argv=None) -> int:
     p_crash = OccupancyCost(grid, L, CostConfig(footprint_union=True)).crash_probability(p_cal, A)
     true_any = C.any(1).numpy()
     pr_cal = precision_recall(p_crash.numpy() > 0.5, true_any)
-    pr_env = precision_recall((P > 0.5).any(1).numpy(), true_any)
+    th = model.config.collision_threshold
+    pr_env = precision_recall((P > th).any(1).numpy(), true_any)
     lines += ["", f"Predicted vs true collisions within 3 s over the {len(true_any)} test branches ({pr_cal['true']} truly collide):", "",
               "| rule | precision | recall | predicted |", "|---|---:|---:|---:|",
               f"| calibrated: P_crash > 0.5 (footprint union, swept) | {pr_cal['precision']:.2f} | {pr_cal['recall']:.2f} | {pr_cal['predicted']} |",
-              f"| env today: sigmoid(logit - null) > 0.5 on the footprint | {pr_env['precision']:.2f} | {pr_env['recall']:.2f} | {pr_env['predicted']} |",
+              f"| env flag: sigmoid(logit - null) > {th:g} on the footprint (the checkpoint's threshold) | {pr_env['precision']:.2f} | {pr_env['recall']:.2f} | {pr_env['predicted']} |",
               "", f"{time.perf_counter() - t0:.0f} s, {args.threads} torch thread(s). "
               f"Command: `python examples/calibrate_occupancy.py --checkpoint {args.checkpoint} --fit-clips {args.fit_clips} "
               f"--test-clips {args.test_clips}" + (f" --history {args.history}" if args.history else "") + "`."]

@@ -8,10 +8,14 @@ exceeds `--threshold`, under three rules:
 - calibrated (max): `P_crash = 1 - prod_t (1 - max over the swept footprint of p)`, p the
   calibrated occupancy (policies/calibration.py): what the risk planners use;
 - calibrated (union): the same with `1 - prod(1 - p)` over the footprint cells;
-- env today: `sigmoid(logit - null)` on the footprint, its max over the steps: with `--threshold 0.5`
-  exactly `ViDAR-Imagine-v0`'s flag (its `collision_threshold`, default 0.5), at any step.
-A second table sweeps the threshold (precision / recall of each rule at 0.1 ... 0.9), so a
-threshold can be chosen on validation starts (`--seed 1000`) and read on the test ones.
+- env flag: `sigmoid(logit - null)` on the footprint, its max over the steps: exactly
+  `ViDAR-Imagine-v0`'s flag at any step, whose threshold is the checkpoint's
+  (`ModelConfig.collision_threshold`, the default of `--threshold`).
+A second table sweeps the threshold (precision / recall of each rule at 0.1 ... 0.9), and the
+last line names the env flag's threshold with the highest min(precision, recall) on these starts:
+choose it on validation starts (`--seed 1000 --episodes 48`), ship it with
+`python -m vidar_world.checkpoints export SRC DST --readout collision_threshold=X`, and read it on
+the test starts (`--seed 0`).
 
     python examples/collision_agreement.py --episodes 16
 """
@@ -31,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from mbrl_rollouts import load_calibration, load_model, world_config_for  # noqa: E402
 
 SPEEDS = (2.5, 5.0, 7.5)  # m per 0.5 s
-SWEEP = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+SWEEP = tuple(round(0.05 * i, 2) for i in range(2, 19))  # 0.1 ... 0.9
 YAWS = (0.0, 0.12, -0.12)  # rad per 0.5 s
 STEPS = 6
 
@@ -62,10 +66,17 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     rules = {}
     for name, union in (("calibrated (max)", False), ("calibrated (union)", True)):
         rules[name] = OccupancyCost(grid, L, cal.cost_config(footprint_union=union)).crash_probability(p, acts).numpy()
-    rules["env today"] = out["collision_prob"].max(1).values.numpy()  # > threshold at some step <=> the env's flag
+    rules["env flag"] = out["collision_prob"].max(1).values.numpy()  # > threshold at some step <=> the env's flag
     pose, t = _env_now(env)
     truth = synthtown_rollout(env.unwrapped.world, pose, t, grid, L)(acts)["collision"].any(1).numpy()
     return {"rules": rules, "true": truth}
+
+
+def balanced_threshold(sweep: dict) -> float:
+    """The threshold of `sweep` ({"0.5": {"precision", "recall"}, ...}) with the highest min(precision, recall);
+    ties go to the threshold nearest 0.5 (a flat optimum then moves the flag least)."""
+    score = lambda th: (min(sweep[th]["precision"], sweep[th]["recall"]), -abs(float(th) - 0.5))
+    return float(max(sweep, key=score))
 
 
 def main(argv=None) -> int:
@@ -74,11 +85,11 @@ def main(argv=None) -> int:
     ap.add_argument("--calibration", default=None, help="default: the JSON beside the checkpoint")
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0, help="episode i uses env seed seed + i (as mbrl_rollouts)")
-    ap.add_argument("--threshold", type=float, default=0.5)
+    ap.add_argument("--threshold", type=float, default=None, help="default: the checkpoint's collision_threshold")
     ap.add_argument("--out", default="out/collision_agreement")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     args = ap.parse_args(argv)
-    if args.episodes < 1 or not 0 < args.threshold < 1:
+    if args.episodes < 1 or not (args.threshold is None or 0 < args.threshold < 1):
         ap.error("--episodes must be >= 1 and --threshold in (0, 1)")
     torch.set_num_threads(max(1, args.threads))
     from tqdm import tqdm
@@ -89,28 +100,32 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     model = load_model(args.checkpoint)
+    threshold = model.config.collision_threshold if args.threshold is None else args.threshold
     cal = load_calibration(args)
     env = SynthTownEnv(world_config=world_config_for(args.checkpoint, model), action_mode="ego_motion", horizon=STEPS)
     per = [episode_branches(model, cal, env, args.seed + i) for i in tqdm(range(args.episodes), desc="episodes")]
     true = np.concatenate([e["true"] for e in per])
     lines = [f"Predicted vs true collisions: {args.episodes} episode starts (env seeds {args.seed}..{args.seed + args.episodes - 1}) "
              f"x {len(fan())} constant ego-motions over {STEPS * 0.5:.0f} s ({int(true.sum())} of {len(true)} branches truly collide); "
-             f"checkpoint `{args.checkpoint}`, a branch predicted to collide when its crash probability > {args.threshold}.", "",
+             f"checkpoint `{args.checkpoint}`, a branch predicted to collide when its crash probability > {threshold:g} "
+             f"({'the checkpoint' + chr(39) + 's collision_threshold' if args.threshold is None else '--threshold'}).", "",
              "| rule | precision | recall | predicted | ECE of the crash probability |", "|---|---:|---:|---:|---:|"]
     results, probs = {}, {}
     for name in per[0]["rules"]:
         prob = probs[name] = np.concatenate([e["rules"][name] for e in per])
-        pr = precision_recall(prob > args.threshold, true)
-        pr["ece"] = expected_calibration_error(prob, true, 5) if name != "env today" else float("nan")
+        pr = precision_recall(prob > threshold, true)
+        pr["ece"] = expected_calibration_error(prob, true, 5) if name != "env flag" else float("nan")
         pr["sweep"] = {f"{th:g}": precision_recall(prob > th, true) for th in SWEEP}
         results[name] = pr
-        ece = f"{pr['ece']:.3f}" if name != "env today" else "- (a flag)"
+        ece = f"{pr['ece']:.3f}" if name != "env flag" else "- (a flag)"
         lines.append(f"| {name} | {pr['precision']:.2f} | {pr['recall']:.2f} | {pr['predicted']} | {ece} |")
     lines += ["", "Precision / recall per threshold (a branch predicted to collide when its probability > threshold):", "",
               "| threshold | " + " | ".join(results) + " |", "|---:|" + "---|" * len(results)]
     for th in SWEEP:
         cells = (results[n]["sweep"][f"{th:g}"] for n in results)
         lines.append(f"| {th:g} | " + " | ".join(f"{c['precision']:.2f} / {c['recall']:.2f}" for c in cells) + " |")
+    best = balanced_threshold(results["env flag"]["sweep"])
+    lines += ["", f"Env flag, the threshold with the highest min(precision, recall) on these starts: {best:g}."]
     lines += ["", f"{time.perf_counter() - t0:.0f} s, {args.threads} torch thread(s). Command: "
               f"`python examples/collision_agreement.py --checkpoint {args.checkpoint} --episodes {args.episodes} --seed {args.seed}`."]
     md = "\n".join(lines) + "\n"
@@ -119,7 +134,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "collision_agreement.md").write_text(md)
     branches = {"true": true.tolist(), **{n: p.tolist() for n, p in probs.items()}}  # unrounded: the sweep recounts exactly
-    (out / "collision_agreement.json").write_text(json.dumps({"args": vars(args), "results": results, "branches": branches}, indent=1))
+    (out / "collision_agreement.json").write_text(json.dumps({"args": vars(args), "results": results, "balanced_threshold": best,
+                                                                 "branches": branches}, indent=1))
     return 0
 
 

@@ -1,5 +1,6 @@
 import dataclasses
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -160,7 +161,7 @@ def test_fast_checkpoint_is_v4_with_one_decoder_layer():
     rest of the architecture are v4's), and its weights are its own, not a cut copy."""
     v4, fast = ck.load_model(ck.V4_CHECKPOINT), ck.load_model(ck.FAST_CHECKPOINT)
     assert v4.config.decoder_layers == 3 and fast.config.decoder_layers == 1
-    assert dataclasses.replace(fast.config, decoder_layers=3) == v4.config
+    assert dataclasses.replace(fast.config, decoder_layers=3, collision_threshold=v4.config.collision_threshold) == v4.config
     assert not torch.equal(fast.state_dict()["decoder.layers.0.ffn.net.0.weight"],
                            v4.state_dict()["decoder.layers.2.ffn.net.0.weight"])  # fine-tuned
     assert ck.FAST_CHECKPOINT.stat().st_size / 1e6 < 5
@@ -170,7 +171,7 @@ def test_default_checkpoint_is_v4_fine_tuned_on_larger_cameras():
     """v6 is v4's architecture on 128 x 224 cameras (nothing else differs), and its weights moved."""
     v4, v6 = ck.load_model(ck.V4_CHECKPOINT), ck.load_model(ck.DEFAULT_CHECKPOINT)
     assert v4.config.image_size == (64, 112) and v6.config.image_size == (128, 224)
-    assert dataclasses.replace(v6.config, image_size=(64, 112)) == v4.config
+    assert dataclasses.replace(v6.config, image_size=(64, 112), collision_threshold=v4.config.collision_threshold) == v4.config
     name = "backbone.stem.0.weight"
     assert not torch.equal(v4.state_dict()[name], v6.state_dict()[name])
 
@@ -180,15 +181,24 @@ def test_default_checkpoint_is_v4_fine_tuned_on_larger_cameras():
 def test_make_targets_train_the_recipe_the_shipped_checkpoints_record(checkpoint, preset_name, free):
     """`make checkpoint` trains `cpu-v6` and `make checkpoint-fast` `cpu-fast`: each must be the run that made the
     shipped file (its recorded train config, all but the preset's label and, for the fast one, where the cut
-    weights lay: the Makefile passes them) and build its model."""
-    from vidar_world.config_utils import to_dict
-    from vidar_world.train import get_preset, model_config
+    weights lay: the Makefile passes them) and build its model, and the Makefile's export must set the file's
+    collision threshold (tuned on validation starts after training)."""
+    import re
 
-    ckpt = ck.load_checkpoint(getattr(ck, checkpoint))
+    from vidar_world.config_utils import to_dict
+    from vidar_world.train import get_preset, model_config, recorded_train_config
+
+    path = getattr(ck, checkpoint)
+    ckpt = ck.load_checkpoint(path)
     preset = get_preset(preset_name)
-    differ = {k for k, v in to_dict(preset).items() if ckpt["train_config"].get(k) != v}
+    recorded = recorded_train_config(ckpt)
+    differ = {k for k, v in to_dict(preset).items() if recorded.get(k) != v}
     assert differ == free, differ
-    assert model_config(preset) == ckpt["model_config"]
+    threshold = ckpt["model_config"].collision_threshold
+    assert dataclasses.replace(model_config(preset), collision_threshold=threshold) == ckpt["model_config"]
+    makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text().replace("\\\n", " ")  # join continued lines
+    exports = re.findall(r"checkpoints export \S+ vidar_world/assets/" + path.name + r"(.*)", makefile)
+    assert len(exports) == 1 and f"collision_threshold={threshold:g}" in exports[0].split(), exports
 
 
 def test_export_sets_read_out_keys_only(tmp_path, capsys):

@@ -280,6 +280,27 @@ def test_default_reward_terms_and_predicted_collision(model):
     assert r == pytest.approx(0.6 - 1.0) and info["collision_penalty"] == -1.0
 
 
+def test_collision_threshold_defaults_to_the_checkpoints(model, monkeypatch):
+    """Without `collision_threshold` the env and `branch_rollout` flag a collision where the footprint probability
+    exceeds the model's own `ModelConfig.collision_threshold` (tuned per checkpoint); a keyword overrides it."""
+    from vidar_world.envs.imagine import branch_rollout
+
+    eager = model
+    config = model.config
+    monkeypatch.setattr(model, "config", dataclasses.replace(config, collision_threshold=1e-6))  # always exceeded
+    env = make_imagine(eager, action_mode="ego_motion")
+    env.reset(seed=0)
+    _, _, term, _, info = env.step(np.array([6.0, 0.0, 0.0]))
+    assert info["predicted_collision"] and term
+    env = make_imagine(eager, action_mode="ego_motion", collision_threshold=1 - 1e-6)
+    env.reset(seed=0)
+    assert not env.step(np.array([6.0, 0.0, 0.0]))[4]["predicted_collision"]
+    out = branch_rollout(eager, env.unwrapped.state, np.zeros((2, 2, 3), np.float32))
+    assert out["collision"].all() and out["collision_prob"].max() < 1 - 1e-6
+    with pytest.raises(ValueError, match="collision_threshold must lie in"):
+        dataclasses.replace(config, collision_threshold=1.0)
+
+
 def test_custom_reward_and_termination(model):
     seen = []
 

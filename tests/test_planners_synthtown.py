@@ -147,18 +147,21 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
                                                "--threads", "1", "--out", str(tmp_path / "agree")])
     assert rc == 0
     res = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["results"]
-    assert set(res) == {"calibrated (max)", "calibrated (union)", "env today"}
-    assert all(r["true"] == res["env today"]["true"] for r in res.values())  # one truth for every rule
+    assert set(res) == {"calibrated (max)", "calibrated (union)", "env flag"}
+    assert all(r["true"] == res["env flag"]["true"] for r in res.values())  # one truth for every rule
     assert all(0 <= r["precision"] <= 1 and 0 <= r["recall"] <= 1 for r in res.values())
     # the threshold sweep restates the stored per-branch probabilities: recount it from them
     branches = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["branches"]
     true = np.asarray(branches["true"], bool)
-    assert len(true) == 9 and true.sum() == res["env today"]["true"]
+    assert len(true) == 9 and true.sum() == res["env flag"]["true"]
     for name, r in res.items():
         for th, cell in r["sweep"].items():
             pred = np.asarray(branches[name]) > float(th)
             assert cell["tp"] == int((pred & true).sum()) and cell["predicted"] == int(pred.sum())
-        assert r["sweep"]["0.5"]["tp"] == r["tp"]  # the main table's threshold is 0.5
+        assert r["sweep"]["0.5"]["tp"] == r["tp"]  # the main table's threshold: random-tiny's, the default 0.5
+    best = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["balanced_threshold"]
+    score = lambda c: min(c["precision"], c["recall"])
+    assert all(score(res["env flag"]["sweep"][f"{best:g}"]) >= score(c) for c in res["env flag"]["sweep"].values())
 
 
 def test_map_f1_counts_cells():

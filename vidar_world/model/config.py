@@ -46,6 +46,8 @@ class ModelConfig:
     readout_null_offset: float | tuple[float, ...] = 0.0  # read-out (null_logit models): a ray returns iff its
     #   peak beats null + this; a tuple gives one offset per future step since the history was encoded (0.5 s,
     #   1 s, ...; the last one holds beyond). A choice of the read-out, tuned on validation clips (docs/fidelity.md)
+    collision_threshold: float = 0.5  # the envs' predicted collision: footprint probability above this. A choice of
+    #   the read-out, tuned per checkpoint on validation starts (examples/collision_agreement.py --seed 1000)
     # v2 recipe (defaults reproduce v1; see docs/fidelity.md for the matched comparisons):
     null_logit: bool = False  # a learned "no return inside the volume" logit: rays whose true point lies outside
     #                           the volume are trained towards it, and a ray returns iff its peak beats it
@@ -95,6 +97,9 @@ class ModelConfig:
             raise ValueError("ModelConfig.null_logit needs loss='ray_ce' (the DVR loss has no return class)")
         if self.ray_step <= 0:
             raise ValueError(f"ModelConfig.ray_step must be positive, got {self.ray_step}")
+        th = self.collision_threshold
+        if isinstance(th, bool) or not isinstance(th, (int, float)) or not 0.0 < th < 1.0:  # NaN fails too
+            raise ValueError(f"ModelConfig.collision_threshold must lie in (0, 1), got {self.collision_threshold}")
         off = self.readout_null_offset
         try:
             values = [float(v) for v in (off if isinstance(off, (list, tuple)) else (off,))]
