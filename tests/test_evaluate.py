@@ -75,6 +75,11 @@ def test_evaluate_command_writes_markdown_json_png(tiny_setup, tmp_path):
     assert E.run(args) == 0
     res = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert set(res["tables"]) == {"1 s", "1.5 s"}
+    # paired histories: the 1 s clips are the 1.5 s clips' last frames, so the baselines (which read only "now"
+    # and the future) score the same on both
+    for name in ("LiDAR copy", "Ground-plane prior"):
+        assert res["tables"]["1 s"][name]["cd"] == res["tables"]["1.5 s"][name]["cd"], name
+    assert res["simulator"]["1 s"]["LiDAR copy, logged"]["cd"] == res["simulator"]["1.5 s"]["LiDAR copy, logged"]["cd"]
     assert (tmp_path / "eval" / "cd_vs_horizon.png").stat().st_size > 1000
     md = (tmp_path / "eval" / "table.md").read_text()
     assert "LiDAR copy" in md

@@ -342,3 +342,24 @@ def test_logged_ego_never_collides():
     for i in range(12):
         poses, _, t0 = w.ego_trajectory(i, COLLISION_FREE_FRAMES)
         assert not any(w.collides(poses[k], w.frame_time(t0, k)) for k in range(len(poses))), i
+
+
+def test_last_history_keeps_now_and_future_and_replays_in_the_town():
+    """A 4-frame clip cut to its last 2 frames is the same scene at the same "now": the future is the same,
+    and SynthTown replays the cut clip's logged future exactly from its moved start time."""
+    import dataclasses
+
+    town4 = SynthTown(11, dataclasses.replace(WorldConfig(), num_history=4))
+    long = town4.clip(4)
+    cut = long.last_history(2).validate()
+    assert cut.num_history == 2 and cut.meta["num_history"] == 2
+    assert np.array_equal(cut.images, long.images[2:]) and np.array_equal(cut.history_points, long.history_points[2:])
+    assert np.array_equal(cut.ego_poses[1], long.ego_poses[3])  # "now" is frame 3 of the long clip
+    assert np.array_equal(cut.future_actions, long.future_actions) and np.array_equal(cut.history_actions, long.actions[2:3])
+    assert cut.meta["start_time"] == long.meta["start_time"] + 2 * 0.5
+    pts, val = town4.true_future(cut, cut.future_actions)
+    assert np.array_equal(pts, cut.future_points) and np.array_equal(val, cut.future_valid)
+    assert long.last_history(4).meta == long.meta
+    for bad in (0, 5, 2.0, True):
+        with pytest.raises(ValueError, match="last_history"):
+            long.last_history(bad)

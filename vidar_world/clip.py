@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from .geometry import KEYFRAME_DT
+
 NUM_CAMERAS = 6
 CAMERA_NAMES = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 
@@ -52,6 +54,24 @@ class Clip:
     @property
     def future_actions(self) -> np.ndarray:
         return self.actions[self.num_history - 1 :]
+
+    def last_history(self, h: int) -> "Clip":
+        """The same clip with only its last `h` history frames: the same "now" and the same future, so that
+        histories of different lengths are compared on the same scenes. `meta["start_time"]` (the time of
+        frame 0, from which SynthTown replays the clip) moves to the new first frame."""
+        H = self.num_history
+        if isinstance(h, bool) or not isinstance(h, (int, np.integer)) or not 1 <= h <= H:
+            raise ValueError(f"Clip.last_history: h must be an integer in [1, {H}], got {h!r}")
+        cut = H - int(h)
+        meta = dict(self.meta)
+        if "start_time" in meta:
+            meta["start_time"] = float(meta["start_time"]) + cut * KEYFRAME_DT
+        if "num_history" in meta:
+            meta["num_history"] = int(h)
+        return Clip(images=self.images[cut:], intrinsics=self.intrinsics, cam_to_ego=self.cam_to_ego,
+                    lidar_to_ego=self.lidar_to_ego, ego_poses=self.ego_poses[cut:], history_points=self.history_points[cut:],
+                    history_valid=self.history_valid[cut:], future_points=self.future_points,
+                    future_valid=self.future_valid, actions=self.actions[cut:], meta=meta)
 
     def validate(self) -> "Clip":
         """Check shapes, dtypes and finiteness; raise `ValueError` naming the field."""

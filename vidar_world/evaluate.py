@@ -586,10 +586,13 @@ def run(args) -> int:
     total = (args.num_clips + n_sim) * len(args.histories) + (n_cf if args.data == "synthtown" else 0)
     bar = tqdm(total=total, desc="evaluate", unit="clip", file=sys.stderr, dynamic_ncols=True)
     base_world = _world_of_checkpoint(ckpt, model)
+    # One set of clips with the longest history; each shorter history is its last frames: every history length
+    # is scored on the same scenes, the same "now" and the same futures (a paired comparison).
+    wcfg = dataclasses.replace(base_world, num_history=max(args.histories))
+    ds = make_dataset(args.data, split, args.num_clips, wcfg, args.cache_dir)
+    longest = [ds[i] for i in range(len(ds))]
     for H in args.histories:
-        wcfg = dataclasses.replace(base_world, num_history=H)
-        ds = make_dataset(args.data, split, args.num_clips, wcfg, args.cache_dir)
-        clips = [ds[i] for i in range(len(ds))]
+        clips = [c.last_history(H) for c in longest]
         rows = evaluate_models({"ViDAR (ours)": model, "DVR ablation": dvr}, clips, grid, args.batch_size, bar)
         results["num_future"] = clips[0].num_future
         # H frames at 2 Hz: the paper (after 4D-Occ) names 2 frames "1 s" and 6 frames "3 s".
