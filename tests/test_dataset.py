@@ -134,3 +134,72 @@ def test_world_benchmark_prints_the_table_of_its_json(tmp_path):
     assert all(v > 0 for v in wall.values()) and data["setup"]["clip_mb"] > 0
     # a clip renders 2 camera frames and 8 LiDAR frames, so it cannot take less than one of each
     assert wall["full clip"] > wall["camera frame"] + wall["lidar frame"]
+
+
+# ---------------------------------------------------------------------------- counterfactual training futures
+
+
+def test_counterfactual_actions_stay_near_the_current_speed_with_one_yaw_rate():
+    import dataclasses
+
+    from vidar_world.data.counterfactual import MIN_TURN_RADIUS, SPEED_FACTOR, YAW_RATE, counterfactual_actions
+    from vidar_world.geometry import check_action
+
+    clip = SynthTown(3, small_cfg()).clip(0)
+    dx0 = float(clip.history_actions[-1][0])
+    for s in range(20):
+        a = counterfactual_actions(clip, np.random.default_rng(s))
+        assert a.shape == (clip.num_future, 3) and a.dtype == np.float32
+        for k in range(len(a)):
+            check_action(a[k], "counterfactual")
+        assert np.all(a[:, 1] == 0) and np.all(a[:, 2] == a[0, 2]) and abs(a[0, 2]) <= YAW_RATE
+        lo, hi = sorted((dx0, dx0 * SPEED_FACTOR[0]))[0], dx0 * SPEED_FACTOR[1]
+        assert np.all(a[:, 0] >= lo - 1e-5) and np.all(a[:, 0] <= hi + 1e-5)
+        assert np.all(np.diff(a[:, 0]) * np.sign(a[-1, 0] - dx0) >= -1e-6)  # a ramp from dx0 to the target
+    standing = dataclasses.replace(clip, actions=np.where(np.arange(len(clip.actions))[:, None] == clip.num_history - 2,
+                                                          np.float32([0.6, 0, 0]), clip.actions).astype(np.float32))
+    turns = [abs(counterfactual_actions(standing, np.random.default_rng(s))[0, 2]) for s in range(20)]
+    assert max(turns) <= 0.6 * SPEED_FACTOR[1] / MIN_TURN_RADIUS + 1e-6  # slow: no turn on the spot
+
+
+def test_counterfactual_clips_are_true_futures_of_their_own_actions_and_fixed_per_item():
+    from vidar_world.data.counterfactual import CounterfactualClips
+
+    cfg = small_cfg()
+    base = SynthTownDataset("train", 3, cfg)
+    cf = CounterfactualClips(base, 1.0, seed=4)
+    town = SynthTown(base.locate(1)[0], cfg)
+    c, logged = cf[1], base[1]
+    assert c.meta["counterfactual"] and not np.array_equal(c.future_actions, logged.future_actions)
+    for k in ("images", "history_points", "history_valid", "ego_poses"):
+        assert np.array_equal(getattr(c, k), getattr(logged, k)), k  # the history is the logged one
+    assert np.array_equal(c.history_actions, logged.history_actions)
+    pts, val = town.true_future(c, c.future_actions)  # the future is what the town renders for those actions
+    assert np.array_equal(pts, c.future_points) and np.array_equal(val, c.future_valid)
+    assert not np.array_equal(c.future_points, logged.future_points)
+    assert same_clip(CounterfactualClips(SynthTownDataset("train", 3, cfg), 1.0, seed=4)[1], c)  # same seed, same clip
+    assert not np.array_equal(CounterfactualClips(base, 1.0, seed=5)[1].future_actions, c.future_actions)
+    assert same_clip(CounterfactualClips(base, 0.0, seed=4)[1], logged)
+    half = CounterfactualClips(base, 0.5, seed=4)
+    share = np.mean([half.is_counterfactual(i) for i in range(2000)])
+    assert 0.45 < share < 0.55
+    assert all(half[i].meta.get("counterfactual", False) == half.is_counterfactual(i) for i in range(3))
+
+
+def test_counterfactual_futures_need_synthtown_and_a_share():
+    from vidar_world.data.counterfactual import CounterfactualClips
+    from vidar_world.train import TrainConfig, _loader, get_preset, recorded_train_config
+
+    with pytest.raises(ValueError, match="need SynthTown clips"):
+        CounterfactualClips([1, 2], 0.5)
+    with pytest.raises(ValueError, match="share must lie"):
+        CounterfactualClips(SynthTownDataset("train", 3, small_cfg()), 1.5)
+    for bad in (-0.1, 1.5, True, "half"):
+        with pytest.raises(ValueError, match="counterfactual_futures"):
+            TrainConfig(counterfactual_futures=bad)
+    cfg = TrainConfig(data="synthtown", cache_dir=None, train_clips=3, batch_size=1, steps=1, counterfactual_futures=0.5)
+    loader = _loader(cfg, small_cfg(), 0, 0, 1, False)
+    assert isinstance(loader.dataset, CounterfactualClips) and loader.dataset.share == 0.5
+    assert not isinstance(_loader(get_preset("tiny"), small_cfg(), 0, 0, 1, False).dataset, CounterfactualClips)
+    # a run written before the field existed resumes as a run without counterfactual futures
+    assert recorded_train_config({"train_config": {"steps": 3}}) == {"counterfactual_futures": 0.0, "steps": 3}

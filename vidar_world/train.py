@@ -73,6 +73,9 @@ class TrainConfig:
     # Start from these weights (a checkpoint's model, fp16 exports included) instead of the seed's random
     # init: a fine-tune, with a fresh optimizer and schedule. A resume of the run itself ignores it.
     init_from: str | None = None
+    # Share of the training clips (fixed per clip) whose future is a counterfactual drive rendered by SynthTown
+    # (vidar_world/data/counterfactual.py): random speed and yaw rate from the clip's now. 0: logged futures only.
+    counterfactual_futures: float = 0.0
 
     def __post_init__(self):
         for name in ("train_clips", "val_clips", "batch_size", "steps", "num_train_futures", "ckpt_every", "log_every",
@@ -89,6 +92,9 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be a positive finite number, got {v!r}")
         if self.min_history < 0:
             raise ValueError(f"TrainConfig.min_history must be >= 0, got {self.min_history}")
+        cf = self.counterfactual_futures
+        if isinstance(cf, bool) or not isinstance(cf, (int, float)) or not 0.0 <= cf <= 1.0:
+            raise ValueError(f"TrainConfig.counterfactual_futures must be a share in [0, 1], got {cf!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.warmup_steps < 0 or self.val_every < 0 or self.num_workers < 0:
@@ -155,6 +161,13 @@ PRESETS["cpu-v6"] = dataclasses.replace(
 # init_from: read at step 0 only (v4's file was renamed from vidar_default.pt to vidar_v4.pt under its fine-tunes).
 _RESUME_FREE = {"name", "val_every", "ckpt_every", "log_every", "num_workers", "cache_dir", "val_clips", "precision",
                 "init_from"}
+# TrainConfig fields added after runs were written without them, with the value that reproduces those runs.
+ADDED_TRAIN_KEYS = {"counterfactual_futures": 0.0}
+
+
+def recorded_train_config(ckpt: dict) -> dict:
+    """A checkpoint's train config as a dict, with the fields added since it was written at their old value."""
+    return {**ADDED_TRAIN_KEYS, **(ckpt.get("train_config") or {})}
 
 
 def get_preset(name: str) -> TrainConfig:
@@ -362,7 +375,7 @@ def _restore(cfg: TrainConfig, ckpt_path: Path, model, opt, sched, dev, extend_s
     from vidar_world.checkpoints import load_checkpoint, load_state_into, set_rng_state
 
     ck = load_checkpoint(ckpt_path, map_location=dev)
-    old = ck.get("train_config") or {}
+    old = recorded_train_config(ck)
     free = _RESUME_FREE | ({"steps"} if extend_schedule and cfg.steps >= int(ck["step"]) else set())
     diff = sorted(k for k, v in to_dict(cfg).items() if k not in free and old.get(k) != v)
     if diff:
@@ -414,6 +427,10 @@ def _copy_run(src: Path, out: Path) -> None:
 def _loader(cfg: TrainConfig, wcfg, start: int, rank: int, world: int, fixed_batch: bool):
     """The DataLoader of steps `start .. cfg.steps - 1` for this rank (`StepBatchSampler`)."""
     ds = make_dataset(cfg.data, "train", cfg.train_clips, wcfg, cfg.cache_dir, cfg.seed)
+    if cfg.counterfactual_futures > 0:
+        from vidar_world.data.counterfactual import CounterfactualClips
+
+        ds = CounterfactualClips(ds, cfg.counterfactual_futures, cfg.seed)
     sampler = StepBatchSampler(len(ds), cfg.batch_size, cfg.steps, start, cfg.seed, rank, world)
     if fixed_batch:
         first = sampler.batch(0)
