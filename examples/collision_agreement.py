@@ -4,7 +4,7 @@ From the start of each `SynthTown-v0` episode of `examples/mbrl_rollouts.py` (sa
 seeds, so the same scenes), a fan of constant ego-motions (3 speeds x straight / left /
 right, 3 s) is rolled out in the model's imagination from the episode's camera history
 and in the true world. A branch is predicted to collide when its crash probability
-exceeds `--threshold`, under three rules:
+exceeds 0.5 (or `--threshold`), under three rules:
 - calibrated (max): `P_crash = 1 - prod_t (1 - max over the swept footprint of p)`, p the
   calibrated occupancy (policies/calibration.py): what the risk planners use;
 - calibrated (union): the same with `1 - prod(1 - p)` over the footprint cells;
@@ -100,25 +100,31 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     model = load_model(args.checkpoint)
-    threshold = model.config.collision_threshold if args.threshold is None else args.threshold
+    # the calibrated rules are probabilities (0.5); the env flag is a score with the checkpoint's own threshold
+    flag_threshold = model.config.collision_threshold if args.threshold is None else args.threshold
+    prob_threshold = 0.5 if args.threshold is None else args.threshold
     cal = load_calibration(args)
     env = SynthTownEnv(world_config=world_config_for(args.checkpoint, model), action_mode="ego_motion", horizon=STEPS)
     per = [episode_branches(model, cal, env, args.seed + i) for i in tqdm(range(args.episodes), desc="episodes")]
     true = np.concatenate([e["true"] for e in per])
     lines = [f"Predicted vs true collisions: {args.episodes} episode starts (env seeds {args.seed}..{args.seed + args.episodes - 1}) "
              f"x {len(fan())} constant ego-motions over {STEPS * 0.5:.0f} s ({int(true.sum())} of {len(true)} branches truly collide); "
-             f"checkpoint `{args.checkpoint}`, a branch predicted to collide when its crash probability > {threshold:g} "
-             f"({'the checkpoint' + chr(39) + 's collision_threshold' if args.threshold is None else '--threshold'}).", "",
-             "| rule | precision | recall | predicted | ECE of the crash probability |", "|---|---:|---:|---:|---:|"]
+             f"checkpoint `{args.checkpoint}`, a branch predicted to collide when its crash probability > {prob_threshold:g} "
+             f"(calibrated rules) or its env score > {flag_threshold:g} (env flag: "
+             f"{'the checkpoint' + chr(39) + 's collision_threshold' if args.threshold is None else '--threshold'}).", "",
+             "| rule | threshold | precision | recall | predicted | ECE of the crash probability |",
+             "|---|---:|---:|---:|---:|---:|"]
     results, probs = {}, {}
     for name in per[0]["rules"]:
         prob = probs[name] = np.concatenate([e["rules"][name] for e in per])
-        pr = precision_recall(prob > threshold, true)
+        th = flag_threshold if name == "env flag" else prob_threshold
+        pr = precision_recall(prob > th, true)
+        pr["threshold"] = th
         pr["ece"] = expected_calibration_error(prob, true, 5) if name != "env flag" else float("nan")
         pr["sweep"] = {f"{th:g}": precision_recall(prob > th, true) for th in SWEEP}
         results[name] = pr
         ece = f"{pr['ece']:.3f}" if name != "env flag" else "- (a flag)"
-        lines.append(f"| {name} | {pr['precision']:.2f} | {pr['recall']:.2f} | {pr['predicted']} | {ece} |")
+        lines.append(f"| {name} | {th:g} | {pr['precision']:.2f} | {pr['recall']:.2f} | {pr['predicted']} | {ece} |")
     lines += ["", "Precision / recall per threshold (a branch predicted to collide when its probability > threshold):", "",
               "| threshold | " + " | ".join(results) + " |", "|---:|" + "---|" * len(results)]
     for th in SWEEP:
