@@ -163,7 +163,7 @@ def test_counterfactual_actions_stay_near_the_current_speed_with_one_yaw_rate():
 
 
 def test_counterfactual_clips_are_true_futures_of_their_own_actions_and_fixed_per_item():
-    from vidar_world.data.counterfactual import CounterfactualClips
+    from vidar_world.data.counterfactual import CounterfactualClips, drive_collides
 
     cfg = small_cfg()
     base = SynthTownDataset("train", 3, cfg)
@@ -180,6 +180,7 @@ def test_counterfactual_clips_are_true_futures_of_their_own_actions_and_fixed_pe
     assert same_clip(CounterfactualClips(SynthTownDataset("train", 3, cfg), 1.0, seed=4)[1], c)  # same seed, same clip
     assert not np.array_equal(CounterfactualClips(base, 1.0, seed=5)[1].future_actions, c.future_actions)
     assert same_clip(CounterfactualClips(base, 0.0, seed=4)[1], logged)
+    assert not drive_collides(town, c, c.future_actions)  # a kept drive hits nothing at its keyframes
     half = CounterfactualClips(base, 0.5, seed=4)
     share = np.mean([half.is_counterfactual(i) for i in range(2000)])
     assert 0.45 < share < 0.55
@@ -203,3 +204,32 @@ def test_counterfactual_futures_need_synthtown_and_a_share():
     assert not isinstance(_loader(get_preset("tiny"), small_cfg(), 0, 0, 1, False).dataset, CounterfactualClips)
     # a run written before the field existed resumes as a run without counterfactual futures
     assert recorded_train_config({"train_config": {"steps": 3}}) == {"counterfactual_futures": 0.0, "steps": 3}
+
+
+def test_counterfactual_drives_into_obstacles_are_redrawn_then_dropped(monkeypatch):
+    """A drive that hits something is redrawn; when every draw hits, the clip keeps its logged future."""
+    import vidar_world.data.counterfactual as C
+
+    base = SynthTownDataset("train", 3, small_cfg())
+    logged = base[0]
+    town = base.town(base.locate(0)[0])
+    pose = np.asarray(logged.ego_poses[logged.num_history - 1])
+    ahead = pose @ np.array([[1, 0, 0, 3.0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])  # 3 m ahead of "now"
+    assert C.drive_collides(_Wall(town, ahead), logged, np.float32([[3.0, 0, 0]] * 3))
+    assert not C.drive_collides(_Wall(town, ahead), logged, np.float32([[0.0, 0, 0]] * 3))
+    calls = []
+    monkeypatch.setattr(C, "drive_collides", lambda *a: calls.append(1) or True)
+    assert same_clip(C.CounterfactualClips(base, 1.0, seed=4)[0], logged) and len(calls) == C.TRIES
+
+
+class _Wall:
+    """The town with one obstacle: anything within 1 m of `where`."""
+
+    def __init__(self, town, where):
+        self.town, self.where = town, where
+
+    def collides(self, pose, time):
+        return bool(np.linalg.norm(pose[:2, 3] - self.where[:2, 3]) < 1.0)
+
+    def frame_time(self, t0, k):
+        return self.town.frame_time(t0, k)

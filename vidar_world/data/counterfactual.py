@@ -14,7 +14,8 @@ moving cars at the same times), so a share of the training clips get a counterfa
 `CounterfactualClips(ds, share, seed)` wraps a `SynthTownDataset`. Whether item i is counterfactual, and
 its actions, are a pure function of (seed, i), so every epoch, worker and resume sees the same clip.
 The history (cameras, LiDAR, history actions) is the logged one; only the future actions and the future
-LiDAR change. Cost: one town build when the worker's town LRU misses (0.5 s) plus F LiDAR frames (8 ms
+LiDAR change. A drive whose ego box hits a building, pole, tree or car at a future keyframe is redrawn (up to
+`TRIES` draws, then the clip keeps its logged future): the LiDAR from inside an obstacle is no target. Cost: one town build when the worker's town LRU misses (0.5 s) plus F LiDAR frames (8 ms
 each), in the DataLoader workers.
 """
 from __future__ import annotations
@@ -25,11 +26,12 @@ import numpy as np
 from torch.utils.data import Dataset
 
 from vidar_world.clip import Clip
-from vidar_world.geometry import EGO_MOTION_HIGH
+from vidar_world.geometry import EGO_MOTION_HIGH, apply_action
 
 SPEED_FACTOR = (0.6, 1.2)
 YAW_RATE = 0.15  # rad per step, either way
 MIN_TURN_RADIUS = 6.0  # m
+TRIES = 4
 
 
 def counterfactual_actions(clip: Clip, rng: np.random.Generator) -> np.ndarray:
@@ -41,6 +43,17 @@ def counterfactual_actions(clip: Clip, rng: np.random.Generator) -> np.ndarray:
     dx = dx0 + (target - dx0) * np.arange(1, F + 1) / F
     yaw = rng.uniform(-1.0, 1.0) * min(YAW_RATE, float(dx.mean()) / MIN_TURN_RADIUS)
     return np.stack([dx, np.zeros(F), np.full(F, yaw)], axis=1).astype(np.float32)
+
+
+def drive_collides(town, clip: Clip, actions: np.ndarray) -> bool:
+    """Does the ego box hit anything at one of the future keyframes of driving `actions` from the clip's now?"""
+    pose = np.asarray(clip.ego_poses[clip.num_history - 1], np.float64)
+    t0 = float(clip.meta["start_time"])
+    for k, a in enumerate(np.asarray(actions, np.float64)):
+        pose = apply_action(pose, a)
+        if town.collides(pose, town.frame_time(t0, clip.num_history + k)):
+            return True
+    return False
 
 
 def with_future(clip: Clip, actions: np.ndarray, points: np.ndarray, valid: np.ndarray) -> Clip:
@@ -76,6 +89,10 @@ class CounterfactualClips(Dataset):
         rng = self._rng(item)
         if not rng.uniform() < self.share:
             return clip
-        acts = counterfactual_actions(clip, rng)
-        points, valid = self.base.town(int(clip.meta["town_seed"])).true_future(clip, acts)
-        return with_future(clip, acts, points, valid)
+        town = self.base.town(int(clip.meta["town_seed"]))
+        for _ in range(TRIES):
+            acts = counterfactual_actions(clip, rng)
+            if not drive_collides(town, clip, acts):
+                points, valid = town.true_future(clip, acts)
+                return with_future(clip, acts, points, valid)
+        return clip
