@@ -5,7 +5,9 @@
         --out docs/results/cd_by_range.md
 
 For each checkpoint and history length, what `ViDAR-Imagine-v0` returns on the LiDAR rig's rays
-(`evaluate.imagine_on_rig`, the clips' logged actions; the same test clips as `vidar-world evaluate`),
+(`evaluate.imagine_on_rig`, the clips' logged actions; the test clips of `vidar-world evaluate --histories H`
+run with that history alone: `evaluate --histories 2 6` scores its 1 s rows on the last frames of the 6-frame
+clips instead),
 and the LiDAR copy on the same rays, are scored against the true sweep as the simulator table does,
 and each frame's squared Chamfer distance is split by the horizontal range of the point each
 nearest-neighbour distance is charged to (`metrics.chamfer_terms_by_range`): "pred -> true" is what

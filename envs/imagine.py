@@ -350,6 +350,7 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
     if K == 0 or T == 0:
         raise ValueError(f"branch_rollout: actions [K, T, 3] need at least one branch and one step, got K={K}, T={T}")
     a, clipped = clip_ego_motion(a)  # the env's own bounds
+    collision_threshold = resolve_collision_threshold(model, collision_threshold)
     if state.batch_size == 1 and K != 1:
         state = state.repeat_interleave(K)
     elif state.batch_size != K:
@@ -376,7 +377,7 @@ def branch_rollout(model, state, actions, *, directions=None, reward_fn=None, li
             logs.append(logits)
     out = {"points": torch.stack(pts, 1), "valid": torch.stack(val, 1), "collision_prob": torch.stack(probs, 1),
            "action_clipped": clipped}
-    out["collision"] = out["collision_prob"] > resolve_collision_threshold(model, collision_threshold)
+    out["collision"] = out["collision_prob"] > collision_threshold
     if return_logits:
         out["logits"] = torch.stack(logs, 1)
     if reward_fn is None:

@@ -131,6 +131,7 @@ def main(argv=None) -> int:
         ap.error("--history must be >= 1")
     torch.set_num_threads(max(1, args.threads))
     from vidar_world.envs.core import DEFAULT_TOWN_SEEDS
+    from vidar_world.envs.imagine import resolve_collision_threshold
     from vidar_world.policies.calibration import (auroc, binary_entropy, expected_calibration_error, fit_calibration,
                                                   near_mask)
     from vidar_world.policies.costs import CostConfig, OccupancyCost
@@ -197,7 +198,7 @@ def main(argv=None) -> int:
     p_crash = OccupancyCost(grid, L, CostConfig(footprint_union=True)).crash_probability(p_cal, A)
     true_any = C.any(1).numpy()
     pr_cal = precision_recall(p_crash.numpy() > 0.5, true_any)
-    th = model.config.collision_threshold
+    th = resolve_collision_threshold(model, None)
     pr_env = precision_recall((P > th).any(1).numpy(), true_any)
     lines += ["", f"Predicted vs true collisions within 3 s over the {len(true_any)} test branches ({pr_cal['true']} truly collide):", "",
               "| rule | precision | recall | predicted |", "|---|---:|---:|---:|",

@@ -94,6 +94,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(max(1, args.threads))
     from tqdm import tqdm
 
+    from vidar_world.envs.imagine import resolve_collision_threshold
     from vidar_world.envs.synthtown_env import SynthTownEnv
     from vidar_world.policies.calibration import expected_calibration_error
     from vidar_world.policies.scoring import precision_recall
@@ -101,7 +102,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     model = load_model(args.checkpoint)
     # the calibrated rules are probabilities (0.5); the env flag is a score with the checkpoint's own threshold
-    flag_threshold = model.config.collision_threshold if args.threshold is None else args.threshold
+    flag_threshold = resolve_collision_threshold(model, args.threshold)
     prob_threshold = 0.5 if args.threshold is None else args.threshold
     cal = load_calibration(args)
     env = SynthTownEnv(world_config=world_config_for(args.checkpoint, model), action_mode="ego_motion", horizon=STEPS)

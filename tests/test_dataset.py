@@ -142,13 +142,13 @@ def test_world_benchmark_prints_the_table_of_its_json(tmp_path):
 def test_counterfactual_actions_stay_near_the_current_speed_with_one_yaw_rate():
     import dataclasses
 
-    from vidar_world.data.counterfactual import MIN_TURN_RADIUS, SPEED_FACTOR, YAW_RATE, counterfactual_actions
+    from vidar_world.data.counterfactual import MIN_TURN_RADIUS, SPEED_FACTOR, YAW_RATE, random_drive
     from vidar_world.geometry import check_action
 
     clip = SynthTown(3, small_cfg()).clip(0)
     dx0 = float(clip.history_actions[-1][0])
     for s in range(20):
-        a = counterfactual_actions(clip, np.random.default_rng(s))
+        a = random_drive(clip, np.random.default_rng(s))
         assert a.shape == (clip.num_future, 3) and a.dtype == np.float32
         for k in range(len(a)):
             check_action(a[k], "counterfactual")
@@ -158,7 +158,7 @@ def test_counterfactual_actions_stay_near_the_current_speed_with_one_yaw_rate():
         assert np.all(np.diff(a[:, 0]) * np.sign(a[-1, 0] - dx0) >= -1e-6)  # a ramp from dx0 to the target
     standing = dataclasses.replace(clip, actions=np.where(np.arange(len(clip.actions))[:, None] == clip.num_history - 2,
                                                           np.float32([0.6, 0, 0]), clip.actions).astype(np.float32))
-    turns = [abs(counterfactual_actions(standing, np.random.default_rng(s))[0, 2]) for s in range(20)]
+    turns = [abs(random_drive(standing, np.random.default_rng(s))[0, 2]) for s in range(20)]
     assert max(turns) <= 0.6 * SPEED_FACTOR[1] / MIN_TURN_RADIUS + 1e-6  # slow: no turn on the spot
 
 
@@ -198,6 +198,8 @@ def test_counterfactual_futures_need_synthtown_and_a_share():
     for bad in (-0.1, 1.5, True, "half"):
         with pytest.raises(ValueError, match="counterfactual_futures"):
             TrainConfig(counterfactual_futures=bad)
+    with pytest.raises(ValueError, match="needs data='synthtown'"):
+        TrainConfig(data="random", counterfactual_futures=0.5)
     cfg = TrainConfig(data="synthtown", cache_dir=None, train_clips=3, batch_size=1, steps=1, counterfactual_futures=0.5)
     loader = _loader(cfg, small_cfg(), 0, 0, 1, False)
     assert isinstance(loader.dataset, CounterfactualClips) and loader.dataset.share == 0.5

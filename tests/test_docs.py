@@ -87,7 +87,7 @@ def test_link_checker_itself(tmp_path):
 
 def test_readme_results_table_is_generated_from_the_evaluation_files():
     """The front page's fidelity table is `benchmarks/results_table.py` over docs/results/eval_paired_v*.json
-    (both histories on the same scenes), and those runs used each checkpoint's own collision threshold."""
+    (both histories on the same scenes)."""
     rt = load_script("benchmarks/results_table.py")
     versions = ("v1", "v4", "v6", "v5_fast")
     files = [ROOT / "docs" / "results" / f"eval_paired_{v}.json" for v in versions]

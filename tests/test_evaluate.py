@@ -60,6 +60,10 @@ def test_counterfactual_actions():
         history_actions = np.array([[4.0, 0.0, 0.0]])
         future_actions = np.zeros((6, 3))
 
+        @staticmethod
+        def current_speed():
+            return 4.0
+
     left, right = E.counterfactual_actions(C, "left"), E.counterfactual_actions(C, "right")
     assert left.shape == (6, 3) and np.all(left[:, 0] == 4.0)
     assert np.all(left[:, 2] > 0) and np.allclose(right[:, 2], -left[:, 2])
@@ -74,7 +78,7 @@ def test_evaluate_command_writes_markdown_json_png(tiny_setup, tmp_path):
                               "--simulator-clips", "1", "--out", str(tmp_path / "eval")])
     assert E.run(args) == 0
     res = json.loads((tmp_path / "eval" / "results.json").read_text())
-    assert set(res["tables"]) == {"1 s", "1.5 s"}
+    assert set(res["tables"]) == {"1 s", "1.5 s"} and res["collision_threshold"] == mcfg.collision_threshold
     # paired histories: the 1 s clips are the 1.5 s clips' last frames, so the baselines (which read only "now"
     # and the future) score the same on both
     for name in ("LiDAR copy", "Ground-plane prior"):

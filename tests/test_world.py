@@ -359,7 +359,10 @@ def test_last_history_keeps_now_and_future_and_replays_in_the_town():
     assert cut.meta["start_time"] == long.meta["start_time"] + 2 * 0.5
     pts, val = town4.true_future(cut, cut.future_actions)
     assert np.array_equal(pts, cut.future_points) and np.array_equal(val, cut.future_valid)
-    assert long.last_history(4).meta == long.meta
+    assert long.last_history(4) is long and cut.meta["history_cut"] == 2
+    assert cut.current_speed() == long.actions[2][0] and long.last_history(1).current_speed() == long.actions[3][0]
+    frames = dataclasses.replace(long, meta={**long.meta, "start": 10, "timestamps_us": list(range(10))})  # nuScenes-like
+    assert frames.last_history(1).meta["timestamps_us"] == list(range(3, 10)) and frames.last_history(1).meta["start"] == 13
     for bad in (0, 5, 2.0, True):
         with pytest.raises(ValueError, match="last_history"):
             long.last_history(bad)

@@ -22,6 +22,7 @@ import torch
 from .geometry import KEYFRAME_DT
 
 NUM_CAMERAS = 6
+PER_FRAME_META = ("sample_tokens", "timestamps_us")  # meta lists with one entry per frame (nuScenes clips)
 CAMERA_NAMES = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
 
 
@@ -55,19 +56,30 @@ class Clip:
     def future_actions(self) -> np.ndarray:
         return self.actions[self.num_history - 1 :]
 
+    def current_speed(self) -> float:
+        """dx of the last history step (m per 0.5 s), or of the first future step for a 1-frame history."""
+        return float(self.history_actions[-1][0] if self.num_history > 1 else self.future_actions[0][0])
+
     def last_history(self, h: int) -> "Clip":
         """The same clip with only its last `h` history frames: the same "now" and the same future, so that
-        histories of different lengths are compared on the same scenes. `meta["start_time"]` (the time of
-        frame 0, from which SynthTown replays the clip) moves to the new first frame."""
+        histories of different lengths are compared on the same scenes. The meta follows the new first frame:
+        SynthTown's `start_time` (from which `true_future` replays the clip), nuScenes' window `start` and its
+        per-frame lists (`sample_tokens`, `timestamps_us`); `history_cut` counts the frames dropped (a SynthTown
+        clip is then no longer `town.clip(index)` of a world with `num_history` frames)."""
         H = self.num_history
         if isinstance(h, bool) or not isinstance(h, (int, np.integer)) or not 1 <= h <= H:
             raise ValueError(f"Clip.last_history: h must be an integer in [1, {H}], got {h!r}")
         cut = H - int(h)
-        meta = dict(self.meta)
+        if cut == 0:
+            return self
+        meta = {k: v[cut:] if k in PER_FRAME_META else v for k, v in self.meta.items()}
         if "start_time" in meta:
             meta["start_time"] = float(meta["start_time"]) + cut * KEYFRAME_DT
+        if "start" in meta:
+            meta["start"] = int(meta["start"]) + cut
         if "num_history" in meta:
             meta["num_history"] = int(h)
+        meta["history_cut"] = int(meta.get("history_cut", 0)) + cut
         return Clip(images=self.images[cut:], intrinsics=self.intrinsics, cam_to_ego=self.cam_to_ego,
                     lidar_to_ego=self.lidar_to_ego, ego_poses=self.ego_poses[cut:], history_points=self.history_points[cut:],
                     history_valid=self.history_valid[cut:], future_points=self.future_points,

@@ -42,6 +42,7 @@ import torch
 
 from vidar_world import baselines
 from vidar_world.clip import collate
+from vidar_world.data.counterfactual import with_future
 from vidar_world.forecast import dvr_read_out, forecast_batch  # noqa: F401  (re-exported: evaluate's API)
 from vidar_world.metrics import chamfer_distance, depth_errors, ray_depths_from_points
 
@@ -87,7 +88,7 @@ def counterfactual_actions(clip, turn: str, yaw_rate: float = 0.12) -> np.ndarra
     """Left/right-turn future actions `[F, 3]` at the clip's current speed (at least 2 m per step)."""
     from vidar_world.geometry import EGO_MOTION_HIGH
 
-    dx = float(np.clip(clip.history_actions[-1][0] if clip.num_history > 1 else clip.future_actions[0][0], 2.0, EGO_MOTION_HIGH[0]))
+    dx = float(np.clip(clip.current_speed(), 2.0, EGO_MOTION_HIGH[0]))
     sign = {"left": 1.0, "right": -1.0}[turn]
     return np.tile([dx, 0.0, sign * yaw_rate], (clip.num_future, 1)).astype(np.float32)
 
@@ -165,8 +166,7 @@ def evaluate_counterfactual(model, clips: list, world_cfg, grid, progress=None, 
         for turn in ("left", "right"):
             acts = counterfactual_actions(c, turn)
             pts, val = town.true_future(c, acts)
-            batch = collate([dataclasses.replace(c, future_points=np.asarray(pts, np.float32), future_valid=np.asarray(val, bool),
-                                                 actions=np.concatenate([c.history_actions, acts]).astype(np.float32))])
+            batch = collate([with_future(c, acts, pts, val)])
             pred = forecast_batch(model, batch, batch.future_actions, batch.future_points, batch.future_valid)
             copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], acts, c.lidar_to_ego)
             for t in range(F):
@@ -509,7 +509,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--split", default=None,
                         help="split to score (default: test; for nuScenes the version's test split when it has test scenes, "
                              "else val, e.g. v1.0-mini's mini_val and v1.0-trainval's val; 'all' = every scene)")
-    parser.add_argument("--num-clips", type=int, default=32, help="test clips per history length")
+    parser.add_argument("--num-clips", type=int, default=32,
+                        help="test clips, drawn with the longest history; each shorter history is their last frames")
     parser.add_argument("--histories", type=int, nargs="+", default=[2, 6], help="history frames (2 = 1 s, 6 = 3 s)")
     parser.add_argument("--counterfactual-clips", type=int, default=None, help="clips for the counterfactual rows (default: --num-clips; 0: skip)")
     parser.add_argument("--simulator-clips", type=int, default=None,
@@ -575,6 +576,7 @@ def run(args) -> int:
     dvr = load_model(args.dvr_checkpoint) if args.dvr_checkpoint else None
     grid = model.config.grid
     results = {"checkpoint": str(ckpt), "dvr_checkpoint": args.dvr_checkpoint, "num_clips": args.num_clips, "data": args.data,
+               "collision_threshold": model.config.collision_threshold,  # the env flag's, as imagine_on_rig uses it
                "split": split, "tables": {}}
     n_cf = args.num_clips if args.counterfactual_clips is None else args.counterfactual_clips
     n_sim = args.num_clips if getattr(args, "simulator_clips", None) is None else args.simulator_clips

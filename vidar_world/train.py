@@ -95,6 +95,9 @@ class TrainConfig:
         cf = self.counterfactual_futures
         if isinstance(cf, bool) or not isinstance(cf, (int, float)) or not 0.0 <= cf <= 1.0:
             raise ValueError(f"TrainConfig.counterfactual_futures must be a share in [0, 1], got {cf!r}")
+        if cf > 0 and self.data != "synthtown":
+            raise ValueError(f"TrainConfig.counterfactual_futures needs data='synthtown' (SynthTown renders the truth of "
+                             f"a drive the log never took), got data={self.data!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"TrainConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
         if self.warmup_steps < 0 or self.val_every < 0 or self.num_workers < 0:

@@ -34,11 +34,10 @@ MIN_TURN_RADIUS = 6.0  # m
 TRIES = 4
 
 
-def counterfactual_actions(clip: Clip, rng: np.random.Generator) -> np.ndarray:
+def random_drive(clip: Clip, rng: np.random.Generator) -> np.ndarray:
     """A random plausible drive from the clip's now: `[F, 3]` float32 (see the module docstring)."""
     F = clip.num_future
-    dx0 = float(clip.history_actions[-1][0]) if clip.num_history > 1 else float(clip.future_actions[0][0])
-    dx0 = float(np.clip(dx0, 0.0, EGO_MOTION_HIGH[0]))
+    dx0 = float(np.clip(clip.current_speed(), 0.0, EGO_MOTION_HIGH[0]))
     target = float(np.clip(dx0 * rng.uniform(*SPEED_FACTOR), 0.0, EGO_MOTION_HIGH[0]))
     dx = dx0 + (target - dx0) * np.arange(1, F + 1) / F
     yaw = rng.uniform(-1.0, 1.0) * min(YAW_RATE, float(dx.mean()) / MIN_TURN_RADIUS)
@@ -91,7 +90,7 @@ class CounterfactualClips(Dataset):
             return clip
         town = self.base.town(int(clip.meta["town_seed"]))
         for _ in range(TRIES):
-            acts = counterfactual_actions(clip, rng)
+            acts = random_drive(clip, rng)
             if not drive_collides(town, clip, acts):
                 points, valid = town.true_future(clip, acts)
                 return with_future(clip, acts, points, valid)
