@@ -11,7 +11,7 @@
 # Every run resumes after a kill.
 #   bash benchmarks/counterfactual_runs.sh
 source "$(dirname "$0")/finetune_common.sh"
-V6=vidar_world/assets/vidar_default.pt
+V6=vidar_world/assets/vidar_v6.pt
 TH=$($PY -c "from vidar_world.checkpoints import load_model; print(load_model('$V6').config.collision_threshold)")
 for arm in logged:0 cf50:0.5; do
     name=${arm%%:*} share=${arm##*:}

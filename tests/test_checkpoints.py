@@ -167,20 +167,32 @@ def test_fast_checkpoint_is_v4_with_one_decoder_layer():
     assert ck.FAST_CHECKPOINT.stat().st_size / 1e6 < 5
 
 
-def test_default_checkpoint_is_v4_fine_tuned_on_larger_cameras():
+def test_v6_is_v4_fine_tuned_on_larger_cameras():
     """v6 is v4's architecture on 128 x 224 cameras (nothing else differs), and its weights moved."""
-    v4, v6 = ck.load_model(ck.V4_CHECKPOINT), ck.load_model(ck.DEFAULT_CHECKPOINT)
+    v4, v6 = ck.load_model(ck.V4_CHECKPOINT), ck.load_model(ck.V6_CHECKPOINT)
     assert v4.config.image_size == (64, 112) and v6.config.image_size == (128, 224)
     assert dataclasses.replace(v6.config, image_size=(64, 112), collision_threshold=v4.config.collision_threshold) == v4.config
     name = "backbone.stem.0.weight"
     assert not torch.equal(v4.state_dict()[name], v6.state_dict()[name])
 
 
+def test_default_checkpoint_is_v6_fine_tuned_on_counterfactual_futures():
+    """v7 is v6's model (the same config but for its own collision threshold), trained on counterfactual futures
+    from v6's file, and its weights moved."""
+    v6, v7 = ck.load_model(ck.V6_CHECKPOINT), ck.load_model(ck.DEFAULT_CHECKPOINT)
+    assert dataclasses.replace(v7.config, collision_threshold=v6.config.collision_threshold) == v6.config
+    tc = ck.load_checkpoint(ck.DEFAULT_CHECKPOINT)["train_config"]
+    assert tc["counterfactual_futures"] == 0.5 and tc["init_from"] == "vidar_world/assets/vidar_v6.pt"
+    name = "decoder.layers.0.ffn.net.0.weight"
+    assert not torch.equal(v6.state_dict()[name], v7.state_dict()[name])
+
+
 @pytest.mark.parametrize("checkpoint, preset_name, free", [("FAST_CHECKPOINT", "cpu-fast", {"name", "init_from"}),
-                                                          ("DEFAULT_CHECKPOINT", "cpu-v6", {"name"})])
+                                                          ("V6_CHECKPOINT", "cpu-v6", {"name"}),
+                                                          ("DEFAULT_CHECKPOINT", "cpu-v7", {"name"})])
 def test_make_targets_train_the_recipe_the_shipped_checkpoints_record(checkpoint, preset_name, free):
-    """`make checkpoint` trains `cpu-v6` and `make checkpoint-fast` `cpu-fast`: each must be the run that made the
-    shipped file (its recorded train config, all but the preset's label and, for the fast one, where the cut
+    """`make checkpoint` trains `cpu-v7`, `make checkpoint-v6` `cpu-v6` and `make checkpoint-fast` `cpu-fast`: each
+    must be the run that made the shipped file (its recorded train config, all but the preset's label and, for the fast one, where the cut
     weights lay: the Makefile passes them) and build its model, and the Makefile's export must set the file's
     collision threshold (tuned on validation starts after training)."""
     import re

@@ -150,13 +150,20 @@ PRESETS["cpu-fast"] = dataclasses.replace(
     world_overrides=dict(PRESETS["cpu-v2"].world_overrides),
     model_overrides={**PRESETS["cpu-v2"].model_overrides, "readout_null_offset": -0.5, "decoder_layers": 1})
 
-# v6, the shipped default (vidar_world/assets/vidar_default.pt; docs/fidelity.md, "v6"): v4 fine-tuned on cameras
+# v6 (vidar_world/assets/vidar_v6.pt, the default until v7; docs/fidelity.md, "v6"): v4 fine-tuned on cameras
 # of twice the resolution, 128 x 224, with cpu-v2's data, seeds and cube rays: 400 steps, then continued to 800
-# with --continue-from (`make checkpoint`). Rendering the larger clips is the step's bottleneck, hence two workers.
+# with --continue-from (`make checkpoint-v6`). Rendering the larger clips is the step's bottleneck, hence two workers.
 PRESETS["cpu-v6"] = dataclasses.replace(
     PRESETS["cpu-v2"], name="cpu-v6", steps=800, warmup_steps=20, lr=6e-5, num_workers=2,
     init_from="vidar_world/assets/vidar_v4.pt", world_overrides=dict(PRESETS["cpu-v2"].world_overrides),
     model_overrides={**PRESETS["cpu-v2"].model_overrides, "readout_null_offset": -0.5, "image_size": [128, 224]})
+
+# v7, the shipped default (vidar_world/assets/vidar_default.pt; docs/fidelity.md, "v7"): v6 fine-tuned 400 steps with the
+# same schedule, half of the training clips (fixed per clip) driven along a counterfactual future that SynthTown
+# renders (vidar_world/data/counterfactual.py), so the model learns what its action does (`make checkpoint`).
+PRESETS["cpu-v7"] = dataclasses.replace(
+    PRESETS["cpu-v6"], name="cpu-v7", steps=400, init_from="vidar_world/assets/vidar_v6.pt", counterfactual_futures=0.5,
+    world_overrides=dict(PRESETS["cpu-v6"].world_overrides), model_overrides=dict(PRESETS["cpu-v6"].model_overrides))
 
 # Fields that may change between a run and its resume without changing what is computed.
 # precision: a resume on another machine may resolve "auto" differently; each log record names the one used.
