@@ -89,13 +89,13 @@ def test_readme_results_table_is_generated_from_the_evaluation_files():
     """The front page's fidelity table is `benchmarks/results_table.py` over docs/results/eval_paired_v*.json
     (both histories on the same scenes)."""
     rt = load_script("benchmarks/results_table.py")
-    versions = ("v1", "v4", "v6", "v5_fast")
+    versions = ("v1", "v4", "v6", "v7", "v5_fast")
     files = [ROOT / "docs" / "results" / f"eval_paired_{v}.json" for v in versions]
-    lines = rt.table(files, ["v1", "v4", "v6", "fast (v5)"])
+    lines = rt.table(files, ["v1", "v4", "v6", "v7", "fast (v5)"])
     readme = README.read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in readme]
     assert not missing, f"README results table differs from the evaluation files (regenerate it): {missing}"
-    assert len(lines) == 10  # header, rule, 4 models x 2 histories
+    assert len(lines) == 12  # header, rule, 5 models x 2 histories
     for f in files:  # paired: the LiDAR copy reads only "now" and the future, so it scores the same for both
         sim = json.loads(f.read_text())["simulator"]
         assert sim["1 s"]["LiDAR copy, logged"]["cd"] == sim["3 s"]["LiDAR copy, logged"]["cd"], f.name
@@ -107,7 +107,9 @@ def test_readme_results_table_is_generated_from_the_evaluation_files():
                                           (("v4", "v5_fast", "v5_fast3000"), ["v4", "v5", "v5, 3000 steps"]),
                                           (("v4", "ft_voxel", "ft_mixed"), ["v4", "+400 cubes", "+400 mixed"]),
                                           (("v4", "ft_cam128", "v6"), ["v4", "+400 at 128 x 224", "v6"]),
-                                          (("paired_v4", "paired_v6", "paired_v5_fast"), ["v4", "v6", "fast"])])
+                                          (("paired_v4", "paired_v6", "paired_v5_fast"), ["v4", "v6", "fast"]),
+                                          (("val_cf_v6", "val_cf_logged", "val_cf_cf50"), ["v6", "+400 logged", "+400 cf50"]),
+                                          (("paired_v6", "test_cf_logged", "paired_v7"), ["v6", "+400 logged", "v7"])])
 def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labels):
     rt = load_script("benchmarks/results_table.py")
     files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in runs]
