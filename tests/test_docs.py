@@ -228,9 +228,9 @@ def test_readme_summary_rows_restate_their_result_files():
 
 
 def test_readme_counterfactual_and_world_rows_restate_their_result_files():
-    """The README's counterfactual row quotes the demo's cd.json (docs/results/counterfactual_v6.json), its clip
+    """The README's counterfactual row quotes the demo's cd.json (docs/results/counterfactual_v7.json), its clip
     generation row and docs/world.md's speed table quote docs/results/bench_world.json."""
-    cf = json.loads((ROOT / "docs" / "results" / "counterfactual_v6.json").read_text())
+    cf = json.loads((ROOT / "docs" / "results" / "counterfactual_v7.json").read_text())
     row = _readme_row("| Counterfactuals")
     off = [c for k, r in enumerate(cf["cross_mean_cd"]) for j, c in enumerate(r) if j != k]
     assert f"test town {cf['clip']['town_seed']}, clip {cf['clip']['index']}" in row
