@@ -281,7 +281,7 @@ def test_calibration_refuses_another_checkpoint(tmp_path):
         cal.check_checkpoint(tmp_path / "a_offset.pt")
 
 
-@pytest.mark.parametrize("name", ["DEFAULT_CHECKPOINT", "FAST_CHECKPOINT"])
+@pytest.mark.parametrize("name", ["DEFAULT_CHECKPOINT", "V6_CHECKPOINT", "V4_CHECKPOINT", "FAST_CHECKPOINT"])
 def test_shipped_calibration_belongs_to_the_shipped_checkpoint(name):
     from vidar_world import checkpoints
 

@@ -202,7 +202,7 @@ def test_readme_summary_rows_restate_their_result_files():
     from vidar_world.policies.scoring import episode_summary
 
     res = ROOT / "docs" / "results"
-    runs = json.loads((res / "planning_safety_v6.json").read_text())["results"]  # the shipped checkpoint
+    runs = json.loads((res / "planning_safety_v6.json").read_text())["results"]  # v6 (v7's planning run: pending)
     s = {k: episode_summary(v) for k, v in runs.items()}
     row = _readme_row("| Planning in")
     lo, hi = sorted(round(100 * s[k]["progress"] / s["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))

@@ -15,7 +15,7 @@ under the same actions (`SynthTown.true_future`), and we write:
   line, not the other outputs;
 - `cd.md`: the squared Chamfer distance (m^2) of each branch against its
   true future per step, also printed; `cd.json` the same numbers for scripts
-  (`cd_record`; docs/results/counterfactual_v4.json is the shipped one's).
+  (`cd_record`; docs/results/counterfactual_v7.json is the shipped one's).
 
 `examples/counterfactual.py` is the same logic with a choice of checkpoint.
 """
