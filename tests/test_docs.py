@@ -128,6 +128,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_val_v4_mppi_alpha02", "planning_val_v4_mppi_alpha025"), ("MPPI, CVaR 0.2", "MPPI, CVaR 0.25")),
     (("planning_safety_v4_alpha025", "planning_safety_v5_fast"), ("v4", "fast (v5)")),
     (("planning_safety_v4_alpha025", "planning_safety_v6"), ("v4", "v6")),
+    (("planning_safety_v6", "planning_safety_v7"), ("v6", "v7")),
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
@@ -202,7 +203,7 @@ def test_readme_summary_rows_restate_their_result_files():
     from vidar_world.policies.scoring import episode_summary
 
     res = ROOT / "docs" / "results"
-    runs = json.loads((res / "planning_safety_v6.json").read_text())["results"]  # v6 (v7's planning run: pending)
+    runs = json.loads((res / "planning_safety_v7.json").read_text())["results"]  # the shipped checkpoint
     s = {k: episode_summary(v) for k, v in runs.items()}
     row = _readme_row("| Planning in")
     lo, hi = sorted(round(100 * s[k]["progress"] / s["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
