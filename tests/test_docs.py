@@ -262,3 +262,16 @@ def test_fidelity_page_cd_diagnosis_tables_are_the_scripts_rows():
     for name in ("cd_by_range", "readout_variants_v4", "grid_oracle"):
         written |= set((ROOT / "docs" / "results" / f"{name}.md").read_text(encoding="utf-8").splitlines())
     assert len(rows) == (1 + 8) + (1 + 8) + (1 + 2) and not [ln for ln in rows if ln not in written]  # headers + rows
+
+
+def test_docs_state_each_shipped_checkpoints_collision_threshold():
+    """docs/envs.md and the README name each shipped checkpoint's collision threshold: the value its file carries."""
+    from vidar_world import checkpoints as ck
+
+    envs = (ROOT / "docs" / "envs.md").read_text(encoding="utf-8")
+    readme = README.read_text(encoding="utf-8")
+    for name, label in (("DEFAULT_CHECKPOINT", "v7 (shipped)"), ("V6_CHECKPOINT", "v6"), ("V4_CHECKPOINT", "v4"),
+                        ("FAST_CHECKPOINT", "fast")):
+        th = ck.load_checkpoint(getattr(ck, name))["model_config"].collision_threshold
+        assert f"{label} {th:g}" in envs, (name, th)
+        assert f"{label.split()[0]} {th:g}" in readme, (name, th)
