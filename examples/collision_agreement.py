@@ -118,14 +118,14 @@ def main(argv=None) -> int:
     results, probs = {}, {}
     for name in per[0]["rules"]:
         prob = probs[name] = np.concatenate([e["rules"][name] for e in per])
-        th = flag_threshold if name == "env flag" else prob_threshold
-        pr = precision_recall(prob > th, true)
-        pr["threshold"] = th
+        rule_th = flag_threshold if name == "env flag" else prob_threshold
+        pr = precision_recall(prob > rule_th, true)
+        pr["threshold"] = rule_th
         pr["ece"] = expected_calibration_error(prob, true, 5) if name != "env flag" else float("nan")
         pr["sweep"] = {f"{th:g}": precision_recall(prob > th, true) for th in SWEEP}
         results[name] = pr
         ece = f"{pr['ece']:.3f}" if name != "env flag" else "- (a flag)"
-        lines.append(f"| {name} | {th:g} | {pr['precision']:.2f} | {pr['recall']:.2f} | {pr['predicted']} | {ece} |")
+        lines.append(f"| {name} | {rule_th:g} | {pr['precision']:.2f} | {pr['recall']:.2f} | {pr['predicted']} | {ece} |")
     lines += ["", "Precision / recall per threshold (a branch predicted to collide when its probability > threshold):", "",
               "| threshold | " + " | ".join(results) + " |", "|---:|" + "---|" * len(results)]
     for th in SWEEP:

@@ -233,5 +233,5 @@ class _Wall:
     def collides(self, pose, time):
         return bool(np.linalg.norm(pose[:2, 3] - self.where[:2, 3]) < 1.0)
 
-    def frame_time(self, t0, k):
-        return self.town.frame_time(t0, k)
+    def drive(self, clip, actions):
+        return self.town.drive(clip, actions)

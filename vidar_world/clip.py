@@ -60,6 +60,13 @@ class Clip:
         """dx of the last history step (m per 0.5 s), or of the first future step for a 1-frame history."""
         return float(self.history_actions[-1][0] if self.num_history > 1 else self.future_actions[0][0])
 
+    def with_future(self, actions: np.ndarray, points: np.ndarray, valid: np.ndarray) -> "Clip":
+        """The clip driven differently from its now: future actions `[F, 3]` and future LiDAR `[F, N, 3]`, `[F, N]`
+        replaced (`meta["counterfactual"]` marks it)."""
+        return Clip(**{**self.__dict__, "actions": np.concatenate([self.history_actions, actions]).astype(np.float32),
+                       "future_points": np.asarray(points, np.float32), "future_valid": np.asarray(valid, bool),
+                       "meta": {**self.meta, "counterfactual": True}}).validate()
+
     def last_history(self, h: int) -> "Clip":
         """The same clip with only its last `h` history frames: the same "now" and the same future, so that
         histories of different lengths are compared on the same scenes. The meta follows the new first frame:

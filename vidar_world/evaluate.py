@@ -42,7 +42,6 @@ import torch
 
 from vidar_world import baselines
 from vidar_world.clip import collate
-from vidar_world.data.counterfactual import with_future
 from vidar_world.forecast import dvr_read_out, forecast_batch  # noqa: F401  (re-exported: evaluate's API)
 from vidar_world.metrics import chamfer_distance, depth_errors, ray_depths_from_points
 
@@ -166,7 +165,7 @@ def evaluate_counterfactual(model, clips: list, world_cfg, grid, progress=None, 
         for turn in ("left", "right"):
             acts = counterfactual_actions(c, turn)
             pts, val = town.true_future(c, acts)
-            batch = collate([with_future(c, acts, pts, val)])
+            batch = collate([c.with_future(acts, pts, val)])
             pred = forecast_batch(model, batch, batch.future_actions, batch.future_points, batch.future_valid)
             copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], acts, c.lidar_to_ego)
             for t in range(F):

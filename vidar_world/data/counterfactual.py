@@ -15,18 +15,17 @@ moving cars at the same times), so a share of the training clips get a counterfa
 its actions, are a pure function of (seed, i), so every epoch, worker and resume sees the same clip.
 The history (cameras, LiDAR, history actions) is the logged one; only the future actions and the future
 LiDAR change. A drive whose ego box hits a building, pole, tree or car at a future keyframe is redrawn (up to
-`TRIES` draws, then the clip keeps its logged future): the LiDAR from inside an obstacle is no target. Cost: one town build when the worker's town LRU misses (0.5 s) plus F LiDAR frames (8 ms
-each), in the DataLoader workers.
+`TRIES` draws, then the clip keeps its logged future): the LiDAR from inside an obstacle is no target.
+Cost: one town build when the worker's town LRU misses (0.5 s) plus F LiDAR frames (8 ms each), in the
+DataLoader workers.
 """
 from __future__ import annotations
-
-import dataclasses
 
 import numpy as np
 from torch.utils.data import Dataset
 
 from vidar_world.clip import Clip
-from vidar_world.geometry import EGO_MOTION_HIGH, apply_action
+from vidar_world.geometry import EGO_MOTION_HIGH
 
 SPEED_FACTOR = (0.6, 1.2)
 YAW_RATE = 0.15  # rad per step, either way
@@ -46,21 +45,7 @@ def random_drive(clip: Clip, rng: np.random.Generator) -> np.ndarray:
 
 def drive_collides(town, clip: Clip, actions: np.ndarray) -> bool:
     """Does the ego box hit anything at one of the future keyframes of driving `actions` from the clip's now?"""
-    pose = np.asarray(clip.ego_poses[clip.num_history - 1], np.float64)
-    t0 = float(clip.meta["start_time"])
-    for k, a in enumerate(np.asarray(actions, np.float64)):
-        pose = apply_action(pose, a)
-        if town.collides(pose, town.frame_time(t0, clip.num_history + k)):
-            return True
-    return False
-
-
-def with_future(clip: Clip, actions: np.ndarray, points: np.ndarray, valid: np.ndarray) -> Clip:
-    """`clip` with its future actions `[F, 3]` and future LiDAR `[F, N, 3]`, `[F, N]` replaced."""
-    meta = {**clip.meta, "counterfactual": True}
-    return dataclasses.replace(clip, actions=np.concatenate([clip.history_actions, actions]).astype(np.float32),
-                               future_points=np.asarray(points, np.float32), future_valid=np.asarray(valid, bool),
-                               meta=meta).validate()
+    return any(town.collides(pose, t) for pose, t in town.drive(clip, actions))
 
 
 class CounterfactualClips(Dataset):
@@ -93,5 +78,5 @@ class CounterfactualClips(Dataset):
             acts = random_drive(clip, rng)
             if not drive_collides(town, clip, acts):
                 points, valid = town.true_future(clip, acts)
-                return with_future(clip, acts, points, valid)
+                return clip.with_future(acts, points, valid)
         return clip

@@ -226,13 +226,9 @@ class SynthTown:
         )
         return clip.validate()
 
-    def true_future(self, clip: Clip, actions) -> tuple[np.ndarray, np.ndarray]:
-        """Counterfactual truth: the LiDAR the ego would have seen driving `actions [F', 3]` from the clip's now.
-
-        Same town, same moving cars at the same times; the ego starts at frame H-1's pose and applies
-        one action per 0.5 s keyframe. Returns (points [F', N, 3] float32, own LiDAR frames; valid [F', N]).
-        With `actions = clip.future_actions` this equals `(clip.future_points, clip.future_valid)` exactly.
-        """
+    def drive(self, clip: Clip, actions) -> list[tuple[np.ndarray, float]]:
+        """The ego's `(pose [4, 4], time)` at each future keyframe of driving `actions [F', 3]` from the clip's now:
+        it starts at frame H-1's pose and applies one action per 0.5 s keyframe."""
         seed = clip.meta.get("town_seed") if isinstance(clip.meta, dict) else None
         if seed != self.seed or "start_time" not in clip.meta:
             raise ValueError(f"SynthTown(seed={self.seed}).true_future: clip comes from town_seed={seed!r}, not this town")
@@ -244,10 +240,18 @@ class SynthTown:
         H = clip.num_history
         pose = np.asarray(clip.ego_poses[H - 1], np.float64)
         t0 = float(clip.meta["start_time"])
-        pts, val = [], []
+        out = []
         for k in range(len(a)):
             pose = apply_action(pose, a[k])
-            p, v = self.render_lidar(pose, self.frame_time(t0, H + k))
-            pts.append(p)
-            val.append(v)
+            out.append((pose, self.frame_time(t0, H + k)))
+        return out
+
+    def true_future(self, clip: Clip, actions) -> tuple[np.ndarray, np.ndarray]:
+        """Counterfactual truth: the LiDAR the ego would have seen driving `actions [F', 3]` from the clip's now.
+
+        Same town, same moving cars at the same times (`drive` gives the poses). Returns (points [F', N, 3]
+        float32, own LiDAR frames; valid [F', N]). With `actions = clip.future_actions` this equals
+        `(clip.future_points, clip.future_valid)` exactly.
+        """
+        pts, val = zip(*(self.render_lidar(pose, t) for pose, t in self.drive(clip, actions)))
         return np.stack(pts), np.stack(val)
