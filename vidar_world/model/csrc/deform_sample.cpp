@@ -21,6 +21,7 @@
 
 #include <cmath>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -58,15 +59,24 @@ Dims check(const torch::Tensor& value, const torch::Tensor& shapes, const torch:
   return d;
 }
 
-// A head's D channels as one GCC / Clang vector value (kept in registers; loaded and stored with
-// memcpy, which compiles to unaligned vector moves), for the head widths the kernels specialise.
+// A head's D channels as GCC / Clang vector values (kept in registers; loaded and stored with
+// memcpy, which compiles to unaligned vector moves), in chunks of the widest vector register the
+// CPU has: one 16-float value was one register with AVX-512, but with AVX2 only (the AMD EPYC of
+// 2026-12-17) GCC split it through a stack slot and every FMA waited on a store again, which made
+// the decoder's sampling 6x slower than its taps need (perf annotate: the hot loads and stores were
+// on -0x2d0(%rbp)). Chunks of 8 floats (one ymm) there, 16 (one zmm) with AVX-512.
 typedef float row8_t __attribute__((vector_size(8 * sizeof(float))));
 typedef float row16_t __attribute__((vector_size(16 * sizeof(float))));
-typedef float row32_t __attribute__((vector_size(32 * sizeof(float))));
-template <int64_t DC> struct Row;
-template <> struct Row<8> { using type = row8_t; };
-template <> struct Row<16> { using type = row16_t; };
-template <> struct Row<32> { using type = row32_t; };
+template <int64_t DC>
+struct Chunks {
+#if defined(__AVX512F__)
+  static constexpr int64_t width = DC % 16 == 0 ? 16 : 8;
+#else
+  static constexpr int64_t width = 8;
+#endif
+  static constexpr int64_t count = DC / width;
+  using type = std::conditional_t<width == 16, row16_t, row8_t>;
+};
 
 }  // namespace
 
@@ -129,14 +139,17 @@ void forward_rows(const Dims& d, const float* V, const float* REF, const float* 
     for (int64_t m = 0; m < d.M; ++m) {
       float* __restrict o = O + (bn * d.M + m) * d.D;
       if constexpr (DC > 0) {
-        using row_t = typename Row<DC>::type;
-        row_t acc = {};
+        using ch = Chunks<DC>;
+        using vec_t = typename ch::type;
+        vec_t acc[ch::count] = {};
         for_each_tap(d, V, REF, OFF, SC, W, MK, sh, st, bn, m, [&](float wc, const float* v) {
-          row_t x;
-          std::memcpy(&x, v, sizeof(row_t));  // an unaligned vector load
-          acc += wc * x;
+          for (int64_t j = 0; j < ch::count; ++j) {
+            vec_t x;
+            std::memcpy(&x, v + j * ch::width, sizeof(vec_t));  // an unaligned vector load
+            acc[j] += wc * x;
+          }
         });
-        std::memcpy(o, &acc, sizeof(row_t));
+        for (int64_t j = 0; j < ch::count; ++j) std::memcpy(o + j * ch::width, &acc[j], sizeof(vec_t));
       } else {
         float* __restrict acc = acc_buf.data();
         for (int64_t k = 0; k < d.D; ++k) acc[k] = 0.f;
@@ -167,6 +180,38 @@ torch::Tensor deform_sample_forward(torch::Tensor value, torch::Tensor shapes, t
     }
   });
   return out;
+}
+
+// One bilinear tap of the backward: returns dot(go, v) and adds wc * go to gv, over a head's D channels
+// (in vector chunks for the specialised widths, as the forward's accumulators).
+template <int64_t DC>
+inline float dot_and_scatter(const float* __restrict go, const float* __restrict v, float* __restrict gv, float wc,
+                             int64_t D) {
+  if constexpr (DC > 0) {
+    using ch = Chunks<DC>;
+    using vec_t = typename ch::type;
+    vec_t acc = {};
+    for (int64_t j = 0; j < ch::count; ++j) {
+      vec_t g, x, y;
+      std::memcpy(&g, go + j * ch::width, sizeof(vec_t));
+      std::memcpy(&x, v + j * ch::width, sizeof(vec_t));
+      std::memcpy(&y, gv + j * ch::width, sizeof(vec_t));
+      acc += g * x;
+      y += wc * g;
+      std::memcpy(gv + j * ch::width, &y, sizeof(vec_t));
+    }
+    float s = 0.f;
+    for (int64_t k = 0; k < ch::width; ++k) s += acc[k];
+    return s;
+  } else {
+    float acc = 0.f;
+#pragma omp simd reduction(+ : acc)
+    for (int64_t k = 0; k < D; ++k) {
+      acc += go[k] * v[k];
+      gv[k] += wc * go[k];
+    }
+    return acc;
+  }
 }
 
 // The same loop order as before (threads over (b, m), so grad_value[b, :, m, :] has one writer), with the
@@ -214,16 +259,7 @@ void backward_rows(const Dims& d, const float* V, const float* REF, const float*
                 const int64_t xc = x0 + (c & 1), yc = y0 + (c >> 1);
                 tw[c] = ws[c];
                 if (xc < 0 || xc >= Wi || yc < 0 || yc >= Hi) continue;
-                const float* __restrict v = vl + (yc * Wi + xc) * MD;
-                float* __restrict gv = gvl + (yc * Wi + xc) * MD;
-                const float wc = a * ws[c];
-                float acc = 0.f;
-#pragma omp simd reduction(+ : acc)
-                for (int64_t k = 0; k < D; ++k) {
-                  acc += go[k] * v[k];
-                  gv[k] += wc * go[k];
-                }
-                dots[c] = acc;
+                dots[c] = dot_and_scatter<DC>(go, vl + (yc * Wi + xc) * MD, gvl + (yc * Wi + xc) * MD, a * ws[c], D);
               }
             }  // else far outside (or NaN): nothing sampled, every dot 0, no gradient
             const float sampled = tw[0] * dots[0] + tw[1] * dots[1] + tw[2] * dots[2] + tw[3] * dots[3];
