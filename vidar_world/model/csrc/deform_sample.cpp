@@ -68,15 +68,33 @@ Dims check(const torch::Tensor& value, const torch::Tensor& shapes, const torch:
 typedef float row8_t __attribute__((vector_size(8 * sizeof(float))));
 typedef float row16_t __attribute__((vector_size(16 * sizeof(float))));
 template <int64_t DC>
-struct Chunks {
+struct Chunks {  // DC = 0: a width known at run time only, one float at a time
 #if defined(__AVX512F__)
-  static constexpr int64_t width = DC % 16 == 0 ? 16 : 8;
+  static constexpr int64_t width = DC == 0 ? 1 : DC % 16 == 0 ? 16 : 8;
 #else
-  static constexpr int64_t width = 8;
+  static constexpr int64_t width = DC == 0 ? 1 : 8;
 #endif
   static constexpr int64_t count = DC / width;
-  using type = std::conditional_t<width == 16, row16_t, row8_t>;
+  using type = std::conditional_t<width == 16, row16_t, std::conditional_t<width == 8, row8_t, float>>;
 };
+
+template <typename T>
+inline T load(const float* p) {
+  T v;
+  std::memcpy(&v, p, sizeof(T));  // an unaligned vector load
+  return v;
+}
+template <typename T>
+inline void store(float* p, const T& v) {
+  std::memcpy(p, &v, sizeof(T));
+}
+inline float hsum(float v) { return v; }
+template <typename T>
+inline float hsum(const T& v) {
+  float s = 0.f;
+  for (size_t k = 0; k < sizeof(T) / sizeof(float); ++k) s += v[k];
+  return s;
+}
 
 }  // namespace
 
@@ -143,13 +161,9 @@ void forward_rows(const Dims& d, const float* V, const float* REF, const float* 
         using vec_t = typename ch::type;
         vec_t acc[ch::count] = {};
         for_each_tap(d, V, REF, OFF, SC, W, MK, sh, st, bn, m, [&](float wc, const float* v) {
-          for (int64_t j = 0; j < ch::count; ++j) {
-            vec_t x;
-            std::memcpy(&x, v + j * ch::width, sizeof(vec_t));  // an unaligned vector load
-            acc[j] += wc * x;
-          }
+          for (int64_t j = 0; j < ch::count; ++j) acc[j] += wc * load<vec_t>(v + j * ch::width);
         });
-        for (int64_t j = 0; j < ch::count; ++j) std::memcpy(o + j * ch::width, &acc[j], sizeof(vec_t));
+        for (int64_t j = 0; j < ch::count; ++j) store(o + j * ch::width, acc[j]);
       } else {
         float* __restrict acc = acc_buf.data();
         for (int64_t k = 0; k < d.D; ++k) acc[k] = 0.f;
@@ -182,45 +196,15 @@ torch::Tensor deform_sample_forward(torch::Tensor value, torch::Tensor shapes, t
   return out;
 }
 
-// One bilinear tap of the backward: returns dot(go, v) and adds wc * go to gv, over a head's D channels
-// (in vector chunks for the specialised widths, as the forward's accumulators).
-template <int64_t DC>
-inline float dot_and_scatter(const float* __restrict go, const float* __restrict v, float* __restrict gv, float wc,
-                             int64_t D) {
-  if constexpr (DC > 0) {
-    using ch = Chunks<DC>;
-    using vec_t = typename ch::type;
-    vec_t acc = {};
-    for (int64_t j = 0; j < ch::count; ++j) {
-      vec_t g, x, y;
-      std::memcpy(&g, go + j * ch::width, sizeof(vec_t));
-      std::memcpy(&x, v + j * ch::width, sizeof(vec_t));
-      std::memcpy(&y, gv + j * ch::width, sizeof(vec_t));
-      acc += g * x;
-      y += wc * g;
-      std::memcpy(gv + j * ch::width, &y, sizeof(vec_t));
-    }
-    float s = 0.f;
-    for (int64_t k = 0; k < ch::width; ++k) s += acc[k];
-    return s;
-  } else {
-    float acc = 0.f;
-#pragma omp simd reduction(+ : acc)
-    for (int64_t k = 0; k < D; ++k) {
-      acc += go[k] * v[k];
-      gv[k] += wc * go[k];
-    }
-    return acc;
-  }
-}
-
 // The same loop order as before (threads over (b, m), so grad_value[b, :, m, :] has one writer), with the
 // per-point bookkeeping hoisted as in for_each_tap and the same location / weight formulas.
 template <int64_t DC>
 void backward_rows(const Dims& d, const float* V, const float* REF, const float* OFF, const float* SC, const float* W,
                    const float* MK, const float* GO, const int64_t* sh, const int64_t* st, float* GV, float* GOFF,
                    float* GW, float* GREF, bool need_ref, int64_t lo, int64_t hi) {
-  const int64_t D = DC ? DC : d.D;
+  using ch = Chunks<DC>;
+  using vec_t = typename ch::type;
+  const int64_t D = DC ? DC : d.D, nc = DC ? ch::count : d.D;  // vectors per head row
   const int64_t MD = d.M * D, rep = d.P / d.R;
   for (int64_t bm = lo; bm < hi; ++bm) {
     const int64_t b = bm / d.M, m = bm % d.M;
@@ -249,24 +233,33 @@ void backward_rows(const Dims& d, const float* V, const float* REF, const float*
             const float x = (rx + OFF[ol + 2 * p] * sx + 1.f) * 0.5f * Wd - 0.5f;
             const float y = (ry + OFF[ol + 2 * p + 1] * sy + 1.f) * 0.5f * H - 0.5f;
             const float x0f = std::floor(x), y0f = std::floor(y);
-            float fx = x - x0f, fy = y - y0f;
-            float dots[4] = {0.f, 0.f, 0.f, 0.f};  // dot(go, v_c) per corner
-            float tw[4] = {0.f, 0.f, 0.f, 0.f};    // bilinear weights; 0 for a corner outside
-            if (x0f > -2.f && x0f < Wd + 1.f && y0f > -2.f && y0f < H + 1.f) {
-              const int64_t x0 = static_cast<int64_t>(x0f), y0 = static_cast<int64_t>(y0f);
-              const float ws[4] = {(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy};
-              for (int c = 0; c < 4; ++c) {
-                const int64_t xc = x0 + (c & 1), yc = y0 + (c >> 1);
-                tw[c] = ws[c];
-                if (xc < 0 || xc >= Wi || yc < 0 || yc >= Hi) continue;
-                dots[c] = dot_and_scatter<DC>(go, vl + (yc * Wi + xc) * MD, gvl + (yc * Wi + xc) * MD, a * ws[c], D);
+            const float fx = x - x0f, fy = y - y0f;
+            // prod[c] = go * v_c elementwise (summed over the chunks), corner c: 0 (x0, y0), 1 (x0+1, y0),
+            // 2 (x0, y0+1), 3 (x0+1, y0+1); zero for a corner outside. The three reductions below are
+            // linear in the dot products dot(go, v_c) = hsum(prod[c]), so they are taken on the vectors
+            // and summed across lanes once each.
+            if (!(x0f > -2.f && x0f < Wd + 1.f && y0f > -2.f && y0f < H + 1.f)) continue;  // far outside, or NaN
+            const int64_t x0 = static_cast<int64_t>(x0f), y0 = static_cast<int64_t>(y0f);
+            const float ws[4] = {(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy};
+            vec_t prod[4] = {};
+            for (int c = 0; c < 4; ++c) {
+              const int64_t xc = x0 + (c & 1), yc = y0 + (c >> 1);
+              if (xc < 0 || xc >= Wi || yc < 0 || yc >= Hi) continue;
+              const float* __restrict v = vl + (yc * Wi + xc) * MD;
+              float* __restrict gv = gvl + (yc * Wi + xc) * MD;
+              const float wc = a * ws[c];
+              for (int64_t j = 0; j < nc; ++j) {
+                const vec_t g = load<vec_t>(go + j * ch::width);
+                prod[c] += g * load<vec_t>(v + j * ch::width);
+                store(gv + j * ch::width, load<vec_t>(gv + j * ch::width) + wc * g);
               }
-            }  // else far outside (or NaN): nothing sampled, every dot 0, no gradient
-            const float sampled = tw[0] * dots[0] + tw[1] * dots[1] + tw[2] * dots[2] + tw[3] * dots[3];
+            }
+            const float sampled =
+                hsum(ws[0] * prod[0] + ws[1] * prod[1] + ws[2] * prod[2] + ws[3] * prod[3]);
+            // d pixel / d grid = W/2, H/2
+            const float dfx = hsum((1 - fy) * (prod[1] - prod[0]) + fy * (prod[3] - prod[2]));
+            const float dfy = hsum((1 - fx) * (prod[2] - prod[0]) + fx * (prod[3] - prod[1]));
             GW[wl + p] += sampled * mk;
-            // corners: 0 (x0, y0), 1 (x0+1, y0), 2 (x0, y0+1), 3 (x0+1, y0+1); d pixel / d grid = W/2, H/2
-            const float dfx = (1 - fy) * (dots[1] - dots[0]) + fy * (dots[3] - dots[2]);
-            const float dfy = (1 - fx) * (dots[2] - dots[0]) + fx * (dots[3] - dots[1]);
             const float ggx = a * dfx * 0.5f * Wd, ggy = a * dfy * 0.5f * H;
             GOFF[ol + 2 * p] += ggx * sx;
             GOFF[ol + 2 * p + 1] += ggy * sy;
