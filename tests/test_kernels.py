@@ -146,31 +146,35 @@ def _norm_inputs(seed, shape=(2, 70, 24)):
     return x, r, norm
 
 
-def test_add_layer_norm_matches_slow_loops(kernel):
-    x, r, norm = _norm_inputs(0)
+# 64 and 128: the model's widths, held in vector registers by the kernel; 24: its any-width loop
+@pytest.mark.parametrize("width", [24, 64, 128])
+def test_add_layer_norm_matches_slow_loops(kernel, width):
+    x, r, norm = _norm_inputs(0, (2, 70, width))
     with torch.no_grad():
         out = fused.add_layer_norm(x, r, norm)
     torch.testing.assert_close(out.double(), slow_add_layer_norm(x, r, norm.weight, norm.bias, norm.eps),
                                atol=2e-5, rtol=2e-5)
 
 
-def test_add_layer_norm_gradients_match_pytorch(kernel):
-    x, r, norm = _norm_inputs(1, (3, 130, 16))  # more rows than one block of the kernel's partial sums
+@pytest.mark.parametrize("width", [16, 64, 128])
+def test_add_layer_norm_gradients_match_pytorch(kernel, width):
+    x, r, norm = _norm_inputs(1, (3, 130, width))  # more rows than one block of the kernel's partial sums
     leaves = [x.requires_grad_(), r.requires_grad_(), norm.weight, norm.bias]
     out = fused.add_layer_norm(x, r, norm)
     go = torch.randn_like(out)
     got = torch.autograd.grad(out, leaves, go)
     ref = [t.detach().double().requires_grad_() for t in leaves]
-    want = torch.autograd.grad(torch.nn.functional.layer_norm(ref[0] + ref[1], (16,), ref[2], ref[3], norm.eps),
+    want = torch.autograd.grad(torch.nn.functional.layer_norm(ref[0] + ref[1], (width,), ref[2], ref[3], norm.eps),
                                ref, go.double())
     for name, a, b in zip(("x", "r", "weight", "bias"), got, want):
         torch.testing.assert_close(a.double(), b, atol=1e-4, rtol=1e-4, msg=name)
 
 
-def test_add_layer_norm_gradients_do_not_depend_on_threads(kernel):
-    x, r, norm = _norm_inputs(2, (4, 300, 32))
+@pytest.mark.parametrize("width", [32, 64])
+def test_add_layer_norm_gradients_do_not_depend_on_threads(kernel, width):
+    x, r, norm = _norm_inputs(2, (4, 300, width))
     x.requires_grad_()
-    go = torch.randn(4, 300, 32, generator=torch.Generator().manual_seed(3))
+    go = torch.randn(4, 300, width, generator=torch.Generator().manual_seed(3))
     before = torch.get_num_threads()
     grads = []
     try:

@@ -21,8 +21,9 @@
 
 #include <cmath>
 #include <cstring>
-#include <type_traits>
 #include <vector>
+
+#include "simd.h"
 
 namespace {
 
@@ -57,43 +58,6 @@ Dims check(const torch::Tensor& value, const torch::Tensor& shapes, const torch:
                 "deform_sample: mask must be a contiguous float32 [B, N, L, R]");
   }
   return d;
-}
-
-// A head's D channels as GCC / Clang vector values (kept in registers; loaded and stored with
-// memcpy, which compiles to unaligned vector moves), in chunks of the widest vector register the
-// CPU has: one 16-float value was one register with AVX-512, but with AVX2 only (the AMD EPYC of
-// 2026-12-17) GCC split it through a stack slot and every FMA waited on a store again, which made
-// the decoder's sampling 6x slower than its taps need (perf annotate: the hot loads and stores were
-// on -0x2d0(%rbp)). Chunks of 8 floats (one ymm) there, 16 (one zmm) with AVX-512.
-typedef float row8_t __attribute__((vector_size(8 * sizeof(float))));
-typedef float row16_t __attribute__((vector_size(16 * sizeof(float))));
-template <int64_t DC>
-struct Chunks {  // DC = 0: a width known at run time only, one float at a time
-#if defined(__AVX512F__)
-  static constexpr int64_t width = DC == 0 ? 1 : DC % 16 == 0 ? 16 : 8;
-#else
-  static constexpr int64_t width = DC == 0 ? 1 : 8;
-#endif
-  static constexpr int64_t count = DC / width;
-  using type = std::conditional_t<width == 16, row16_t, std::conditional_t<width == 8, row8_t, float>>;
-};
-
-template <typename T>
-inline T load(const float* p) {
-  T v;
-  std::memcpy(&v, p, sizeof(T));  // an unaligned vector load
-  return v;
-}
-template <typename T>
-inline void store(float* p, const T& v) {
-  std::memcpy(p, &v, sizeof(T));
-}
-inline float hsum(float v) { return v; }
-template <typename T>
-inline float hsum(const T& v) {
-  float s = 0.f;
-  for (size_t k = 0; k < sizeof(T) / sizeof(float); ++k) s += v[k];
-  return s;
 }
 
 }  // namespace
@@ -157,13 +121,13 @@ void forward_rows(const Dims& d, const float* V, const float* REF, const float* 
     for (int64_t m = 0; m < d.M; ++m) {
       float* __restrict o = O + (bn * d.M + m) * d.D;
       if constexpr (DC > 0) {
-        using ch = Chunks<DC>;
+        using ch = simd::Chunks<DC>;
         using vec_t = typename ch::type;
         vec_t acc[ch::count] = {};
         for_each_tap(d, V, REF, OFF, SC, W, MK, sh, st, bn, m, [&](float wc, const float* v) {
-          for (int64_t j = 0; j < ch::count; ++j) acc[j] += wc * load<vec_t>(v + j * ch::width);
+          for (int64_t j = 0; j < ch::count; ++j) acc[j] += wc * simd::load<vec_t>(v + j * ch::width);
         });
-        for (int64_t j = 0; j < ch::count; ++j) store(o + j * ch::width, acc[j]);
+        for (int64_t j = 0; j < ch::count; ++j) simd::store(o + j * ch::width, acc[j]);
       } else {
         float* __restrict acc = acc_buf.data();
         for (int64_t k = 0; k < d.D; ++k) acc[k] = 0.f;
@@ -202,7 +166,7 @@ template <int64_t DC>
 void backward_rows(const Dims& d, const float* V, const float* REF, const float* OFF, const float* SC, const float* W,
                    const float* MK, const float* GO, const int64_t* sh, const int64_t* st, float* GV, float* GOFF,
                    float* GW, float* GREF, bool need_ref, int64_t lo, int64_t hi) {
-  using ch = Chunks<DC>;
+  using ch = simd::Chunks<DC>;
   using vec_t = typename ch::type;
   const int64_t D = DC ? DC : d.D, nc = DC ? ch::count : d.D;  // vectors per head row
   const int64_t MD = d.M * D, rep = d.P / d.R;
@@ -249,16 +213,16 @@ void backward_rows(const Dims& d, const float* V, const float* REF, const float*
               float* __restrict gv = gvl + (yc * Wi + xc) * MD;
               const float wc = a * ws[c];
               for (int64_t j = 0; j < nc; ++j) {
-                const vec_t g = load<vec_t>(go + j * ch::width);
-                prod[c] += g * load<vec_t>(v + j * ch::width);
-                store(gv + j * ch::width, load<vec_t>(gv + j * ch::width) + wc * g);
+                const vec_t g = simd::load<vec_t>(go + j * ch::width);
+                prod[c] += g * simd::load<vec_t>(v + j * ch::width);
+                simd::store(gv + j * ch::width, simd::load<vec_t>(gv + j * ch::width) + wc * g);
               }
             }
             const float sampled =
-                hsum(ws[0] * prod[0] + ws[1] * prod[1] + ws[2] * prod[2] + ws[3] * prod[3]);
+                simd::hsum(ws[0] * prod[0] + ws[1] * prod[1] + ws[2] * prod[2] + ws[3] * prod[3]);
             // d pixel / d grid = W/2, H/2
-            const float dfx = hsum((1 - fy) * (prod[1] - prod[0]) + fy * (prod[3] - prod[2]));
-            const float dfy = hsum((1 - fx) * (prod[2] - prod[0]) + fx * (prod[3] - prod[1]));
+            const float dfx = simd::hsum((1 - fy) * (prod[1] - prod[0]) + fy * (prod[3] - prod[2]));
+            const float dfy = simd::hsum((1 - fx) * (prod[2] - prod[0]) + fx * (prod[3] - prod[1]));
             GW[wl + p] += sampled * mk;
             const float ggx = a * dfx * 0.5f * Wd, ggy = a * dfy * 0.5f * H;
             GOFF[ol + 2 * p] += ggx * sx;
