@@ -37,7 +37,9 @@ std::vector<torch::Tensor> ray_argmax(torch::Tensor logits, torch::Tensor start,
   int64_t* IO = idx.data_ptr<int64_t>();
   float *BO = best.data_ptr<float>(), *OO = offset.data_ptr<float>();
   const float hi[3] = {static_cast<float>(H - 1), static_cast<float>(W - 1), static_cast<float>(Z - 1)};
+  const int64_t max_count = N > 0 ? count.max().item<int64_t>() : 0;
   at::parallel_for(0, B * N, 256, [&](int64_t lo, int64_t hi_) {
+    std::vector<float> vals(window > 0 ? max_count : 0);
     for (int64_t bn = lo; bn < hi_; ++bn) {
       const int64_t b = bn / N, n = bn % N;
       const float* vol = L + b * Z * H * W;
@@ -57,10 +59,13 @@ std::vector<torch::Tensor> ray_argmax(torch::Tensor logits, torch::Tensor start,
                f[2] * ((1 - f[0]) * ((1 - f[1]) * at(i0[0], i0[1], i1[2]) + f[1] * at(i0[0], i1[1], i1[2])) +
                        f[0] * ((1 - f[1]) * at(i1[0], i0[1], i1[2]) + f[1] * at(i1[0], i1[1], i1[2])));
       };
+      // The values are kept (a ray has tens of waypoints) so that the window below reads them back
+      // instead of recomputing five trilinear reads per ray (a quarter of the read-out's time).
       float bv = -std::numeric_limits<float>::infinity();
       int64_t bi = 0;
       for (int64_t m = 0; m < CN[n]; ++m) {
         const float v = value(m);
+        if (window > 0) vals[m] = v;
         if (v > bv) {
           bv = v;
           bi = m;
@@ -71,7 +76,7 @@ std::vector<torch::Tensor> ray_argmax(torch::Tensor logits, torch::Tensor start,
       if (window > 0 && CN[n] > 0) {
         float num = 0.f, den = 0.f;
         for (int64_t k = std::max<int64_t>(0, bi - window); k <= std::min(CN[n] - 1, bi + window); ++k) {
-          const float e = std::exp(value(k) - bv);
+          const float e = std::exp(vals[k] - bv);
           num += e * static_cast<float>(k - bi);
           den += e;
         }
