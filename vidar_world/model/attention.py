@@ -128,7 +128,9 @@ class DeformableAttention(nn.Module):
 class FFN(nn.Module):
     def __init__(self, dim: int, ratio: int):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(dim, dim * ratio), nn.ReLU(inplace=True), nn.Linear(dim * ratio, dim))
+        # Not ReLU(inplace=True): on the Linear's output (a view of its 2-D matmul) an in-place op makes
+        # autograd's backward zero-fill and copy the whole hidden gradient (CopySlices), ~4 % of a training step.
+        self.net = nn.Sequential(nn.Linear(dim, dim * ratio), nn.ReLU(), nn.Linear(dim * ratio, dim))
 
     def forward(self, x):
         return self.net(x)
