@@ -2,6 +2,7 @@
 
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_env.py [--sizes 1 8 64] [--model shipped|cpu|tiny]
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_env.py --sizes 1 8 32 --baseline   # fused vs plain PyTorch
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_env.py --sizes 1 8 32 --cpu 0      # pinned to one core
 
 `--baseline` adds, for every N, a row with the project's fused CPU kernels switched off
 (`VIDAR_FUSED=0`: `grid_sample` attention, sparse-matrix latent rendering and read-out),
@@ -143,8 +144,15 @@ def main(argv=None) -> int:
     p.add_argument("--azimuths", type=int, default=None)
     p.add_argument("--device", default="cpu")
     p.add_argument("--baseline", action="store_true", help="also time each N with the fused kernels off (VIDAR_FUSED=0)")
+    p.add_argument("--cpu", type=int, default=None,
+                   help="pin the process to this CPU (Linux): a lone thread the scheduler moves between cores loses "
+                        "the activations in the core's L2 at each move (docs/performance.md)")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file (docs/results/bench_env.json)")
     args = p.parse_args(argv)
+    if args.cpu is not None:
+        if not hasattr(os, "sched_setaffinity"):
+            p.error("--cpu needs os.sched_setaffinity (Linux)")
+        os.sched_setaffinity(0, {args.cpu})
 
     import vidar_world  # noqa: F401
     from vidar_world.envs.core import default_world_config
@@ -162,7 +170,8 @@ def main(argv=None) -> int:
 
     setup = (f"model = {label}; grid {model.config.grid.bev_size}^2 x {model.config.grid.z_bins}, "
              f"{rays} rays ({wc.lidar.beams} x {wc.lidar.azimuths}); torch threads {torch.get_num_threads()}, "
-             f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, device {args.device}; CPU {cpu_description()}")
+             f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, device {args.device}; CPU {cpu_description()}"
+             + (f", pinned to CPU {args.cpu}" if args.cpu is not None else ""))
     print(f"# bench_env: {setup}")
     rows = []
     for n in args.sizes:

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from mbrl_rollouts import load_calibration, load_model, world_config_for  # noqa: E402
+from mbrl_rollouts import load_calibration, load_model, town_kwargs, world_config_for  # noqa: E402
 
 SPEEDS = (2.5, 5.0, 7.5)  # m per 0.5 s
 SWEEP = tuple(round(0.05 * i, 2) for i in range(2, 19))  # 0.1 ... 0.9
@@ -85,6 +85,9 @@ def main(argv=None) -> int:
     ap.add_argument("--calibration", default=None, help="default: the JSON beside the checkpoint")
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0, help="episode i uses env seed seed + i (as mbrl_rollouts)")
+    ap.add_argument("--town-seeds", default=None,
+                    help="comma list of SynthTown seeds (default: the envs' default towns, the first of the validation "
+                         "split; the test split's are 2000000,2000001,2000002,2000003)")
     ap.add_argument("--threshold", type=float, default=None, help="default: the checkpoint's collision_threshold")
     ap.add_argument("--out", default="out/collision_agreement")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
@@ -105,10 +108,12 @@ def main(argv=None) -> int:
     flag_threshold = resolve_collision_threshold(model, args.threshold)
     prob_threshold = 0.5 if args.threshold is None else args.threshold
     cal = load_calibration(args)
-    env = SynthTownEnv(world_config=world_config_for(args.checkpoint, model), action_mode="ego_motion", horizon=STEPS)
+    env = SynthTownEnv(world_config=world_config_for(args.checkpoint, model), action_mode="ego_motion", horizon=STEPS,
+                       **town_kwargs(args))
     per = [episode_branches(model, cal, env, args.seed + i) for i in tqdm(range(args.episodes), desc="episodes")]
     true = np.concatenate([e["true"] for e in per])
-    lines = [f"Predicted vs true collisions: {args.episodes} episode starts (env seeds {args.seed}..{args.seed + args.episodes - 1}) "
+    lines = [f"Predicted vs true collisions: {args.episodes} episode starts (env seeds {args.seed}..{args.seed + args.episodes - 1}, "
+             f"towns {list(env.unwrapped.core.town_seeds)}) "
              f"x {len(fan())} constant ego-motions over {STEPS * 0.5:.0f} s ({int(true.sum())} of {len(true)} branches truly collide); "
              f"checkpoint `{args.checkpoint}`, a branch predicted to collide when its crash probability > {prob_threshold:g} "
              f"(calibrated rules) or its env score > {flag_threshold:g} (env flag: "
@@ -134,7 +139,8 @@ def main(argv=None) -> int:
     best = balanced_threshold(results["env flag"]["sweep"])
     lines += ["", f"Env flag, the threshold with the highest min(precision, recall) on these starts: {best:g}."]
     lines += ["", f"{time.perf_counter() - t0:.0f} s, {args.threads} torch thread(s). Command: "
-              f"`python examples/collision_agreement.py --checkpoint {args.checkpoint} --episodes {args.episodes} --seed {args.seed}`."]
+              f"`python examples/collision_agreement.py --checkpoint {args.checkpoint} --episodes {args.episodes} --seed {args.seed}"
+              f"{' --town-seeds ' + args.town_seeds if args.town_seeds else ''}`."]
     md = "\n".join(lines) + "\n"
     print(md)
     out = Path(args.out)

@@ -144,8 +144,9 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     rows = json.loads((tmp_path / "mbrl" / "mbrl_results.json").read_text())["results"]
     assert all((r["cause"] is None) == (not r["collision"]) for rs in rows.values() for r in rs)
     rc = _example("collision_agreement").main(["--checkpoint", "random-tiny", "--calibration", str(cal_path), "--episodes", "1",
-                                               "--threads", "1", "--out", str(tmp_path / "agree")])
+                                               "--town-seeds", "3", "--threads", "1", "--out", str(tmp_path / "agree")])
     assert rc == 0
+    assert "towns [3])" in (tmp_path / "agree" / "collision_agreement.md").read_text()  # the starts' towns are named
     res = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["results"]
     assert set(res) == {"calibrated (max)", "calibrated (union)", "env flag"}
     assert all(r["true"] == res["env flag"]["true"] for r in res.values())  # one truth for every rule
