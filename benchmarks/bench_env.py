@@ -149,9 +149,11 @@ def main(argv=None) -> int:
                         "the activations in the core's L2 at each move (docs/performance.md)")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file (docs/results/bench_env.json)")
     args = p.parse_args(argv)
-    if args.cpu is not None:
+    if args.cpu is not None:  # before any torch work starts threads (torch itself is imported above)
         if not hasattr(os, "sched_setaffinity"):
             p.error("--cpu needs os.sched_setaffinity (Linux)")
+        if args.cpu not in os.sched_getaffinity(0):
+            p.error(f"--cpu {args.cpu}: not one of this process's CPUs {sorted(os.sched_getaffinity(0))}")
         os.sched_setaffinity(0, {args.cpu})
 
     import vidar_world  # noqa: F401

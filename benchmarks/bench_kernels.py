@@ -12,7 +12,8 @@ ran up to 1.8x slower on the ops whose working set sits in L2 (the read-out, the
 best over the rounds, and over 7 repeats within each, of its mean CPU ms per call. Shapes are the `cpu`
 preset's: a 64 x 64 BEV of 64 channels (4 heads of 16), decoder attention with 2 points around one
 reference, the env's LiDAR (32 x 512 rays) on a 64 x 64 x 16 volume; batch 1 is the env's, batch 2
-training's.
+training's. The decoder step loads each checkout's own shipped checkpoint: compare commits that ship the
+same model (55618d8 and later ship v7).
 """
 from __future__ import annotations
 
@@ -102,7 +103,7 @@ print(json.dumps(out))
 def run(root: str, fused: bool, cpu: int = -1) -> dict:
     env = dict(os.environ, OMP_NUM_THREADS="1", VIDAR_FUSED="1" if fused else "0")
     out = subprocess.run([sys.executable, "-c", CHILD, root, str(cpu)], capture_output=True, text=True, env=env)
-    if out.returncode != 0:
+    if out.returncode != 0 or not out.stdout.strip():
         raise RuntimeError(f"bench_kernels child ({root}, fused={fused}) failed:\n{out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -125,12 +126,20 @@ def main(argv=None) -> int:
                          "thread between the cores, and each move loses the activations in the core's L2")
     ap.add_argument("--json", default=None, help="also write the times to this JSON file")
     args = ap.parse_args(argv)
+    if args.rounds < 1:
+        ap.error("--rounds must be >= 1")
     if args.cpu >= 0 and not hasattr(os, "sched_setaffinity"):
         ap.error("--cpu needs os.sched_setaffinity (Linux); pass --cpu -1")
+    if args.cpu >= 0 and args.cpu not in os.sched_getaffinity(0):
+        ap.error(f"--cpu {args.cpu}: not one of this process's CPUs {sorted(os.sched_getaffinity(0))}")
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     with tempfile.TemporaryDirectory() as tmp:
         variants = {}
         if args.commit:
+            rev = subprocess.run(["git", "-C", here, "rev-parse", "--short", args.commit], capture_output=True, text=True)
+            if rev.returncode != 0:
+                ap.error(f"--commit {args.commit}: {rev.stderr.strip()}")
+            args.commit = rev.stdout.strip()  # the label and the JSON name the commit, not a moving ref
             old = os.path.join(tmp, "old")
             subprocess.run(["git", "-C", here, "worktree", "add", "--detach", old, args.commit], check=True,
                            capture_output=True)
@@ -147,6 +156,7 @@ def main(argv=None) -> int:
         finally:
             if args.commit:
                 subprocess.run(["git", "-C", here, "worktree", "remove", "--force", old], capture_output=True)
+                subprocess.run(["git", "-C", here, "worktree", "prune"], capture_output=True)
     import torch
 
     from vidar_world.precision import cpu_info

@@ -13,9 +13,10 @@ exceeds 0.5 (or `--threshold`), under three rules:
   (`ModelConfig.collision_threshold`, the default of `--threshold`).
 A second table sweeps the threshold (precision / recall of each rule at 0.1 ... 0.9), and the
 last line names the env flag's threshold with the highest min(precision, recall) on these starts:
-choose it on validation starts (`--seed 1000 --episodes 48`), ship it with
+choose it on validation starts (`--seed 1000 --episodes 48`: other clips of the envs' default towns, the
+first four of the validation split), ship it with
 `python -m vidar_world.checkpoints export SRC DST --readout collision_threshold=X`, and read it on
-the test starts (`--seed 0`).
+starts of the test split's towns (`--seed 0 --town-seeds 2000000,2000001,2000002,2000003`).
 
     python examples/collision_agreement.py --episodes 16
 """
@@ -86,8 +87,8 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0, help="episode i uses env seed seed + i (as mbrl_rollouts)")
     ap.add_argument("--town-seeds", default=None,
-                    help="comma list of SynthTown seeds (default: the envs' default towns, the first of the validation "
-                         "split; the test split's are 2000000,2000001,2000002,2000003)")
+                    help="comma list of SynthTown seeds (default: the envs' default towns, the first four of the "
+                         "validation split; the test split's are 2000000,2000001,2000002,2000003)")
     ap.add_argument("--threshold", type=float, default=None, help="default: the checkpoint's collision_threshold")
     ap.add_argument("--out", default="out/collision_agreement")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))

@@ -83,7 +83,13 @@ def test_deform_sample_matches_slow_loops(kernel, case):
     torch.testing.assert_close(out.double(), slow_deform(value, shapes, ref, off, w, mask), atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("case", [dict(), dict(shapes=((3, 4),) * 3, R=2, P=4, Lo=1, Lw=1, mask=True)])
+@pytest.mark.parametrize("case", [
+    dict(),                                           # any head width (the kernel's one-float-at-a-time path)
+    dict(D=16, shapes=((4, 4),), P=3),                # the templated widths: 16 is the presets' head
+    dict(D=8, mask=True, R=2, P=4),
+    dict(D=32, shapes=((5, 3),), Lo=1, Lw=1),
+    dict(shapes=((3, 4),) * 3, R=2, P=4, Lo=1, Lw=1, mask=True),  # spatial cross-attention's layout
+])
 def test_deform_sample_gradients_match_the_pytorch_path(kernel, case):
     value, shapes, ref, off, w, mask = _deform_inputs(1, **case)
     leaves = [t.requires_grad_() for t in (value, ref, off, w)]
@@ -249,12 +255,34 @@ def test_ray_argmax_kernel_equals_the_sparse_read_out(kernel):
     assert torch.allclose(depth[valid & a[2]].float(), a[1][valid & a[2]], atol=1e-4)
 
 
+def test_ray_argmax_kernel_short_rays_and_clipped_windows(kernel):
+    """Rays of 0, 1, 2 and 6 waypoints along the x axis of a 1 x 1 x 8 volume, window 2: a ray without
+    waypoints reads index 0, -inf and offset 0; the others the argmax of their own prefix and the softmax
+    offset over the window clipped to that prefix (a slow loop over the same values)."""
+    vals = torch.tensor([0.5, 2.0, 1.0, 3.0, 2.5, -1.0, 0.0, 0.0])
+    logits = vals.view(1, 1, 1, 8).contiguous()  # [B, Z, H, W]: the column axis holds the values
+    count = torch.tensor([0, 1, 2, 6])
+    start = torch.zeros(4, 3)
+    delta = torch.tensor([[0.0, 1.0, 0.0]]).repeat(4, 1)  # one column per waypoint
+    idx, best, off = kernel.ray_argmax(logits, start, delta, count, 2)
+    assert idx[0, 0] == 0 and best[0, 0] == float("-inf") and off[0, 0] == 0
+    for n, c in enumerate(count.tolist()[1:], start=1):
+        v = vals[:c]
+        i = int(v.argmax())
+        ks = range(max(0, i - 2), min(c - 1, i + 2) + 1)
+        e = [math.exp(float(v[k] - v[i])) for k in ks]
+        want = sum(w * (k - i) for w, k in zip(e, ks)) / sum(e)
+        assert idx[0, n] == i and best[0, n] == v[i]
+        assert off[0, n].item() == pytest.approx(want, abs=1e-6)
+
+
 def test_soft_argmax_window_kernel_equals_sparse_and_a_hand_computed_offset(kernel):
     grid = ForecastGrid(bev_size=16, z_bins=4)
     g = torch.Generator().manual_seed(1)
     d = torch.randn(200, 3, generator=g, dtype=torch.float64)
     d[:, 2] = d[:, 2].abs() * -0.3
     ro = RigReadout(d.numpy(), grid, window=2)
+    assert ro.kernel_ok
     logits = torch.randn(2, 4, 16, 16, generator=g) * 3
     a = ro(logits)
     ro.kernel_ok = False

@@ -90,18 +90,33 @@ void backward_blocks(const float* X, const float* R, const float* G, const float
     for (int64_t i = blk * kBlock; i < std::min(rows, (blk + 1) * kBlock); ++i) {
       const float *a = X + i * C, *b = R + i * C, *gy = DY + i * C;
       const float mu = MU[i], rs = RS[i];
-      vec_t mg = {}, mgx = {};
-      for (int64_t j = 0; j < nv; ++j) {
-        const vec_t dy = simd::load<vec_t>(gy + j * w);
-        const vec_t xh = (simd::load<vec_t>(a + j * w) + simd::load<vec_t>(b + j * w) - mu) * rs;
-        const vec_t g = dy * simd::load<vec_t>(G + j * w);
-        simd::store(xhat.data() + j * w, xh);
-        mg += g;
-        mgx += g * xh;
-        simd::store(pgb + j * w, simd::load<vec_t>(pgb + j * w) + dy * xh);
-        simd::store(pbb + j * w, simd::load<vec_t>(pbb + j * w) + dy);
+      float m1, m2;
+      if constexpr (CC > 0) {
+        vec_t mg = {}, mgx = {};
+        for (int64_t j = 0; j < nv; ++j) {
+          const vec_t dy = simd::load<vec_t>(gy + j * w);
+          const vec_t xh = (simd::load<vec_t>(a + j * w) + simd::load<vec_t>(b + j * w) - mu) * rs;
+          const vec_t g = dy * simd::load<vec_t>(G + j * w);
+          simd::store(xhat.data() + j * w, xh);
+          mg += g;
+          mgx += g * xh;
+          simd::store(pgb + j * w, simd::load<vec_t>(pgb + j * w) + dy * xh);
+          simd::store(pbb + j * w, simd::load<vec_t>(pbb + j * w) + dy);
+        }
+        m1 = simd::hsum(mg) / C, m2 = simd::hsum(mgx) / C;
+      } else {  // any width: one float at a time, vectorised by the compiler
+        float mg = 0.f, mgx = 0.f;
+#pragma omp simd reduction(+ : mg, mgx)
+        for (int64_t k = 0; k < C; ++k) {
+          const float xh = (a[k] + b[k] - mu) * rs, g = gy[k] * G[k];
+          xhat[k] = xh;
+          mg += g;
+          mgx += g * xh;
+          pgb[k] += gy[k] * xh;
+          pbb[k] += gy[k];
+        }
+        m1 = mg / C, m2 = mgx / C;
       }
-      const float m1 = simd::hsum(mg) / C, m2 = simd::hsum(mgx) / C;
       float* __restrict o = DS + i * C;
       for (int64_t j = 0; j < nv; ++j) {
         const vec_t g = simd::load<vec_t>(gy + j * w) * simd::load<vec_t>(G + j * w);

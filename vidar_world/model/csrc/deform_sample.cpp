@@ -111,8 +111,9 @@ inline void for_each_tap(const Dims& d, const float* V, const float* REF, const 
 }
 
 // One (b, n, m) output row per call; D a template constant for the common head widths, so that
-// the row's accumulator is a vector value the compiler keeps in registers (as an array it lived
-// on the stack and every FMA waited on a store); 0 = any width.
+// the row's accumulator is a few register-wide vectors the compiler keeps in registers (simd.h:
+// as scalars, or as one vector wider than the registers, it lived on the stack and every FMA
+// waited on a store); 0 = any width.
 template <int64_t DC>
 void forward_rows(const Dims& d, const float* V, const float* REF, const float* OFF, const float* SC, const float* W,
                   const float* MK, const int64_t* sh, const int64_t* st, float* O, int64_t lo, int64_t hi) {
@@ -198,13 +199,13 @@ void backward_rows(const Dims& d, const float* V, const float* REF, const float*
             const float y = (ry + OFF[ol + 2 * p + 1] * sy + 1.f) * 0.5f * H - 0.5f;
             const float x0f = std::floor(x), y0f = std::floor(y);
             const float fx = x - x0f, fy = y - y0f;
+            if (!(x0f > -2.f && x0f < Wd + 1.f && y0f > -2.f && y0f < H + 1.f)) continue;  // far outside, or NaN
+            const int64_t x0 = static_cast<int64_t>(x0f), y0 = static_cast<int64_t>(y0f);
+            const float ws[4] = {(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy};
             // prod[c] = go * v_c elementwise (summed over the chunks), corner c: 0 (x0, y0), 1 (x0+1, y0),
             // 2 (x0, y0+1), 3 (x0+1, y0+1); zero for a corner outside. The three reductions below are
             // linear in the dot products dot(go, v_c) = hsum(prod[c]), so they are taken on the vectors
             // and summed across lanes once each.
-            if (!(x0f > -2.f && x0f < Wd + 1.f && y0f > -2.f && y0f < H + 1.f)) continue;  // far outside, or NaN
-            const int64_t x0 = static_cast<int64_t>(x0f), y0 = static_cast<int64_t>(y0f);
-            const float ws[4] = {(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy};
             vec_t prod[4] = {};
             for (int c = 0; c < 4; ++c) {
               const int64_t xc = x0 + (c & 1), yc = y0 + (c >> 1);
@@ -212,10 +213,20 @@ void backward_rows(const Dims& d, const float* V, const float* REF, const float*
               const float* __restrict v = vl + (yc * Wi + xc) * MD;
               float* __restrict gv = gvl + (yc * Wi + xc) * MD;
               const float wc = a * ws[c];
-              for (int64_t j = 0; j < nc; ++j) {
-                const vec_t g = simd::load<vec_t>(go + j * ch::width);
-                prod[c] += g * simd::load<vec_t>(v + j * ch::width);
-                simd::store(gv + j * ch::width, simd::load<vec_t>(gv + j * ch::width) + wc * g);
+              if constexpr (DC > 0) {
+                for (int64_t j = 0; j < nc; ++j) {
+                  const vec_t g = simd::load<vec_t>(go + j * ch::width);
+                  prod[c] += g * simd::load<vec_t>(v + j * ch::width);
+                  simd::store(gv + j * ch::width, simd::load<vec_t>(gv + j * ch::width) + wc * g);
+                }
+              } else {  // any width: one float at a time, vectorised by the compiler
+                float acc = 0.f;
+#pragma omp simd reduction(+ : acc)
+                for (int64_t k = 0; k < D; ++k) {
+                  acc += go[k] * v[k];
+                  gv[k] += wc * go[k];
+                }
+                prod[c] = acc;
               }
             }
             const float sampled =

@@ -25,8 +25,9 @@ std::vector<torch::Tensor> ray_argmax(torch::Tensor logits, torch::Tensor start,
               "ray_argmax: start must be a contiguous float32 [N, 3]");
   TORCH_CHECK(delta.sizes() == start.sizes() && delta.scalar_type() == torch::kFloat && delta.is_contiguous(),
               "ray_argmax: delta must be like start");
-  TORCH_CHECK(count.dim() == 1 && count.size(0) == start.size(0) && count.scalar_type() == torch::kLong,
-              "ray_argmax: count must be int64 [N]");
+  TORCH_CHECK(count.dim() == 1 && count.size(0) == start.size(0) && count.scalar_type() == torch::kLong &&
+                  count.is_contiguous(),
+              "ray_argmax: count must be a contiguous int64 [N]");
   TORCH_CHECK(window >= 0, "ray_argmax: window must be >= 0");
   const int64_t B = logits.size(0), Z = logits.size(1), H = logits.size(2), W = logits.size(3), N = start.size(0);
   auto idx = torch::zeros({B, N}, logits.options().dtype(torch::kLong));
@@ -37,9 +38,10 @@ std::vector<torch::Tensor> ray_argmax(torch::Tensor logits, torch::Tensor start,
   int64_t* IO = idx.data_ptr<int64_t>();
   float *BO = best.data_ptr<float>(), *OO = offset.data_ptr<float>();
   const float hi[3] = {static_cast<float>(H - 1), static_cast<float>(W - 1), static_cast<float>(Z - 1)};
-  const int64_t max_count = N > 0 ? count.max().item<int64_t>() : 0;
+  // the window's read-back buffer: as long as the longest ray (a count below 0 reads as no waypoints)
+  const int64_t max_count = window > 0 && N > 0 ? std::max<int64_t>(0, count.max().item<int64_t>()) : 0;
   at::parallel_for(0, B * N, 256, [&](int64_t lo, int64_t hi_) {
-    std::vector<float> vals(window > 0 ? max_count : 0);
+    std::vector<float> vals(max_count);
     for (int64_t bn = lo; bn < hi_; ++bn) {
       const int64_t b = bn / N, n = bn % N;
       const float* vol = L + b * Z * H * W;
