@@ -150,6 +150,10 @@ def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels
     ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_amd"),
     ("bench_model", lambda m, d: m.markdown(d["phases"], d["rows"]), "bench_model_amd"),
     ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_decoder_depth_amd"),
+    ("bench_train_vs_commit", lambda m, d: m.table(d["times"], d["rounds"] * d["steps"]), "bench_train_amd_simd"),
+    ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_amd_simd"),
+    ("bench_model", lambda m, d: m.markdown(d["phases"], d["rows"]), "bench_model_amd_simd"),
+    ("bench_kernels", lambda m, d: m.table(d["times"]), "bench_kernels_amd"),
 ])
 def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, render, result):
     """docs/performance.md's timing tables are the benchmarks' own tables over docs/results/bench_*.json."""
@@ -194,6 +198,9 @@ def test_readme_summary_rows_restate_their_result_files():
     v1, auto = next(iter(mean.values())), list(mean.values())[-1]
     assert (f"{v1:.2f} s (v1 code) -> {auto:.2f} s (fused CPU kernels + bf16), {v1 / auto:.2f}x"
             in _readme_row("| Training step"))
+    amd = json.loads((ROOT / "docs" / "results" / "bench_train_amd_simd.json").read_text())["times"]
+    v1_amd, fp32_amd = (sum(amd[k]) / len(amd[k]) for k in ("1226a5c (fp32)", "this checkout, fp32"))
+    assert (f"{v1_amd:.2f} s -> {fp32_amd:.2f} s in fp32, {v1_amd / fp32_amd:.2f}x" in _readme_row("| Training step"))
     env = {(name, n): r for name, n, r in json.loads((ROOT / "docs" / "results" / "bench_env.json").read_text())["rows"]}
     im = [env[("ViDAR-Imagine-v0", n)]["steps_per_s"] for n in (1, 8, 32)]
     st = env[("SynthTown-v0 (ray casts)", 1)]
@@ -226,6 +233,12 @@ def test_readme_summary_rows_restate_their_result_files():
     fast_ratio = (depth["ViDAR-Imagine-v0 (fast, 1 decoder layer)"]["ms_per_vec_step"]
                   / depth["SynthTown-v0 (ray casts)"]["ms_per_vec_step"])
     assert f"where the fast checkpoint's step costs {fast_ratio:.1f}x" in _readme_row("| Imagined env steps")
+    for name, lead in (("bench_env_amd_simd", "on the AMD EPYC "), ("bench_env_amd_simd_run1", "; ")):
+        amd = {(n, k): r for n, k, r in json.loads((res / f"{name}.json").read_text())["rows"]}
+        im, st = amd[("ViDAR-Imagine-v0", 1)]["ms_per_vec_step"], amd[("SynthTown-v0 (ray casts)", 1)]["ms_per_vec_step"]
+        assert f"{lead}{im / st:.1f}x" in _readme_row("| Imagined env steps"), name
+        if name == "bench_env_amd_simd":
+            assert f"({im:.1f} against {st:.1f} ms a step" in _readme_row("| Imagined env steps")
 
 
 def test_readme_counterfactual_and_world_rows_restate_their_result_files():
