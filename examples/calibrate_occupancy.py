@@ -1,8 +1,9 @@
 """Fit and measure the occupancy calibration of a checkpoint (policies/calibration.py).
 
 Fits `p = sigmoid(a_t s + b_t + c_t o)` per horizon on clips of validation towns the
-scored episodes never use, then measures on clips of the test towns (the envs' default
-towns): expected calibration error per horizon against the raw `sigmoid(logit - null)`,
+scored episodes never use, then measures on clips of `--test-towns` (default: the envs' default
+towns, the first four of the validation split; the dataset's test split starts at 2000000):
+expected calibration error per horizon against the raw `sigmoid(logit - null)`,
 a reliability diagram, how well the uncertainty (entropy, occlusion) predicts where the
 imagined map is wrong (AUROC), and predicted-vs-true collisions of constant-action
 branches (precision / recall of `P_crash > 0.5` and of the env's present rule).
@@ -121,6 +122,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--history", type=int, default=None,
                     help="camera frames of history per clip (default: the env's 2, what the planners encode)")
+    ap.add_argument("--test-towns", default=None,
+                    help="comma list of the towns the calibration is measured on (default: the envs' default towns, the "
+                         "first four of the validation split; the test split's are 2000000,2000001,2000002,2000003)")
     ap.add_argument("--save", default=None, help="write the fitted calibration JSON here")
     ap.add_argument("--out", default="out/calibration")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
@@ -151,7 +155,8 @@ def main(argv=None) -> int:
                           checkpoint=checkpoint_file_id(args.checkpoint))
     if args.save:
         cal.save(args.save)
-    S, Y, P, C, A, L = collect(model, wc, DEFAULT_TOWN_SEEDS, args.test_clips, args.seed + 1, "test clips")
+    test_towns = tuple(int(t) for t in args.test_towns.split(",")) if args.test_towns else DEFAULT_TOWN_SEEDS
+    S, Y, P, C, A, L = collect(model, wc, test_towns, args.test_clips, args.seed + 1, "test clips")
     m = near_mask(grid, args.near)
     # The map threshold with the best F1 on the fit clips (one for all horizons), applied to the test clips:
     # with 7 % obstacle cells, p > 0.5 is not where precision and recall balance.
@@ -164,7 +169,7 @@ def main(argv=None) -> int:
                        + torch.tensor([r[1] for r in cal.score_only]).view(-1, 1, 1))
     sel = lambda x, t: x[:, t][:, m].numpy().ravel()
     lines = [f"Occupancy calibration of `{args.checkpoint}` ({wc.num_history}-frame histories): fitted on {cal.fitted_on}; "
-             f"measured on {args.test_clips} clips x 3 branches (logged, steady left, steady right) of the test towns {list(DEFAULT_TOWN_SEEDS)}, cells within "
+             f"measured on {args.test_clips} clips x 3 branches (logged, steady left, steady right) of the towns {list(test_towns)}, cells within "
              f"{args.near:.0f} m; ECE over {args.bins} equal-width bins.", "",
              "| horizon | obstacle rate | ECE raw sigmoid(logit - null) | ECE score only | ECE calibrated | Brier calibrated |"
              " AUROC error: entropy | AUROC error: occlusion | map F1 at p > 0.5 (precision / recall) |"

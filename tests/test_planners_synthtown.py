@@ -121,7 +121,8 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
 
     cal_path = tmp_path / "tiny.calibration.json"
     rc = _example("calibrate_occupancy").main(["--checkpoint", "random-tiny", "--fit-clips", "2", "--test-clips", "1", "--history", "3",
-                                               "--threads", "1", "--save", str(cal_path), "--out", str(tmp_path / "cal")])
+                                               "--test-towns", "3", "--threads", "1", "--save", str(cal_path),
+                                               "--out", str(tmp_path / "cal")])
     assert rc == 0
     cal = OccupancyCalibration.load(cal_path)
     assert cal.horizons == 6 and "random-tiny" in cal.fitted_on
@@ -131,6 +132,7 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     assert all(0.1 <= r["map_threshold"] <= 0.9 for r in report["horizons"])
     assert (tmp_path / "cal" / "reliability.png").stat().st_size > 10_000
     assert "(3-frame histories)" in (tmp_path / "cal" / "calibration.md").read_text()
+    assert "of the towns [3]," in (tmp_path / "cal" / "calibration.md").read_text()
     rc = _example("mbrl_rollouts").main(["--checkpoint", "random-tiny", "--episodes", "2", "--steps", "2", "--samples", "8",
                                          "--horizon", "2", "--elites", "2", "--anchor-speeds", "2", "4", "--small-town", "--town-seeds", "3", "--threads", "1",
                                          "--calibration", str(cal_path), "--out", str(tmp_path / "mbrl"),
