@@ -148,9 +148,11 @@ def main(argv=None) -> int:
         variants["this checkout, PyTorch path"] = (here, False)
         try:
             best: dict = {}
+            per_round: dict = {name: [] for name in variants}
             for r in range(args.rounds):
                 for name, (root, fused) in variants.items():
                     t = run(root, fused, args.cpu)
+                    per_round[name].append(t)
                     best[name] = {k: min(v, best.get(name, {}).get(k, v)) for k, v in t.items()}
                     print(f"  round {r + 1}: {name}: decoder step {t['decoder_step']:.1f} ms", file=sys.stderr)
         finally:
@@ -167,7 +169,8 @@ def main(argv=None) -> int:
     print(head + "\n\n" + "\n".join(table(best)))
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({"setup": head, "commit": args.commit, "rounds": args.rounds, "times": best}, f, indent=1)
+            json.dump({"setup": head, "commit": args.commit, "rounds": args.rounds, "times": best,
+                       "per_round": per_round}, f, indent=1)
     return 0
 
 
