@@ -129,6 +129,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v4_alpha025", "planning_safety_v5_fast"), ("v4", "fast (v5)")),
     (("planning_safety_v4_alpha025", "planning_safety_v6"), ("v4", "v6")),
     (("planning_safety_v6", "planning_safety_v7"), ("v6", "v7")),
+    (("planning_safety_v7", "planning_safety_v7_testtowns"), ("default towns", "test towns")),
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
@@ -220,6 +221,11 @@ def test_readme_summary_rows_restate_their_result_files():
         if k != "cem_imagined":  # the risk planners' own collisions follow their success
             assert f"({s[k]['own']} own" in row.split(head)[1][:40], k
     assert f"at {lo}-{hi}% of the true-world planner's progress" in row
+    held = {k: episode_summary(v) for k, v in json.loads((res / "planning_safety_v7_testtowns.json").read_text())["results"].items()}
+    lo, hi = sorted(round(100 * held[k]["progress"] / held["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
+    assert (f"on the test split's towns, which nothing was tuned on, CEM {held['cem_risk']['success']}/16 "
+            f"({held['cem_risk']['own']} own) and MPPI {held['mppi_risk']['success']}/16 ({held['mppi_risk']['own']} own) "
+            f"at {lo}-{hi}% of the true-world planner's progress") in row
     ppo = {k: episode_summary(v) for k, v in json.loads((res / "planning_ppo_residual16k_v4.json").read_text())["results"].items()}
     r, lk = ppo["ppo_residual"], ppo["lane_keeping"]
     assert (f"residual on lane keeping {r['success']}/16 ({r['own']} own, {r['unavoidable']} unavoidable) at "
