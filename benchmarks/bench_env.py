@@ -145,8 +145,8 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--baseline", action="store_true", help="also time each N with the fused kernels off (VIDAR_FUSED=0)")
     p.add_argument("--cpu", type=int, default=None,
-                   help="pin the process to this CPU (Linux): a lone thread the scheduler moves between cores loses "
-                        "the activations in the core's L2 at each move (docs/performance.md)")
+                   help="pin the process to this CPU (Linux; docs/performance.md: timings on a small VM are noisy "
+                        "either way)")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file (docs/results/bench_env.json)")
     args = p.parse_args(argv)
     if args.cpu is not None:  # before any torch work starts threads (torch itself is imported above)

@@ -7,8 +7,9 @@ Each variant runs in its own child process (the kernels are one compiled extensi
 alternating A B C A B C ... for `--rounds`, so machine load hits all alike: this checkout, this checkout
 with `VIDAR_FUSED=0` (the PyTorch path that CUDA and machines without a compiler take), and `--commit`
 from a temporary `git worktree` (its kernels are built there on first use, 1-2 min). Each child is
-pinned to one CPU (`--cpu`): unpinned, a lone thread moved between this 2-core VM's cores and a process
-ran up to 1.8x slower on the ops whose working set sits in L2 (the read-out, the sampling). An op's time is the
+pinned to one CPU (`--cpu`, -1 for none). On the 2-core VM of 2026-12-18 whole processes still came out
+fast or slow (up to 1.7x on the ops that live in cache), pinned or not: hence the alternating rounds and
+the best of them; `per_round` in the JSON keeps every round. An op's time is the
 best over the rounds, and over 7 repeats within each, of its mean CPU ms per call. Shapes are the `cpu`
 preset's: a 64 x 64 BEV of 64 channels (4 heads of 16), decoder attention with 2 points around one
 reference, the env's LiDAR (32 x 512 rays) on a 64 x 64 x 16 volume; batch 1 is the env's, batch 2
@@ -122,8 +123,7 @@ def main(argv=None) -> int:
     ap.add_argument("--commit", default=None, help="also time this commit's kernels (a git worktree)")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--cpu", type=int, default=0,
-                    help="pin each child to this CPU (default 0), -1 for none: unpinned, the scheduler moves a lone "
-                         "thread between the cores, and each move loses the activations in the core's L2")
+                    help="pin each child to this CPU (default 0), -1 for none")
     ap.add_argument("--json", default=None, help="also write the times to this JSON file")
     args = ap.parse_args(argv)
     if args.rounds < 1:
