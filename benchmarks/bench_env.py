@@ -145,11 +145,11 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--baseline", action="store_true", help="also time each N with the fused kernels off (VIDAR_FUSED=0)")
     p.add_argument("--cpu", type=int, default=None,
-                   help="pin the process to this CPU (Linux; docs/performance.md: timings on a small VM are noisy "
-                        "either way)")
+                   help="pin the process to this CPU (Linux), -1 or left out for none (docs/performance.md: "
+                        "timings on a small VM are noisy either way)")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file (docs/results/bench_env.json)")
     args = p.parse_args(argv)
-    if args.cpu is not None:  # before any torch work starts threads (torch itself is imported above)
+    if args.cpu is not None and args.cpu >= 0:  # before any torch work starts threads (torch is imported above)
         if not hasattr(os, "sched_setaffinity"):
             p.error("--cpu needs os.sched_setaffinity (Linux)")
         if args.cpu not in os.sched_getaffinity(0):
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
     setup = (f"model = {label}; grid {model.config.grid.bev_size}^2 x {model.config.grid.z_bins}, "
              f"{rays} rays ({wc.lidar.beams} x {wc.lidar.azimuths}); torch threads {torch.get_num_threads()}, "
              f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, device {args.device}; CPU {cpu_description()}"
-             + (f", pinned to CPU {args.cpu}" if args.cpu is not None else ""))
+             + (f", pinned to CPU {args.cpu}" if args.cpu is not None and args.cpu >= 0 else ""))
     print(f"# bench_env: {setup}")
     rows = []
     for n in args.sizes:

@@ -14,7 +14,10 @@ best over the rounds, and over 7 repeats within each, of its mean CPU ms per cal
 preset's: a 64 x 64 BEV of 64 channels (4 heads of 16), decoder attention with 2 points around one
 reference, the env's LiDAR (32 x 512 rays) on a 64 x 64 x 16 volume; batch 1 is the env's, batch 2
 training's. The decoder step loads each checkout's own shipped checkpoint: compare commits that ship the
-same model (55618d8 and later ship v7).
+same model (55618d8 and later ship v7). The other commit's child runs that commit's `vidar_world` (the kernels,
+the model, the checkpoint) and its `envs/readout.py`, loaded by path; `vidar_world.envs` itself, which
+`import vidar_world` pulls in, resolves to this checkout through the editable install, so a commit whose
+package no longer imports with today's envs cannot be timed.
 """
 from __future__ import annotations
 

@@ -79,7 +79,7 @@ def checkpoint_file_id(spec: str) -> str:
     return "" if spec.startswith("random") else checkpoint_id(checkpoint_path(spec))
 
 
-def reliability_png(curves: dict, path: Path, bins: int) -> None:
+def reliability_png(curves: dict, path: Path, bins: int, towns: str = "test towns") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -95,7 +95,7 @@ def reliability_png(curves: dict, path: Path, bins: int) -> None:
         axes[1].bar(np.arange(bins)[ok] + (0.4 if "calibrated" in name else 0.0), count[ok], width=0.4, label=name)
     axes[0].plot([0, 1], [0, 1], "k--", lw=0.8)
     axes[0].set(xlabel="predicted obstacle probability", ylabel="observed obstacle frequency", xlim=(0, 1), ylim=(0, 1),
-                title="reliability, test towns, cells within 12 m, all horizons")
+                title=f"reliability, {towns}, cells within 12 m, all horizons")
     axes[0].legend(fontsize=8)
     axes[1].set(yscale="log", xlabel=f"probability bin (of {bins})", ylabel="cells", title="cells per bin")
     axes[1].legend(fontsize=8)
@@ -211,14 +211,16 @@ def main(argv=None) -> int:
               f"| env flag: sigmoid(logit - null) > {th:g} on the footprint (the checkpoint's threshold) | {pr_env['precision']:.2f} | {pr_env['recall']:.2f} | {pr_env['predicted']} |",
               "", f"{time.perf_counter() - t0:.0f} s, {args.threads} torch thread(s). "
               f"Command: `python examples/calibrate_occupancy.py --checkpoint {args.checkpoint} --fit-clips {args.fit_clips} "
-              f"--test-clips {args.test_clips}" + (f" --history {args.history}" if args.history else "") + "`."]
+              f"--test-clips {args.test_clips}" + (f" --history {args.history}" if args.history else "")
+              + (f" --test-towns {args.test_towns}" if args.test_towns else "") + "`."]
     md = "\n".join(lines) + "\n"
     print(md)
     (out / "calibration.md").write_text(md)
     (out / "calibration.json").write_text(json.dumps({"args": vars(args), "horizons": rows, "calibration": cal.to_dict(),
                                                       "collisions": {"calibrated": pr_cal, "env": pr_env}}, indent=1))
     reliability_png({"raw sigmoid(logit - null)": (p_raw[:, :, m].numpy(), Y[:, :, m].numpy()),
-                     "calibrated": (p_cal[:, :, m].numpy(), Y[:, :, m].numpy())}, out / "reliability.png", args.bins)
+                     "calibrated": (p_cal[:, :, m].numpy(), Y[:, :, m].numpy())}, out / "reliability.png", args.bins,
+                    f"towns {', '.join(str(t) for t in test_towns)}")
     print(f"wrote {out}/calibration.md, calibration.json, reliability.png")
     return 0
 

@@ -155,6 +155,8 @@ def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels
     ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_amd_simd"),
     ("bench_model", lambda m, d: m.markdown(d["phases"], d["rows"]), "bench_model_amd_simd"),
     ("bench_kernels", lambda m, d: m.table(d["times"]), "bench_kernels_amd"),
+    ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_amd_pinned"),
+    ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_decoder_depth_amd_pinned"),
 ])
 def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, render, result):
     """docs/performance.md's timing tables are the benchmarks' own tables over docs/results/bench_*.json."""
@@ -221,7 +223,9 @@ def test_readme_summary_rows_restate_their_result_files():
         if k != "cem_imagined":  # the risk planners' own collisions follow their success
             assert f"({s[k]['own']} own" in row.split(head)[1][:40], k
     assert f"at {lo}-{hi}% of the true-world planner's progress" in row
-    held = {k: episode_summary(v) for k, v in json.loads((res / "planning_safety_v7_testtowns.json").read_text())["results"].items()}
+    held_run = json.loads((res / "planning_safety_v7_testtowns.json").read_text())
+    assert held_run["args"]["town_seeds"] == "2000000,2000001,2000002,2000003"  # the test split's towns, as the row says
+    held = {k: episode_summary(v) for k, v in held_run["results"].items()}
     lo, hi = sorted(round(100 * held[k]["progress"] / held["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
     assert (f"on the test split's towns, which nothing was tuned on, CEM {held['cem_risk']['success']}/16 "
             f"({held['cem_risk']['own']} own) and MPPI {held['mppi_risk']['success']}/16 ({held['mppi_risk']['own']} own) "

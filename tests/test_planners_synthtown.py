@@ -133,6 +133,7 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     assert (tmp_path / "cal" / "reliability.png").stat().st_size > 10_000
     assert "(3-frame histories)" in (tmp_path / "cal" / "calibration.md").read_text()
     assert "of the towns [3]," in (tmp_path / "cal" / "calibration.md").read_text()
+    assert "--test-towns 3`" in (tmp_path / "cal" / "calibration.md").read_text()  # the printed command reruns it
     rc = _example("mbrl_rollouts").main(["--checkpoint", "random-tiny", "--episodes", "2", "--steps", "2", "--samples", "8",
                                          "--horizon", "2", "--elites", "2", "--anchor-speeds", "2", "4", "--small-town", "--town-seeds", "3", "--threads", "1",
                                          "--calibration", str(cal_path), "--out", str(tmp_path / "mbrl"),
