@@ -3,6 +3,7 @@
     OMP_NUM_THREADS=2 .venv/bin/python benchmarks/bench_env.py [--sizes 1 8 64] [--model shipped|cpu|tiny]
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_env.py --sizes 1 8 32 --baseline   # fused vs plain PyTorch
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_env.py --sizes 1 8 32 --cpu 0      # pinned to one core
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_env.py --sizes 1 8 32 --repeats 5  # the fastest of 5 blocks a row
 
 `--baseline` adds, for every N, a row with the project's fused CPU kernels switched off
 (`VIDAR_FUSED=0`: `grid_sample` attention, sparse-matrix latent rendering and read-out),
@@ -50,7 +51,9 @@ def timed_model(model, clock: dict):
     return model
 
 
-def bench_vector(env_id, n, steps, seed=0, **kwargs):
+def bench_vector(env_id, n, steps, seed=0, repeats=1, **kwargs):
+    """Time `repeats` blocks of `steps` vector steps after a warm-up step; the row is the fastest block's
+    (its time and its shares), with every block's ms per vector step in `block_ms`."""
     import gymnasium as gym
 
     from vidar_world.envs.rewards import never_terminate
@@ -77,17 +80,20 @@ def bench_vector(env_id, n, steps, seed=0, **kwargs):
     t_reset = time.perf_counter() - t
     rng = np.random.default_rng(seed)
     venv.step(rng.uniform(-0.3, 0.3, (n, 3)).astype(np.float32))  # warm-up
-    for key in list(clock):
-        clock[key] = 0.0
-    t = time.perf_counter()
-    for _ in range(steps):
-        venv.step(rng.uniform(-0.3, 0.3, (n, 3)).astype(np.float32))
-    dt = time.perf_counter() - t
+    blocks = []
+    for _ in range(max(1, repeats)):
+        for key in list(clock):
+            clock[key] = 0.0
+        t = time.perf_counter()
+        for _ in range(steps):
+            venv.step(rng.uniform(-0.3, 0.3, (n, 3)).astype(np.float32))
+        blocks.append((time.perf_counter() - t, dict(clock)))
     venv.close()
-    share_model = clock["model"] / dt if model is not None else 0.0
+    dt, c = min(blocks, key=lambda b: b[0])
+    share_model = c["model"] / dt if model is not None else 0.0
     return {"steps_per_s": n * steps / dt, "ms_per_vec_step": 1000 * dt / steps, "model_share": share_model,
-            "decoder_share": clock.get("step", 0.0) / dt, "readout_share": clock.get("read_out", 0.0) / dt,
-            "reset_ms_per_env": 1000 * t_reset / n}
+            "decoder_share": c.get("step", 0.0) / dt, "readout_share": c.get("read_out", 0.0) / dt,
+            "reset_ms_per_env": 1000 * t_reset / n, "block_ms": [round(1000 * b / steps, 2) for b, _ in blocks]}
 
 
 def load_bench_model(value: str, device: str):
@@ -137,6 +143,8 @@ def main(argv=None) -> int:
     p.add_argument("--sizes", type=int, nargs="+", default=[1, 8, 64])
     p.add_argument("--steps", type=int, default=None, help="timed vector steps per size (default: 16 / 6 / 3 for N=1 / 8 / 64)")
     p.add_argument("--truth-steps", type=int, default=16)
+    p.add_argument("--repeats", type=int, default=1,
+                   help="timed blocks per row, the fastest reported (this VM's timings jump between blocks and processes)")
     p.add_argument("--model", nargs="+", default=["shipped"],
                    help="shipped | cpu | tiny | gpu (a random preset) | a checkpoint path; several are timed in turn in "
                         "one run, on the first one's rig (all must share the camera size), one row each; LABEL=VALUE names the rows")
@@ -173,28 +181,29 @@ def main(argv=None) -> int:
     setup = (f"model = {label}; grid {model.config.grid.bev_size}^2 x {model.config.grid.z_bins}, "
              f"{rays} rays ({wc.lidar.beams} x {wc.lidar.azimuths}); torch threads {torch.get_num_threads()}, "
              f"OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'unset')}, device {args.device}; CPU {cpu_description()}"
-             + (f", pinned to CPU {args.cpu}" if args.cpu is not None and args.cpu >= 0 else ""))
+             + (f", pinned to CPU {args.cpu}" if args.cpu is not None and args.cpu >= 0 else "")
+             + (f"; the fastest of {args.repeats} timed blocks per row" if args.repeats > 1 else ""))
     print(f"# bench_env: {setup}")
     rows = []
     for n in args.sizes:
         steps = args.steps or (16 if n == 1 else 6 if n <= 8 else 3)
         for lab, m, named in models:
             name = "ViDAR-Imagine-v0" + (f" ({lab})" if len(models) > 1 or named else "")
-            r = bench_vector("ViDAR-Imagine-v0", n, steps, model=m, world_config=wc)
+            r = bench_vector("ViDAR-Imagine-v0", n, steps, repeats=args.repeats, model=m, world_config=wc)
             rows.append((name, n, r))
             print(f"  {name} N={n}: {r['steps_per_s']:.1f} steps/s", file=sys.stderr)
         if args.baseline:
             before = os.environ.get("VIDAR_FUSED")
             os.environ["VIDAR_FUSED"] = "0"  # read at every call by vidar_world.model.fused.kernel()
             try:
-                r = bench_vector("ViDAR-Imagine-v0", n, steps, model=model, world_config=wc)
+                r = bench_vector("ViDAR-Imagine-v0", n, steps, repeats=args.repeats, model=model, world_config=wc)
             finally:
                 os.environ.pop("VIDAR_FUSED") if before is None else os.environ.__setitem__("VIDAR_FUSED", before)
             which = f" ({models[0][0]})" if len(models) > 1 or models[0][2] else ""
             rows.append((f"ViDAR-Imagine-v0{which}, plain PyTorch (VIDAR_FUSED=0)", n, r))
     for n in (1, 8):
         if n in args.sizes:
-            r = bench_vector("SynthTown-v0", n, max(4, args.truth_steps // n), world_config=wc)
+            r = bench_vector("SynthTown-v0", n, max(4, args.truth_steps // n), repeats=args.repeats, world_config=wc)
             rows.append(("SynthTown-v0 (ray casts)", n, r))
     print()
     print("\n".join(table(rows)))

@@ -68,6 +68,30 @@ def test_bench_env_times_several_checkpoints_in_one_run(tmp_path, monkeypatch, c
     assert "different camera sizes" in capsys.readouterr().err
 
 
+def test_bench_env_repeats_report_the_fastest_block(tmp_path):
+    """`--repeats 3` times three blocks per row and reports the fastest: the row's ms per step is the
+    minimum of its `block_ms`, for the imagined and the true rows alike."""
+    import json
+
+    import torch
+
+    from vidar_world.checkpoints import save_checkpoint
+    from vidar_world.model import ViDAR, preset
+
+    torch.manual_seed(0)
+    m = ViDAR(preset("tiny"))
+    path = str(save_checkpoint(tmp_path / "tiny.pt", model=m, model_config=m.config))
+    out = tmp_path / "bench.json"
+    bench = load_script("benchmarks/bench_env.py")
+    assert bench.main(["--model", path, "--sizes", "1", "--steps", "2", "--truth-steps", "4", "--repeats", "3",
+                       "--beams", "4", "--azimuths", "32", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert "the fastest of 3 timed blocks per row" in data["setup"]
+    for name, n, r in data["rows"]:
+        assert len(r["block_ms"]) == 3, name
+        assert r["ms_per_vec_step"] == pytest.approx(min(r["block_ms"]), abs=0.01), name
+
+
 def test_cd_by_range_counts_recall_and_read_through_objects_per_bin():
     import numpy as np
 
