@@ -157,6 +157,7 @@ def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels
     ("bench_kernels", lambda m, d: m.table(d["times"]), "bench_kernels_amd"),
     ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_amd_pinned"),
     ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_decoder_depth_amd_pinned"),
+    ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_amd_best5"),
 ])
 def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, render, result):
     """docs/performance.md's timing tables are the benchmarks' own tables over docs/results/bench_*.json."""
@@ -249,6 +250,11 @@ def test_readme_summary_rows_restate_their_result_files():
         assert f"{lead}{im / st:.1f}x" in _readme_row("| Imagined env steps"), name
         if name == "bench_env_amd_simd":
             assert f"({im:.1f} against {st:.1f} ms a step" in _readme_row("| Imagined env steps")
+    per_env = []  # the imagined N = 1 step against the true step's cost per env at N = 8, in the runs that time both
+    for name in ("bench_env_amd_simd", "bench_env_amd_simd_run1", "bench_env_amd_pinned", "bench_env_amd_best5"):
+        amd = {(n, k): r for n, k, r in json.loads((res / f"{name}.json").read_text())["rows"]}
+        per_env.append(amd[("ViDAR-Imagine-v0", 1)]["ms_per_vec_step"] / (amd[("SynthTown-v0 (ray casts)", 8)]["ms_per_vec_step"] / 8))
+    assert f"{min(per_env):.1f}-{max(per_env):.1f}x in four runs against the true step" in _readme_row("| Imagined env steps")
 
 
 def test_readme_counterfactual_and_world_rows_restate_their_result_files():
