@@ -26,7 +26,7 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
+import contextlib
 
 OPS = {  # key -> label
     "deform_fwd": "deformable sampling, decoder, forward (batch 1)",
@@ -136,32 +136,26 @@ def main(argv=None) -> int:
     if args.cpu >= 0 and args.cpu not in os.sched_getaffinity(0):
         ap.error(f"--cpu {args.cpu}: not one of this process's CPUs {sorted(os.sched_getaffinity(0))}")
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    with tempfile.TemporaryDirectory() as tmp:
+    from worktree import checkout, short_rev  # benchmarks/worktree.py, beside this script
+
+    with contextlib.ExitStack() as stack:
         variants = {}
         if args.commit:
-            rev = subprocess.run(["git", "-C", here, "rev-parse", "--short", args.commit], capture_output=True, text=True)
-            if rev.returncode != 0:
-                ap.error(f"--commit {args.commit}: {rev.stderr.strip()}")
-            args.commit = rev.stdout.strip()  # the label and the JSON name the commit, not a moving ref
-            old = os.path.join(tmp, "old")
-            subprocess.run(["git", "-C", here, "worktree", "add", "--detach", old, args.commit], check=True,
-                           capture_output=True)
-            variants[f"{args.commit}, fused"] = (old, True)
+            try:
+                args.commit = short_rev(here, args.commit)
+            except ValueError as e:
+                ap.error(str(e))
+            variants[f"{args.commit}, fused"] = (stack.enter_context(checkout(here, args.commit)), True)
         variants["this checkout, fused"] = (here, True)
         variants["this checkout, PyTorch path"] = (here, False)
-        try:
-            best: dict = {}
-            per_round: dict = {name: [] for name in variants}
-            for r in range(args.rounds):
-                for name, (root, fused) in variants.items():
-                    t = run(root, fused, args.cpu)
-                    per_round[name].append(t)
-                    best[name] = {k: min(v, best.get(name, {}).get(k, v)) for k, v in t.items()}
-                    print(f"  round {r + 1}: {name}: decoder step {t['decoder_step']:.1f} ms", file=sys.stderr)
-        finally:
-            if args.commit:
-                subprocess.run(["git", "-C", here, "worktree", "remove", "--force", old], capture_output=True)
-                subprocess.run(["git", "-C", here, "worktree", "prune"], capture_output=True)
+        best: dict = {}
+        per_round: dict = {name: [] for name in variants}
+        for r in range(args.rounds):
+            for name, (root, fused) in variants.items():
+                t = run(root, fused, args.cpu)
+                per_round[name].append(t)
+                best[name] = {k: min(v, best.get(name, {}).get(k, v)) for k, v in t.items()}
+                print(f"  round {r + 1}: {name}: decoder step {t['decoder_step']:.1f} ms", file=sys.stderr)
     import torch
 
     from vidar_world.precision import cpu_info

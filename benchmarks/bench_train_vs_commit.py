@@ -14,7 +14,6 @@ import json
 import os
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 STEP = r"""
@@ -62,20 +61,16 @@ def main():
     ap.add_argument("--json", default=None, help="also write the times to this JSON file (docs/results/bench_train.json)")
     args = ap.parse_args()
     here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    with tempfile.TemporaryDirectory() as tmp:
-        old = os.path.join(tmp, "old")
-        subprocess.run(["git", "-C", here, "worktree", "add", "--detach", old, args.commit], check=True,
-                       capture_output=True)
-        try:
-            variants = {f"{args.commit} (fp32)": (old, "v1"), "this checkout, fp32": (here, "fp32"),
-                        f"this checkout, {args.precision}": (here, args.precision)}
-            times = {k: [] for k in variants}
-            for r in range(args.rounds):
-                for k, (root, prec) in variants.items():
-                    times[k] += run(root, prec, args.steps)
-                    print(f"  round {r + 1}: {k}: {sum(times[k]) / len(times[k]):.3f} s/step", file=sys.stderr)
-        finally:
-            subprocess.run(["git", "-C", here, "worktree", "remove", "--force", old], capture_output=True)
+    from worktree import checkout  # benchmarks/worktree.py, beside this script
+
+    with checkout(here, args.commit) as old:
+        variants = {f"{args.commit} (fp32)": (old, "v1"), "this checkout, fp32": (here, "fp32"),
+                    f"this checkout, {args.precision}": (here, args.precision)}
+        times = {k: [] for k in variants}
+        for r in range(args.rounds):
+            for k, (root, prec) in variants.items():
+                times[k] += run(root, prec, args.steps)
+                print(f"  round {r + 1}: {k}: {sum(times[k]) / len(times[k]):.3f} s/step", file=sys.stderr)
     print("\n".join(table(times, args.rounds * args.steps)))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from mbrl_rollouts import checkpoint_path, load_model, world_config_for  # noqa: E402
+from mbrl_rollouts import checkpoint_path, load_model, parse_town_seeds, world_config_for  # noqa: E402
 
 FIT_TOWNS = (5000, 5001)  # not training, not test towns (the same as mbrl_rollouts --calibrate)
 HORIZON = 6
@@ -155,7 +155,7 @@ def main(argv=None) -> int:
                           checkpoint=checkpoint_file_id(args.checkpoint))
     if args.save:
         cal.save(args.save)
-    test_towns = tuple(int(t) for t in args.test_towns.split(",")) if args.test_towns else DEFAULT_TOWN_SEEDS
+    test_towns = parse_town_seeds(args.test_towns) if args.test_towns else DEFAULT_TOWN_SEEDS
     S, Y, P, C, A, L = collect(model, wc, test_towns, args.test_clips, args.seed + 1, "test clips")
     m = near_mask(grid, args.near)
     # The map threshold with the best F1 on the fit clips (one for all horizons), applied to the test clips:

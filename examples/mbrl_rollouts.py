@@ -277,8 +277,13 @@ def train_ppo(model, args, world_config, lidar_height, residual: bool = False):
     return (ResidualSB3Policy(agent, res) if residual else SB3Policy(agent, lidar_height)), seconds
 
 
+def parse_town_seeds(text: str) -> tuple[int, ...]:
+    """A comma list of SynthTown seeds ("2000000,2000001") -> a tuple of ints."""
+    return tuple(int(s) for s in text.split(","))
+
+
 def town_kwargs(args) -> dict:
-    return {"town_seeds": tuple(int(s) for s in args.town_seeds.split(","))} if args.town_seeds else {}
+    return {"town_seeds": parse_town_seeds(args.town_seeds)} if args.town_seeds else {}
 
 
 def run_episode(env, policy, seed: int, steps: int, bar=None):

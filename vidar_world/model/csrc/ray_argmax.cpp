@@ -38,10 +38,8 @@ std::vector<torch::Tensor> ray_argmax(torch::Tensor logits, torch::Tensor start,
   int64_t* IO = idx.data_ptr<int64_t>();
   float *BO = best.data_ptr<float>(), *OO = offset.data_ptr<float>();
   const float hi[3] = {static_cast<float>(H - 1), static_cast<float>(W - 1), static_cast<float>(Z - 1)};
-  // the window's read-back buffer: as long as the longest ray (a count below 0 reads as no waypoints)
-  const int64_t max_count = window > 0 && N > 0 ? std::max<int64_t>(0, count.max().item<int64_t>()) : 0;
   at::parallel_for(0, B * N, 256, [&](int64_t lo, int64_t hi_) {
-    std::vector<float> vals(max_count);
+    std::vector<float> vals;  // the window's read-back buffer, grown to the longest ray this thread reads
     for (int64_t bn = lo; bn < hi_; ++bn) {
       const int64_t b = bn / N, n = bn % N;
       const float* vol = L + b * Z * H * W;
@@ -63,6 +61,7 @@ std::vector<torch::Tensor> ray_argmax(torch::Tensor logits, torch::Tensor start,
       };
       // The values are kept (a ray has tens of waypoints) so that the window below reads them back
       // instead of recomputing five trilinear reads per ray (a quarter of the read-out's time).
+      if (window > 0 && static_cast<int64_t>(vals.size()) < CN[n]) vals.resize(CN[n]);
       float bv = -std::numeric_limits<float>::infinity();
       int64_t bi = 0;
       for (int64_t m = 0; m < CN[n]; ++m) {
