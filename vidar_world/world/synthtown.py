@@ -231,12 +231,12 @@ class SynthTown:
         it starts at frame H-1's pose and applies one action per 0.5 s keyframe."""
         seed = clip.meta.get("town_seed") if isinstance(clip.meta, dict) else None
         if seed != self.seed or "start_time" not in clip.meta:
-            raise ValueError(f"SynthTown(seed={self.seed}).true_future: clip comes from town_seed={seed!r}, not this town")
+            raise ValueError(f"SynthTown(seed={self.seed}).drive: clip comes from town_seed={seed!r}, not this town")
         a = np.asarray(actions, dtype=np.float64)
         if a.ndim != 2 or a.shape[1] != 3 or a.shape[0] < 1:
-            raise ValueError(f"true_future: actions must have shape [F, 3] with F >= 1, got {a.shape}")
+            raise ValueError(f"drive: actions must have shape [F, 3] with F >= 1, got {a.shape}")
         for k in range(len(a)):
-            check_action(a[k], f"true_future: actions[{k}]")
+            check_action(a[k], f"drive: actions[{k}]")
         H = clip.num_history
         pose = np.asarray(clip.ego_poses[H - 1], np.float64)
         t0 = float(clip.meta["start_time"])
