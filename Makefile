@@ -66,7 +66,7 @@ checkpoint: $(STAMP)
 	$(call refuse_stale,runs/cpu-v7,vidar_world/assets/vidar_v6.pt,runs/cpu-v7)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v7 --out runs/cpu-v7 --resume --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v7/last.pt vidar_world/assets/vidar_default.pt \
-		--readout collision_threshold=0.65
+		--readout collision_threshold=0.75
 	$(call calibrate,vidar_default,out/calibration)
 
 # The fast simulator (vidar_world/assets/vidar_fast.pt, v5) from v4: its Future Decoder cut

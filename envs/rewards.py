@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from vidar_world.geometry import EGO_MOTION_HIGH, ForecastGrid
+from vidar_world.raycast import trilinear
 
 
 @dataclass
@@ -126,6 +127,31 @@ def footprint_occupancy(logits: torch.Tensor, index: torch.Tensor) -> torch.Tens
     """Max occupancy probability `sigmoid(logits)` over the footprint voxels: `[B, Z, H, W]` -> `[B]`."""
     flat = logits.reshape(logits.shape[0], -1)
     return torch.sigmoid(flat.index_select(1, index).amax(dim=1))
+
+
+def box_points(lidar_to_ego: np.ndarray, fp: EgoFootprint = EgoFootprint(), spacing: float = 0.2) -> np.ndarray:
+    """`[P, 3]` float32 LiDAR-frame points on a lattice over the ego box itself (x, y and z every `spacing`
+    metres, both faces included), for `box_occupancy`."""
+    if not spacing > 0:
+        raise ValueError(f"box_points: spacing must be positive, got {spacing}")
+    t = np.asarray(lidar_to_ego, dtype=np.float64)[:3, 3]
+    axes = [np.linspace(lo, hi, max(2, int(round((hi - lo) / spacing)) + 1)) - off
+            for lo, hi, off in ((fp.x_min, fp.x_max, t[0]), (-fp.half_width, fp.half_width, t[1]), (fp.z_low, fp.z_high, t[2]))]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
+
+
+def box_occupancy(logits: torch.Tensor, points: torch.Tensor, grid: ForecastGrid) -> torch.Tensor:
+    """Max occupancy probability read inside the ego box: `sigmoid(max_p trilinear(logits, p))` over
+    `points [P, 3]` (`box_points`), `[B, Z, H, W]` -> `[B]`.
+
+    The same trilinear reads between voxel centres as the rays' read-out, so an obstacle in a
+    footprint cell but beyond the box's side weighs by how near its cell centre is, where
+    `footprint_occupancy` counts every cell the box touches in full (1.6 m cells make that about
+    6.4 x 3.2 m for the 4.5 x 1.9 m box). Measured against it in `examples/collision_agreement.py`.
+    """
+    B = logits.shape[0]
+    p = points.to(device=logits.device, dtype=logits.dtype)[None].expand(B, -1, -1)
+    return torch.sigmoid(trilinear(logits, p, grid).amax(dim=1))
 
 
 def points_in_footprint(points: np.ndarray, valid: np.ndarray, lidar_to_ego: np.ndarray, fp: EgoFootprint = EgoFootprint()) -> np.ndarray:

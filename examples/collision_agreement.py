@@ -10,8 +10,11 @@ exceeds 0.5 (or `--threshold`), under three rules:
 - calibrated (union): the same with `1 - prod(1 - p)` over the footprint cells;
 - env flag: `sigmoid(logit - null)` on the footprint, its max over the steps: exactly
   `ViDAR-Imagine-v0`'s flag at any step, whose threshold is the checkpoint's
-  (`ModelConfig.collision_threshold`, the default of `--threshold`).
-A second table sweeps the threshold (precision / recall of each rule at 0.1 ... 0.9), and the
+  (`ModelConfig.collision_threshold`, the default of `--threshold`);
+- box read: the same score read by trilinear interpolation at points inside the ego box
+  (`envs.rewards.box_occupancy`) instead of over every cell the box touches: a diagnostic of
+  whether the footprint's 1.6 m cells, not the model, make the flag's errors (read in the sweep).
+A second table sweeps the threshold (precision / recall of each rule at 0.1 ... 0.95), and the
 last line names the env flag's threshold with the highest min(precision, recall) on these starts:
 choose it on validation starts (`--seed 1000 --episodes 48`: other clips of the envs' default towns, the
 first four of the validation split), ship it with
@@ -19,6 +22,7 @@ first four of the validation split), ship it with
 starts of the test split's towns (`--seed 0 --town-seeds 2000000,2000001,2000002,2000003`).
 
     python examples/collision_agreement.py --episodes 16
+    python examples/collision_agreement.py --pool RUN_A/collision_agreement.json RUN_B/collision_agreement.json
 """
 from __future__ import annotations
 
@@ -36,9 +40,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from mbrl_rollouts import load_calibration, load_model, town_kwargs, world_config_for  # noqa: E402
 
 SPEEDS = (2.5, 5.0, 7.5)  # m per 0.5 s
-SWEEP = tuple(round(0.05 * i, 2) for i in range(2, 19))  # 0.1 ... 0.9
+SWEEP = tuple(round(0.05 * i, 2) for i in range(2, 20))  # 0.1 ... 0.95
 YAWS = (0.0, 0.12, -0.12)  # rad per 0.5 s
 STEPS = 6
+SCORES = ("env flag", "box read")  # scores with a threshold of their own (the rest are calibrated probabilities)
 
 
 def fan() -> torch.Tensor:
@@ -50,6 +55,7 @@ def fan() -> torch.Tensor:
 def episode_branches(model, cal, env, seed: int) -> dict:
     """Crash probabilities of the fan under each rule, and the true collisions, from the start of episode `seed`."""
     from vidar_world.envs.imagine import branch_rollout
+    from vidar_world.envs.rewards import box_occupancy, box_points
     from vidar_world.policies.calibration import column_scores
     from vidar_world.policies.costs import OccupancyCost
     from vidar_world.policies.imagination import CameraHistory, _env_now
@@ -68,6 +74,9 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     for name, union in (("calibrated (max)", False), ("calibrated (union)", True)):
         rules[name] = OccupancyCost(grid, L, cal.cost_config(footprint_union=union)).crash_probability(p, acts).numpy()
     rules["env flag"] = out["collision_prob"].max(1).values.numpy()  # > threshold at some step <=> the env's flag
+    logits = out["logits"].flatten(0, 1)  # [K * T, Z, H, W]
+    box = box_occupancy(logits, torch.as_tensor(box_points(L)), grid)
+    rules["box read"] = box.view(acts.shape[:2]).max(1).values.numpy()
     pose, t = _env_now(env)
     truth = synthtown_rollout(env.unwrapped.world, pose, t, grid, L)(acts)["collision"].any(1).numpy()
     return {"rules": rules, "true": truth}
@@ -78,6 +87,29 @@ def balanced_threshold(sweep: dict) -> float:
     ties go to the threshold nearest 0.5 (a flat optimum then moves the flag least)."""
     score = lambda th: (min(sweep[th]["precision"], sweep[th]["recall"]), -abs(float(th) - 0.5))
     return float(max(sweep, key=score))
+
+
+def pool(paths: list[str]) -> tuple[str, dict]:
+    """Precision / recall over the branches of several saved runs (the per-branch scores of their JSONs), per rule
+    and threshold of the sweep, and each score's balanced threshold: a threshold chosen on more towns than one
+    run holds. Rules missing from a run are left out."""
+    from vidar_world.policies.scoring import precision_recall
+
+    runs = [json.loads(Path(p).read_text())["branches"] for p in paths]
+    names = [n for n in runs[0] if n != "true" and all(n in r for r in runs)]
+    true = np.concatenate([np.asarray(r["true"], bool) for r in runs])
+    sweeps = {n: {f"{th:g}": precision_recall(np.concatenate([np.asarray(r[n], float) for r in runs]) > th, true)
+                  for th in SWEEP} for n in names}
+    best = {n: balanced_threshold(sweeps[n]) for n in names if n in SCORES}
+    lines = [f"Pooled: {len(true)} branches of {len(paths)} runs ({int(true.sum())} truly collide): "
+             + ", ".join(f"`{p}`" for p in paths) + ".", "",
+             "| threshold | " + " | ".join(names) + " |", "|---:|" + "---|" * len(names)]
+    for th in SWEEP:
+        lines.append(f"| {th:g} | " + " | ".join(f"{sweeps[n][f'{th:g}']['precision']:.2f} / "
+                                                  f"{sweeps[n][f'{th:g}']['recall']:.2f}" for n in names) + " |")
+    lines += ["", "The threshold with the highest min(precision, recall) over the pooled branches: "
+              + ", ".join(f"{n} {b:g}" for n, b in best.items()) + "."]
+    return "\n".join(lines) + "\n", {"runs": list(paths), "sweep": sweeps, "balanced_threshold": best}
 
 
 def main(argv=None) -> int:
@@ -92,7 +124,16 @@ def main(argv=None) -> int:
     ap.add_argument("--threshold", type=float, default=None, help="default: the checkpoint's collision_threshold")
     ap.add_argument("--out", default="out/collision_agreement")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
+    ap.add_argument("--pool", nargs="+", metavar="JSON", default=None,
+                    help="no rollouts: pool the branches of saved runs' collision_agreement.json files and sweep them")
     args = ap.parse_args(argv)
+    if args.pool:
+        md, res = pool(args.pool)
+        print(md)
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "pooled.md").write_text(md)
+        (Path(args.out) / "pooled.json").write_text(json.dumps(res, indent=1))
+        return 0
     if args.episodes < 1 or not (args.threshold is None or 0 < args.threshold < 1):
         ap.error("--episodes must be >= 1 and --threshold in (0, 1)")
     torch.set_num_threads(max(1, args.threads))
@@ -118,19 +159,24 @@ def main(argv=None) -> int:
              f"x {len(fan())} constant ego-motions over {STEPS * 0.5:.0f} s ({int(true.sum())} of {len(true)} branches truly collide); "
              f"checkpoint `{args.checkpoint}`, a branch predicted to collide when its crash probability > {prob_threshold:g} "
              f"(calibrated rules) or its env score > {flag_threshold:g} (env flag: "
-             f"{'the checkpoint' + chr(39) + 's collision_threshold' if args.threshold is None else '--threshold'}).", "",
+             f"{'the checkpoint' + chr(39) + 's collision_threshold' if args.threshold is None else '--threshold'}; "
+             "the box read at its best threshold on these starts, which flatters it).", "",
              "| rule | threshold | precision | recall | predicted | ECE of the crash probability |",
              "|---|---:|---:|---:|---:|---:|"]
     results, probs = {}, {}
     for name in per[0]["rules"]:
         prob = probs[name] = np.concatenate([e["rules"][name] for e in per])
+        score = name in SCORES  # a score with its own threshold, not a probability
         rule_th = flag_threshold if name == "env flag" else prob_threshold
+        sweep = {f"{th:g}": precision_recall(prob > th, true) for th in SWEEP}
+        if name == "box read":  # no shipped threshold: its best on these starts (optimistic; the sweep shows all)
+            rule_th = balanced_threshold(sweep)
         pr = precision_recall(prob > rule_th, true)
         pr["threshold"] = rule_th
-        pr["ece"] = expected_calibration_error(prob, true, 5) if name != "env flag" else float("nan")
-        pr["sweep"] = {f"{th:g}": precision_recall(prob > th, true) for th in SWEEP}
+        pr["ece"] = float("nan") if score else expected_calibration_error(prob, true, 5)
+        pr["sweep"] = sweep
         results[name] = pr
-        ece = f"{pr['ece']:.3f}" if name != "env flag" else "- (a flag)"
+        ece = "- (a score)" if score else f"{pr['ece']:.3f}"
         lines.append(f"| {name} | {rule_th:g} | {pr['precision']:.2f} | {pr['recall']:.2f} | {pr['predicted']} | {ece} |")
     lines += ["", "Precision / recall per threshold (a branch predicted to collide when its probability > threshold):", "",
               "| threshold | " + " | ".join(results) + " |", "|---:|" + "---|" * len(results)]
@@ -138,7 +184,11 @@ def main(argv=None) -> int:
         cells = (results[n]["sweep"][f"{th:g}"] for n in results)
         lines.append(f"| {th:g} | " + " | ".join(f"{c['precision']:.2f} / {c['recall']:.2f}" for c in cells) + " |")
     best = balanced_threshold(results["env flag"]["sweep"])
-    lines += ["", f"Env flag, the threshold with the highest min(precision, recall) on these starts: {best:g}."]
+    best_box = results["box read"]["threshold"]
+    at = lambda name, th: results[name]["sweep"][f"{th:g}"]
+    lines += ["", "The threshold with the highest min(precision, recall) on these starts: env flag "
+              f"{best:g} ({at('env flag', best)['precision']:.2f} / {at('env flag', best)['recall']:.2f}), box read "
+              f"{best_box:g} ({at('box read', best_box)['precision']:.2f} / {at('box read', best_box)['recall']:.2f})."]
     lines += ["", f"{time.perf_counter() - t0:.0f} s, {args.threads} torch thread(s). Command: "
               f"`python examples/collision_agreement.py --checkpoint {args.checkpoint} --episodes {args.episodes} --seed {args.seed}"
               f"{' --town-seeds ' + args.town_seeds if args.town_seeds else ''}`."]
@@ -149,6 +199,7 @@ def main(argv=None) -> int:
     (out / "collision_agreement.md").write_text(md)
     branches = {"true": true.tolist(), **{n: p.tolist() for n, p in probs.items()}}  # unrounded: the sweep recounts exactly
     (out / "collision_agreement.json").write_text(json.dumps({"args": vars(args), "results": results, "balanced_threshold": best,
+                                                                 "balanced_threshold_box": best_box,
                                                                  "branches": branches}, indent=1))
     return 0
 

@@ -4,6 +4,7 @@ A tiny randomly initialised model and a small rig (8 x 32 rays) keep this fast;
 the shipped checkpoint is exercised in test_env_pretrained.py.
 """
 import dataclasses
+import math
 import warnings
 
 import gymnasium as gym
@@ -355,6 +356,48 @@ def test_footprint_indices_against_a_slow_reference():
     logits[1].view(-1)[sorted(got)[0]] = 5.0
     p = R.footprint_occupancy(logits, torch.as_tensor(sorted(got)))
     assert p[0] < 0.01 and p[1] > 0.99
+
+
+def test_box_occupancy_reads_inside_the_box_only():
+    """`box_points` spans the ego box in the LiDAR frame; `box_occupancy` is the max of trilinear reads there
+    (held to a loop over the points), so a voxel whose cell the box only grazes weighs less than in the
+    cell rule, and one far from the box not at all."""
+    from test_raycast import slow_trilinear
+
+    grid = ForecastGrid(bev_size=16, z_bins=4)  # 6.4 m cells: a coarse grid makes the grazed cell obvious
+    L = np.eye(4)
+    L[:3, 3] = (0.9, 0.0, 1.8)
+    fp = R.EgoFootprint()
+    pts = R.box_points(L, fp, spacing=0.5)
+    ego = pts.astype(np.float64) + L[:3, 3]
+    assert np.isclose(ego[:, 0].min(), fp.x_min) and np.isclose(ego[:, 0].max(), fp.x_max)
+    assert np.isclose(np.abs(ego[:, 1]).max(), fp.half_width) and np.isclose(ego[:, 2].min(), fp.z_low)
+    assert np.isclose(ego[:, 2].max(), fp.z_high)
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 4, 16, 16, generator=g, dtype=torch.float64)
+    got = R.box_occupancy(logits, torch.as_tensor(pts), grid)
+    want = [1 / (1 + math.exp(-max(slow_trilinear(logits[b], p, grid) for p in pts.astype(np.float64)))) for b in range(2)]
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-6)
+    # a high voxel in the cell behind the ego on the default 1.6 m grid: the cell rule counts it in full, though
+    # its centre lies 0.55 m behind the box; the box read weighs it by the distance
+    full = ForecastGrid()
+    rear = torch.full((1, full.z_bins, full.bev_size, full.bev_size), -5.0, dtype=torch.float64)
+    x_c = fp.x_min - L[0, 3] - 0.55  # LiDAR frame, the rear cell's centre
+    i = int((x_c + full.xy_range) // full.cell_xy)
+    assert np.isclose(-full.xy_range + (i + 0.5) * full.cell_xy, x_c)
+    j = full.bev_size // 2  # y in [0, 1.6]
+    k = int((1.0 - L[2, 3] - full.z_min) // full.cell_z)  # 1 m above the ground
+    rear[0, k, i, j] = 5.0
+    index = R.footprint_indices(full, L, fp)
+    assert (k * full.bev_size + i) * full.bev_size + j in set(index.tolist())
+    cells = float(R.footprint_occupancy(rear, torch.as_tensor(index)))
+    box = float(R.box_occupancy(rear, torch.as_tensor(R.box_points(L, fp)), full))
+    assert cells > 0.99 and box < 0.8
+    far = torch.full((1, 4, 16, 16), -5.0, dtype=torch.float64)
+    far[0, :, 0, 0] = 5.0  # the grid's corner, ~45 m away
+    assert float(R.box_occupancy(far, torch.as_tensor(pts), grid)) < 0.01
+    with pytest.raises(ValueError, match="spacing must be positive"):
+        R.box_points(L, fp, spacing=0.0)
 
 
 def test_resample_to_rig_identity_and_foreign_cloud():

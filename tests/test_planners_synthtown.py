@@ -151,7 +151,7 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     assert rc == 0
     assert "towns [3])" in (tmp_path / "agree" / "collision_agreement.md").read_text()  # the starts' towns are named
     res = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["results"]
-    assert set(res) == {"calibrated (max)", "calibrated (union)", "env flag"}
+    assert set(res) == {"calibrated (max)", "calibrated (union)", "env flag", "box read"}
     assert all(r["true"] == res["env flag"]["true"] for r in res.values())  # one truth for every rule
     assert all(0 <= r["precision"] <= 1 and 0 <= r["recall"] <= 1 for r in res.values())
     # the threshold sweep restates the stored per-branch probabilities: recount it from them
@@ -162,10 +162,19 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
         for th, cell in r["sweep"].items():
             pred = np.asarray(branches[name]) > float(th)
             assert cell["tp"] == int((pred & true).sum()) and cell["predicted"] == int(pred.sum())
-        assert r["sweep"]["0.5"]["tp"] == r["tp"]  # the main table's threshold: random-tiny's, the default 0.5
+        assert r["sweep"][f"{r['threshold']:g}"]["tp"] == r["tp"]  # the main table's threshold is one of the sweep's
+    assert res["env flag"]["threshold"] == 0.5 and res["calibrated (max)"]["threshold"] == 0.5  # random-tiny's, the default
     best = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["balanced_threshold"]
     score = lambda c: min(c["precision"], c["recall"])
     assert all(score(res["env flag"]["sweep"][f"{best:g}"]) >= score(c) for c in res["env flag"]["sweep"].values())
+    assert all(score(res["box read"]["sweep"][f"{res['box read']['threshold']:g}"]) >= score(c)
+               for c in res["box read"]["sweep"].values())  # the box read is shown at its best threshold
+    # pooling a run with itself changes no precision or recall, so no balanced threshold
+    agree_json = str(tmp_path / "agree" / "collision_agreement.json")
+    assert _example("collision_agreement").main(["--pool", agree_json, agree_json, "--out", str(tmp_path / "pool")]) == 0
+    pooled = json.loads((tmp_path / "pool" / "pooled.json").read_text())
+    assert pooled["balanced_threshold"] == {"env flag": best, "box read": res["box read"]["threshold"]}
+    assert all(pooled["sweep"][n][th]["tp"] == 2 * res[n]["sweep"][th]["tp"] for n in res for th in res[n]["sweep"])
 
 
 def test_map_f1_counts_cells():
