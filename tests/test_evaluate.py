@@ -239,6 +239,37 @@ def test_simulator_perfect_stand_in_scores_zero(tiny_setup, synthtown_clips, mon
         assert r["cd"] == pytest.approx(alone[name]["cd"]) and r["hits"] == alone[name]["hits"], name
 
 
+@pytest.mark.parametrize("truth", [False, True])
+def test_simulator_counts_false_and_missed_collisions(tiny_setup, synthtown_clips, monkeypatch, truth):
+    # the first logged rollout is predicted to collide; the world says every drive collides (truth) or none does
+    from vidar_world.world.synthtown import SynthTown
+
+    _, mcfg, model, _ = tiny_setup
+    wcfg, ds, clips = synthtown_clips
+
+    def stand_in(model, rig, cl, actions, return_collisions=False):
+        pts = np.zeros((len(cl), actions.shape[1], rig.num_rays, 3), np.float32)
+        col = np.zeros(pts.shape[:2], bool)
+        col[0, -1] = True
+        return pts, np.zeros(pts.shape[:3], bool), col
+
+    monkeypatch.setattr(E, "imagine_on_rig", stand_in)
+    monkeypatch.setattr(SynthTown, "collides", lambda self, pose, time: truth)
+    rows = E.evaluate_simulator(model, clips, wcfg, mcfg.grid, town_fn=ds.town, batch_size=len(clips))
+    n = len(clips)
+    for mode in ("logged", "left", "right"):
+        r, pred = rows[f"ViDAR, {mode}"], int(mode == "logged")
+        assert r["predicted_collision_episodes"] == pred and r["episodes"] == n
+        assert r["true_collision_episodes"] == (n if truth else 0)
+        assert r["false_collision_episodes"] == (0 if truth else pred)
+        assert r["missed_collision_episodes"] == (n - pred if truth else 0)
+    assert "true_collision_episodes" not in rows["LiDAR copy, logged"]  # only the model's rows predict collisions
+    table = E.markdown_table({"num_future": clips[0].num_future, "num_clips": n, "tables": {},
+                              "simulator": {"1 s": rows}})
+    want = f"{1} / {n} ({0 if truth else 1} false; truth {n if truth else 0}, {n - 1 if truth else 0} missed)"
+    assert want in table
+
+
 def test_simulator_table_with_the_model(tiny_setup, synthtown_clips):
     _, mcfg, model, _ = tiny_setup
     wcfg, ds, clips = synthtown_clips

@@ -274,6 +274,9 @@ class _SimScores:
         self.empty = 0
         self.resampled = 0
         self.episodes = self.collided = 0  # rollouts, and those with a predicted collision (model rows only)
+        # where the world's truth is known (SynthTown): rollouts whose true drive collides, predicted ones it does not
+        # have (the env would end an episode the world drives on) and true ones not predicted; None without a world
+        self.true_collided = self.false_collided = self.missed = None
 
     def add(self, t: int, pred_points, pred_valid, true_points, true_valid, grid, resampled: bool = False):
         pv, tv = _returns(pred_points, pred_valid, grid), _returns(true_points, true_valid, grid)
@@ -297,6 +300,9 @@ class _SimScores:
                "hits": self.hits.tolist(), "predicted_returns": self.pred.tolist(), "true_returns": self.true.tolist(),
                "truth_resampled_frames": self.resampled,
                "predicted_collision_episodes": self.collided, "episodes": self.episodes}
+        if self.true_collided is not None:
+            out.update(true_collision_episodes=self.true_collided, false_collision_episodes=self.false_collided,
+                       missed_collision_episodes=self.missed)
         out["cd_mean"] = mean(out["cd"])
         return out
 
@@ -312,7 +318,9 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
     with the env's `resample_to_rig`: a ray returns where a copied point lands on it) and the ground-plane
     prior (`baselines.ground_plane_depth` on the rig's directions), each against the same truth.
     Returns rows `"<method>, <mode>"` -> CD per horizon (mean over clips), return precision / recall per
-    horizon and over all horizons (pooled over clips: ratios of summed ray counts), counts.
+    horizon and over all horizons (pooled over clips: ratios of summed ray counts), counts, and for the model rows
+    the rollouts with a predicted collision; on SynthTown clips also how many true drives collide
+    (`SynthTown.collides` along `SynthTown.drive`) and how many predicted collisions are false or true ones missed.
     """
     actions = tuple(actions)
     bad = [m for m in actions if m not in SIMULATOR_ACTIONS]
@@ -323,7 +331,8 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
     dirs = rig.directions()
     methods = ("ViDAR", "LiDAR copy", "Ground-plane prior")
     rows = {f"{who}, {mode}": _SimScores(F) for mode in actions for who in methods}
-    town_of = _town_getter(world_cfg, town_fn) if any(m != "logged" for m in actions) else None
+    synthtown = all(isinstance(c.meta, dict) and "town_seed" in c.meta and "start_time" in c.meta for c in clips)
+    town_of = _town_getter(world_cfg, town_fn) if synthtown or any(m != "logged" for m in actions) else None
     from vidar_world.envs.imagine import resample_to_rig
 
     for s in range(0, len(clips), batch_size):
@@ -344,7 +353,16 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
         for k, (a, tr) in enumerate(zip(acts, truth)):
             mode, c = actions[k // len(chunk)], chunk[k % len(chunk)]
             rows[f"ViDAR, {mode}"].episodes += 1
-            rows[f"ViDAR, {mode}"].collided += int(pred_col[k].any())  # the env would end this episode
+            row = rows[f"ViDAR, {mode}"]
+            row.collided += int(pred_col[k].any())  # the env would end this episode
+            if synthtown:  # the true drive's own collision: SynthTown's cars never react to the ego, even when logged
+                town = town_of(c)
+                hit = any(town.collides(pose, time) for pose, time in town.drive(c, a))
+                if row.true_collided is None:
+                    row.true_collided = row.false_collided = row.missed = 0
+                row.true_collided += int(hit)
+                row.false_collided += int(pred_col[k].any() and not hit)
+                row.missed += int(hit and not pred_col[k].any())
             copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], a, c.lidar_to_ego)
             gd, ghit = baselines.ground_plane_depth(dirs, float(c.lidar_to_ego[2, 3]))
             ground = dirs * gd[:, None]
@@ -386,7 +404,8 @@ def markdown_table(results: dict) -> str:
             f"clips and horizons. {results.get('simulator_clips', results['num_clips'])} test clips per history; "
             "left / right: turns that were never driven, against the world's ray-cast truth for them. Predicted "
             "collisions: rollouts in which the env's collision check (occupancy in the ego footprint) fires, which "
-            "would end an imagined episode; the logged drives themselves do not collide.",
+            "would end an imagined episode; on SynthTown also those the true drive does not have (false), the true "
+            "drives that collide and those of them not predicted (missed).",
             "",
             "| History | Method | Actions | " + " | ".join(hz) + " | Precision | Recall | Predicted collisions |",
             "|---|---|---|" + "---|" * F + "---|---|---|",
@@ -395,6 +414,9 @@ def markdown_table(results: dict) -> str:
             for name, r in rows.items():
                 who, acts = name.rsplit(", ", 1) if ", " in name else (name, "")
                 col = f"{r['predicted_collision_episodes']} / {r['episodes']}" if r.get("episodes") else "-"
+                if r.get("true_collision_episodes") is not None:
+                    col += (f" ({r['false_collision_episodes']} false; truth {r['true_collision_episodes']}, "
+                            f"{r['missed_collision_episodes']} missed)")
                 lines.append(f"| {hist} | {who} | {acts} | " + " | ".join(_fmt(v) for v in r["cd"])
                              + f" | {_fmt(r.get('precision_all'), 3)} | {_fmt(r.get('recall_all'), 3)} | {col} |")
         lines += ["", "## Paper protocol: read out along the true future rays", ""]
