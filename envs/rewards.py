@@ -130,8 +130,8 @@ def footprint_occupancy(logits: torch.Tensor, index: torch.Tensor) -> torch.Tens
 
 
 def box_points(lidar_to_ego: np.ndarray, fp: EgoFootprint = EgoFootprint(), spacing: float = 0.2) -> np.ndarray:
-    """`[P, 3]` float32 LiDAR-frame points on a lattice over the ego box itself (x, y and z every `spacing`
-    metres, both faces included), for `box_occupancy`."""
+    """`[P, 3]` float32 LiDAR-frame points on a lattice over the ego box itself, for `box_occupancy`: both faces
+    of each side included, so the step is the one nearest `spacing` metres that divides the side."""
     if not spacing > 0:
         raise ValueError(f"box_points: spacing must be positive, got {spacing}")
     t = np.asarray(lidar_to_ego, dtype=np.float64)[:3, 3]

@@ -4,7 +4,7 @@ From the start of each `SynthTown-v0` episode of `examples/mbrl_rollouts.py` (sa
 seeds, so the same scenes), a fan of constant ego-motions (3 speeds x straight / left /
 right, 3 s) is rolled out in the model's imagination from the episode's camera history
 and in the true world. A branch is predicted to collide when its crash probability
-exceeds 0.5 (or `--threshold`), under three rules:
+exceeds 0.5 (or `--threshold`), under four rules:
 - calibrated (max): `P_crash = 1 - prod_t (1 - max over the swept footprint of p)`, p the
   calibrated occupancy (policies/calibration.py): what the risk planners use;
 - calibrated (union): the same with `1 - prod(1 - p)` over the footprint cells;
@@ -15,9 +15,10 @@ exceeds 0.5 (or `--threshold`), under three rules:
   (`envs.rewards.box_occupancy`) instead of over every cell the box touches: a diagnostic of
   whether the footprint's 1.6 m cells, not the model, make the flag's errors (read in the sweep).
 A second table sweeps the threshold (precision / recall of each rule at 0.1 ... 0.95), and the
-last line names the env flag's threshold with the highest min(precision, recall) on these starts:
-choose it on validation starts (`--seed 1000 --episodes 48`: other clips of the envs' default towns, the
-first four of the validation split), ship it with
+last line names the env flag's threshold with the highest min(precision, recall) on these starts.
+Choose it on validation starts (`--seed 1000 --episodes 48`: other clips of the envs' default towns, the
+first four of the validation split; for v7 also `--town-seeds 1000004,...,1000011 --episodes 96`, the two
+runs' branches summed by `--pool`), ship it with
 `python -m vidar_world.checkpoints export SRC DST --readout collision_threshold=X`, and read it on
 starts of the test split's towns (`--seed 0 --town-seeds 2000000,2000001,2000002,2000003`).
 
@@ -89,27 +90,40 @@ def balanced_threshold(sweep: dict) -> float:
     return float(max(sweep, key=score))
 
 
+def sweep_of(prob: np.ndarray, true: np.ndarray) -> dict:
+    """{"0.1": precision_recall(prob > 0.1, true), ...} over `SWEEP`."""
+    from vidar_world.policies.scoring import precision_recall
+
+    return {f"{th:g}": precision_recall(prob > th, true) for th in SWEEP}
+
+
+def sweep_rows(sweeps: dict) -> list[str]:
+    """The Markdown table of `{rule: sweep_of(...)}`: one row per threshold, "precision / recall" per rule."""
+    lines = ["| threshold | " + " | ".join(sweeps) + " |", "|---:|" + "---|" * len(sweeps)]
+    for th in SWEEP:
+        cells = (sweeps[n][f"{th:g}"] for n in sweeps)
+        lines.append(f"| {th:g} | " + " | ".join(f"{c['precision']:.2f} / {c['recall']:.2f}" for c in cells) + " |")
+    return lines
+
+
 def pool(paths: list[str]) -> tuple[str, dict]:
     """Precision / recall over the branches of several saved runs (the per-branch scores of their JSONs), per rule
     and threshold of the sweep, and each score's balanced threshold: a threshold chosen on more towns than one
-    run holds. Rules missing from a run are left out."""
-    from vidar_world.policies.scoring import precision_recall
-
-    runs = [json.loads(Path(p).read_text())["branches"] for p in paths]
+    run holds. Rules missing from a run are left out; runs of different checkpoints are refused."""
+    saved = [json.loads(Path(p).read_text()) for p in paths]
+    ckpts = {d["args"]["checkpoint"] for d in saved}
+    if len(ckpts) != 1:
+        raise ValueError(f"--pool: the runs scored different checkpoints {sorted(ckpts)}; pool runs of one checkpoint")
+    runs = [d["branches"] for d in saved]
     names = [n for n in runs[0] if n != "true" and all(n in r for r in runs)]
     true = np.concatenate([np.asarray(r["true"], bool) for r in runs])
-    sweeps = {n: {f"{th:g}": precision_recall(np.concatenate([np.asarray(r[n], float) for r in runs]) > th, true)
-                  for th in SWEEP} for n in names}
+    sweeps = {n: sweep_of(np.concatenate([np.asarray(r[n], float) for r in runs]), true) for n in names}
     best = {n: balanced_threshold(sweeps[n]) for n in names if n in SCORES}
-    lines = [f"Pooled: {len(true)} branches of {len(paths)} runs ({int(true.sum())} truly collide): "
-             + ", ".join(f"`{p}`" for p in paths) + ".", "",
-             "| threshold | " + " | ".join(names) + " |", "|---:|" + "---|" * len(names)]
-    for th in SWEEP:
-        lines.append(f"| {th:g} | " + " | ".join(f"{sweeps[n][f'{th:g}']['precision']:.2f} / "
-                                                  f"{sweeps[n][f'{th:g}']['recall']:.2f}" for n in names) + " |")
-    lines += ["", "The threshold with the highest min(precision, recall) over the pooled branches: "
-              + ", ".join(f"{n} {b:g}" for n, b in best.items()) + "."]
-    return "\n".join(lines) + "\n", {"runs": list(paths), "sweep": sweeps, "balanced_threshold": best}
+    lines = [f"Pooled: {len(true)} branches of {len(paths)} runs of `{ckpts.pop()}` ({int(true.sum())} truly collide): "
+             + ", ".join(f"`{p}`" for p in paths) + ".", "", *sweep_rows(sweeps), "",
+             "The threshold with the highest min(precision, recall) over the pooled branches: "
+             + ", ".join(f"{n} {b:g}" for n, b in best.items()) + "."]
+    return "\n".join(lines) + "\n", {"runs": list(paths), "sweep": sweeps, "balanced_thresholds": best}
 
 
 def main(argv=None) -> int:
@@ -125,7 +139,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="out/collision_agreement")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     ap.add_argument("--pool", nargs="+", metavar="JSON", default=None,
-                    help="no rollouts: pool the branches of saved runs' collision_agreement.json files and sweep them")
+                    help="no rollouts: pool the branches of saved runs' collision_agreement.json files (of one "
+                         "checkpoint) and sweep them; the other options but --out are not used")
     args = ap.parse_args(argv)
     if args.pool:
         md, res = pool(args.pool)
@@ -168,7 +183,7 @@ def main(argv=None) -> int:
         prob = probs[name] = np.concatenate([e["rules"][name] for e in per])
         score = name in SCORES  # a score with its own threshold, not a probability
         rule_th = flag_threshold if name == "env flag" else prob_threshold
-        sweep = {f"{th:g}": precision_recall(prob > th, true) for th in SWEEP}
+        sweep = sweep_of(prob, true)
         if name == "box read":  # no shipped threshold: its best on these starts (optimistic; the sweep shows all)
             rule_th = balanced_threshold(sweep)
         pr = precision_recall(prob > rule_th, true)
@@ -179,10 +194,7 @@ def main(argv=None) -> int:
         ece = "- (a score)" if score else f"{pr['ece']:.3f}"
         lines.append(f"| {name} | {rule_th:g} | {pr['precision']:.2f} | {pr['recall']:.2f} | {pr['predicted']} | {ece} |")
     lines += ["", "Precision / recall per threshold (a branch predicted to collide when its probability > threshold):", "",
-              "| threshold | " + " | ".join(results) + " |", "|---:|" + "---|" * len(results)]
-    for th in SWEEP:
-        cells = (results[n]["sweep"][f"{th:g}"] for n in results)
-        lines.append(f"| {th:g} | " + " | ".join(f"{c['precision']:.2f} / {c['recall']:.2f}" for c in cells) + " |")
+              *sweep_rows({n: r["sweep"] for n, r in results.items()})]
     best = balanced_threshold(results["env flag"]["sweep"])
     best_box = results["box read"]["threshold"]
     at = lambda name, th: results[name]["sweep"][f"{th:g}"]

@@ -239,13 +239,17 @@ def test_simulator_perfect_stand_in_scores_zero(tiny_setup, synthtown_clips, mon
         assert r["cd"] == pytest.approx(alone[name]["cd"]) and r["hits"] == alone[name]["hits"], name
 
 
-@pytest.mark.parametrize("truth", [False, True])
-def test_simulator_counts_false_and_missed_collisions(tiny_setup, synthtown_clips, monkeypatch, truth):
-    # the first logged rollout is predicted to collide; the world says every drive collides (truth) or none does
+def test_simulator_counts_false_and_missed_collisions(tiny_setup, synthtown_clips, monkeypatch):
+    # The stand-in predicts a crash for the first logged rollout only. The world "collides" wherever a drive
+    # leaves the logged path: the logged drives (driven from each clip's now with its own actions) never do, the
+    # turns do, so the counts show that each rollout's truth is its own mode's drive.
+    import dataclasses
+
     from vidar_world.world.synthtown import SynthTown
 
     _, mcfg, model, _ = tiny_setup
     wcfg, ds, clips = synthtown_clips
+    logged = [q for c in clips for q in np.asarray(c.ego_poses[c.num_history:])]
 
     def stand_in(model, rig, cl, actions, return_collisions=False):
         pts = np.zeros((len(cl), actions.shape[1], rig.num_rays, 3), np.float32)
@@ -254,20 +258,24 @@ def test_simulator_counts_false_and_missed_collisions(tiny_setup, synthtown_clip
         return pts, np.zeros(pts.shape[:3], bool), col
 
     monkeypatch.setattr(E, "imagine_on_rig", stand_in)
-    monkeypatch.setattr(SynthTown, "collides", lambda self, pose, time: truth)
+    monkeypatch.setattr(SynthTown, "collides", lambda self, pose, time: not any(np.allclose(pose, q, atol=1e-6) for q in logged))
     rows = E.evaluate_simulator(model, clips, wcfg, mcfg.grid, town_fn=ds.town, batch_size=len(clips))
     n = len(clips)
-    for mode in ("logged", "left", "right"):
-        r, pred = rows[f"ViDAR, {mode}"], int(mode == "logged")
-        assert r["predicted_collision_episodes"] == pred and r["episodes"] == n
-        assert r["true_collision_episodes"] == (n if truth else 0)
-        assert r["false_collision_episodes"] == (0 if truth else pred)
-        assert r["missed_collision_episodes"] == (n - pred if truth else 0)
+    want = {"logged": (1, 0, 1, 0), "left": (0, n, 0, n), "right": (0, n, 0, n)}  # predicted, true, false, missed
+    for mode, (pred, true, false, missed) in want.items():
+        r = rows[f"ViDAR, {mode}"]
+        got = (r["predicted_collision_episodes"], r["true_collision_episodes"], r["false_collision_episodes"],
+               r["missed_collision_episodes"])
+        assert got == (pred, true, false, missed) and r["episodes"] == n, (mode, got)
     assert "true_collision_episodes" not in rows["LiDAR copy, logged"]  # only the model's rows predict collisions
     table = E.markdown_table({"num_future": clips[0].num_future, "num_clips": n, "tables": {},
                               "simulator": {"1 s": rows}})
-    want = f"{1} / {n} ({0 if truth else 1} false; truth {n if truth else 0}, {n - 1 if truth else 0} missed)"
-    assert want in table
+    assert f"| 1 / {n} (1 false; truth 0, 0 missed) |" in table and f"| 0 / {n} (0 false; truth {n}, {n} missed) |" in table
+    # clips without a town (a nuScenes log): the logged actions are scored, no truth is counted
+    foreign = [dataclasses.replace(c, meta={}) for c in clips]
+    rows = E.evaluate_simulator(model, foreign, wcfg, mcfg.grid, actions=("logged",), batch_size=len(clips))
+    assert rows["ViDAR, logged"]["predicted_collision_episodes"] == 1
+    assert "true_collision_episodes" not in rows["ViDAR, logged"]
 
 
 def test_simulator_table_with_the_model(tiny_setup, synthtown_clips):

@@ -173,8 +173,34 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     agree_json = str(tmp_path / "agree" / "collision_agreement.json")
     assert _example("collision_agreement").main(["--pool", agree_json, agree_json, "--out", str(tmp_path / "pool")]) == 0
     pooled = json.loads((tmp_path / "pool" / "pooled.json").read_text())
-    assert pooled["balanced_threshold"] == {"env flag": best, "box read": res["box read"]["threshold"]}
+    assert pooled["balanced_thresholds"] == {"env flag": best, "box read": res["box read"]["threshold"]}
     assert all(pooled["sweep"][n][th]["tp"] == 2 * res[n]["sweep"][th]["tp"] for n in res for th in res[n]["sweep"])
+
+
+def test_pool_recounts_the_branches_of_several_runs(tmp_path):
+    """`collision_agreement --pool` counts over the concatenated branches of runs of one checkpoint, keeps each
+    run's truth with its own scores, drops a rule one run lacks, and refuses runs of different checkpoints."""
+    import json
+
+    ca = _example("collision_agreement")
+    a = {"args": {"checkpoint": "c.pt"}, "branches": {"true": [True, False, True], "env flag": [0.9, 0.7, 0.2],
+                                                       "box read": [0.9, 0.1, 0.95], "calibrated (max)": [0.1, 0.1, 0.1]}}
+    b = {"args": {"checkpoint": "c.pt"}, "branches": {"true": [False, True], "env flag": [0.1, 0.6],
+                                                       "box read": [0.8, 0.3]}}
+    (tmp_path / "a.json").write_text(json.dumps(a))
+    (tmp_path / "b.json").write_text(json.dumps(b))
+    md, res = ca.pool([str(tmp_path / "a.json"), str(tmp_path / "b.json")])
+    assert set(res["sweep"]) == {"env flag", "box read"}  # "calibrated (max)" is not in b
+    # at 0.5: env flag predicts branches 0, 1, 4 of truth [1, 0, 1, 0, 1]: 2 hits of 3 predicted, 3 true
+    c = res["sweep"]["env flag"]["0.5"]
+    assert (c["tp"], c["predicted"], c["true"]) == (2, 3, 3)
+    c = res["sweep"]["box read"]["0.5"]  # predicts 0, 2, 3: hits 0 and 2
+    assert (c["tp"], c["predicted"], c["true"]) == (2, 3, 3)
+    assert "5 branches of 2 runs of `c.pt` (3 truly collide)" in md
+    b["args"]["checkpoint"] = "other.pt"
+    (tmp_path / "b.json").write_text(json.dumps(b))
+    with pytest.raises(ValueError, match="different checkpoints"):
+        ca.pool([str(tmp_path / "a.json"), str(tmp_path / "b.json")])
 
 
 def test_map_f1_counts_cells():

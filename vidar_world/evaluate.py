@@ -352,23 +352,23 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
                                                       return_collisions=True)
         for k, (a, tr) in enumerate(zip(acts, truth)):
             mode, c = actions[k // len(chunk)], chunk[k % len(chunk)]
-            rows[f"ViDAR, {mode}"].episodes += 1
-            row = rows[f"ViDAR, {mode}"]
-            row.collided += int(pred_col[k].any())  # the env would end this episode
-            if synthtown:  # the true drive's own collision: SynthTown's cars never react to the ego, even when logged
+            row, predicted = rows[f"ViDAR, {mode}"], bool(pred_col[k].any())  # the env would end this episode
+            row.episodes += 1
+            row.collided += int(predicted)
+            if synthtown:  # the true drive's own collision at the keyframes: SynthTown's cars never react to the ego
                 town = town_of(c)
                 hit = any(town.collides(pose, time) for pose, time in town.drive(c, a))
                 if row.true_collided is None:
                     row.true_collided = row.false_collided = row.missed = 0
                 row.true_collided += int(hit)
-                row.false_collided += int(pred_col[k].any() and not hit)
-                row.missed += int(hit and not pred_col[k].any())
+                row.false_collided += int(predicted and not hit)
+                row.missed += int(hit and not predicted)
             copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], a, c.lidar_to_ego)
             gd, ghit = baselines.ground_plane_depth(dirs, float(c.lidar_to_ego[2, 3]))
             ground = dirs * gd[:, None]
             for t in range(F):
                 tp, tv, res = tr[t]
-                rows[f"ViDAR, {mode}"].add(t, pred_pts[k, t], pred_val[k, t], tp, tv, grid, res)
+                row.add(t, pred_pts[k, t], pred_val[k, t], tp, tv, grid, res)
                 cp, cv = resample_to_rig(copies[t], np.ones(len(copies[t]), bool), rig)
                 rows[f"LiDAR copy, {mode}"].add(t, cp, cv, tp, tv, grid, res)
                 rows[f"Ground-plane prior, {mode}"].add(t, ground, ghit, tp, tv, grid, res)
