@@ -169,3 +169,37 @@ def test_grid_oracle_fits_a_volume_whose_read_out_finds_the_true_returns():
     _, depth, ok = RigReadout(points, grid, 1.0, 0.0)(logits)
     assert ok[0, :8].all() and not ok[0, 8]  # every in-volume ray returns, the outside one does not
     assert np.abs(depth[0, :8].numpy() - np.linalg.norm(true, axis=1)).max() < 3.2  # within a waypoint
+
+
+def test_footprint_oracle_fires_on_returns_in_the_footprints_voxels_only():
+    """`fires` is the env's cell rule on a cloud: a valid return in a voxel of the footprint fires it; one beside
+    the footprint, an invalid one, or one outside the volume does not. The 0.8 m grid's footprint is tighter."""
+    import dataclasses
+
+    import numpy as np
+
+    from vidar_world.envs.rewards import footprint_indices
+    from vidar_world.geometry import ForecastGrid
+
+    fires = load_script("benchmarks/footprint_oracle.py").fires
+    grid = ForecastGrid()
+    L = np.eye(4)
+    L[:3, 3] = (0.9, 0.0, 1.8)
+    fp64 = set(footprint_indices(grid, L).tolist())
+    fine = dataclasses.replace(grid, bev_size=128)
+    fp128 = set(footprint_indices(fine, L).tolist())
+    z = 1.0 - 1.8  # 1 m above the ground, LiDAR frame
+    # 1.85 m behind the rear axle (0.9 m behind the box): in a touched 1.6 m cell (back to -3.2 m in the LiDAR
+    # frame), not in a touched 0.8 m one (back to -2.4 m)
+    inside_cell_not_box = np.array([[-2.75, 0.0, z]])
+    assert fires(inside_cell_not_box, np.array([True]), fp64, grid)
+    assert not fires(inside_cell_not_box, np.array([True]), fp128, fine)
+    assert fires(np.array([[0.0, 1.3, z]]), np.array([True]), fp128, fine)  # beside the box, in a touched 0.8 m cell
+    assert not fires(inside_cell_not_box, np.array([False]), fp64, grid)  # invalid rays do not count
+    assert not fires(np.array([[0.5, 5.0, z]]), np.array([True]), fp64, grid)  # the next lane
+    assert not fires(np.array([[0.5, 0.0, -1.7]]), np.array([True]), fp64, grid)  # the ground under the ego
+    assert not fires(np.array([[80.0, 0.0, z]]), np.array([True]), fp64, grid)  # outside the volume
+    rows = load_script("benchmarks/footprint_oracle.py").table(
+        {"logged": {"drives": 16, "true": 0, "cells": {64: (1, 1), 128: (0, 0)}, "box": (0, 0)}}, [64, 128], grid)
+    assert rows[0].count("m cells") == 2 and "1.6 m cells" in rows[0] and "0.8 m cells" in rows[0]
+    assert rows[2] == "| logged | 16 | 0 | 1 / 1 | 0 / 0 | 0 / 0 |"
