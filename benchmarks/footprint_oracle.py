@@ -9,7 +9,9 @@ above the ground) is high. Here the occupancy is the truth's: a voxel is occupie
 of that future step has a return. For the test clips of `vidar-world evaluate` (the same clips, the logged
 drives and the never-driven left / right turns) the table counts the drives on which that rule fires at some
 step, and how many of them the world does not collide on (`SynthTown.collides` along `SynthTown.drive`). A
-false flag here is the grid's and the rule's, not the model's: no model on that grid could avoid it. The last
+false flag here is the grid's and the rule's, not the model's: no model whose map matches the true returns on that
+grid could avoid it (a map of what the LiDAR does not see could only fire more). A drive counts as flagged when the
+rule fires at some step, as `evaluate` counts the model's. The last
 column applies the box itself (a return inside the 4.5 x 1.9 m box, `envs.rewards.points_in_footprint`).
 """
 from __future__ import annotations
