@@ -81,7 +81,7 @@ def main(argv=None) -> int:
             town = town_of(clip)
             acts = np.asarray(clip.future_actions) if mode == "logged" else counterfactual_actions(clip, mode)
             pts, val = (clip.future_points, clip.future_valid) if mode == "logged" else town.true_future(clip, acts)
-            hit = any(town.collides(pose, t) for pose, t in town.drive(clip, acts))
+            hit = bool(town.drive_collisions(clip, acts).any())
             c["drives"] += 1
             c["true"] += int(hit)
             for s, g in grids.items():

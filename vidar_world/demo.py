@@ -149,10 +149,7 @@ def imagine_and_compare(model, world, clip, actions: np.ndarray, names=BRANCHES,
 
 def branch_collisions(world, clip, actions: np.ndarray) -> np.ndarray:
     """`[K, T]` bool: does the ego box collide in the true world at each step of each branch?"""
-    H = clip.num_history
-    start, t0 = np.asarray(clip.ego_poses[H - 1]), float(clip.meta["start_time"])
-    return np.array([[world.collides(P, world.frame_time(t0, H + t)) for t, P in enumerate(poses_from_actions(a, start)[1:])]
-                     for a in actions])
+    return np.stack([world.drive_collisions(clip, a) for a in actions])
 
 
 def pick_clip(world, start: int = 0, tries: int = 30, yaw_step: float = 0.12, speed: float | None = None) -> int:

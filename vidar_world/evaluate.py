@@ -356,8 +356,7 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
             row.episodes += 1
             row.collided += int(predicted)
             if synthtown:  # the true drive's own collision at the keyframes: SynthTown's cars never react to the ego
-                town = town_of(c)
-                hit = any(town.collides(pose, time) for pose, time in town.drive(c, a))
+                hit = bool(town_of(c).drive_collisions(c, a).any())
                 if row.true_collided is None:
                     row.true_collided = row.false_collided = row.missed = 0
                 row.true_collided += int(hit)

@@ -246,6 +246,11 @@ class SynthTown:
             out.append((pose, self.frame_time(t0, H + k)))
         return out
 
+    def drive_collisions(self, clip: Clip, actions) -> np.ndarray:
+        """`[F']` bool: does the ego box collide (`collides`) at each future keyframe of driving `actions [F', 3]`
+        from the clip's now (`drive`)?"""
+        return np.array([self.collides(pose, t) for pose, t in self.drive(clip, actions)], dtype=bool)
+
     def true_future(self, clip: Clip, actions) -> tuple[np.ndarray, np.ndarray]:
         """Counterfactual truth: the LiDAR the ego would have seen driving `actions [F', 3]` from the clip's now.
 
