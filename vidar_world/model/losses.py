@@ -125,3 +125,64 @@ def dvr_loss(logits: torch.Tensor, rays: torch.Tensor, mask: torch.Tensor, grid:
     err = (pred - safe.norm(dim=-1)).abs()
     m = mask.to(err.dtype)
     return (err * m).sum() / m.sum().clamp_min(1.0)
+
+
+def seen_obstacle_map(points: torch.Tensor, valid: torch.Tensor, lidar_to_ego: torch.Tensor, grid: ForecastGrid,
+                      band=(0.4, 2.5), max_range: float = 20.0, azimuth_bins: int = 360):
+    """What a true sweep says about the obstacle band of each BEV column within `max_range` m of the LiDAR.
+
+    `points [B, N, 3]` (own LiDAR frame, whose axes are the ego's), `valid [B, N]`, `lidar_to_ego [B, 4, 4]`
+    -> `(target [B, H, W] float32, labeled [B, H, W] bool)`. A column is 1 where a return lies in it with
+    ego-frame height in `band` (metres above the ground); 0 where it was seen free: its centre lies more than
+    one cell short of the nearest band return of its azimuth bin (and of the farthest return of any height
+    there), so that bin's rays crossed it. Columns behind the first band return (occluded, or inside it) and
+    beyond `max_range` are left out: the sweep says nothing about them.
+    """
+    C, cell = grid.bev_size, grid.cell_xy
+    c = -grid.xy_range + (torch.arange(C, dtype=torch.float32) + 0.5) * cell
+    cx, cy = torch.meshgrid(c, c, indexing="ij")
+    rc = torch.hypot(cx, cy).reshape(-1)
+    to_bin = lambda x, y: ((torch.atan2(y, x) + torch.pi) / (2 * torch.pi) * azimuth_bins).long().clamp(0, azimuth_bins - 1)
+    cbin = to_bin(cx, cy).reshape(-1)
+    points, valid, L = points.detach().float().cpu(), valid.cpu(), lidar_to_ego.detach().float().cpu()
+    B = points.shape[0]
+    target = torch.zeros(B, C * C)
+    labeled = torch.zeros(B, C * C, dtype=torch.bool)
+    for b in range(B):
+        p = points[b][valid[b]]
+        r, a = torch.hypot(p[:, 0], p[:, 1]), to_bin(p[:, 0], p[:, 1])
+        z = p[:, 2] + L[b, 2, 3]
+        i = torch.floor((p[:, 0] + grid.xy_range) / cell).long()
+        j = torch.floor((p[:, 1] + grid.xy_range) / cell).long()
+        hit = (z >= band[0]) & (z <= band[1]) & (r > 1e-3)
+        inside = hit & (i >= 0) & (i < C) & (j >= 0) & (j < C)
+        occ = torch.zeros(C * C, dtype=torch.bool)
+        occ[i[inside] * C + j[inside]] = True
+        first = torch.full((azimuth_bins,), float("inf")).scatter_reduce(0, a[hit], r[hit], "amin")
+        far = torch.zeros(azimuth_bins).scatter_reduce(0, a, r, "amax")
+        free = (rc < torch.minimum(first, far)[cbin] - cell) & ~occ
+        target[b] = occ.float()
+        labeled[b] = (rc <= max_range) & (occ | free)
+    dev = lidar_to_ego.device
+    return target.view(B, C, C).to(dev), labeled.view(B, C, C).to(dev)
+
+
+def band_bins(grid: ForecastGrid, lidar_to_ego: torch.Tensor, band=(0.4, 2.5)) -> torch.Tensor:
+    """`[B, Z]` bool: the height bins whose centre (ego frame, `lidar_to_ego [B, 4, 4]`) lies in `band`."""
+    zc = grid.z_min + (torch.arange(grid.z_bins, device=lidar_to_ego.device) + 0.5) * grid.cell_z
+    z = zc[None] + lidar_to_ego[:, 2, 3, None].float()
+    return (z >= band[0]) & (z <= band[1])
+
+
+def column_bce_loss(logits: torch.Tensor, target: torch.Tensor, labeled: torch.Tensor, bins: torch.Tensor,
+                    offset: torch.Tensor | float = 0.0) -> torch.Tensor:
+    """Binary cross-entropy of each column's score, `max over bins of logits - offset` (what the planners'
+    map and the env's collision flag read), against `target [B, H, W]` on the `labeled [B, H, W]` columns.
+
+    `logits [B, Z, H, W]`, `bins [B, Z]` bool -> scalar (mean over labeled columns; 0 when there are none).
+    """
+    logits = full_precision(logits)
+    score = logits.masked_fill(~bins[:, :, None, None], float("-inf")).amax(1) - offset  # [B, H, W]
+    per = torch.nn.functional.binary_cross_entropy_with_logits(score, target.to(score.dtype), reduction="none")
+    m = labeled.to(per.dtype)
+    return (per * m).sum() / m.sum().clamp_min(1.0)

@@ -20,7 +20,7 @@ from vidar_world.model.config import ModelConfig
 from vidar_world.model.decoder import FutureDecoder
 from vidar_world.model.encoder import HistoryEncoder
 from vidar_world.model.head import OccupancyHead
-from vidar_world.model.losses import dvr_loss, ray_ce_loss, sample_gt_rays
+from vidar_world.model.losses import band_bins, column_bce_loss, dvr_loss, ray_ce_loss, sample_gt_rays, seen_obstacle_map
 
 
 @dataclass
@@ -215,12 +215,24 @@ class ViDAR(nn.Module):
         loss_fn = ray_ce_loss if cfg.loss == "ray_ce" else dvr_loss
         null = self.null if cfg.null_logit else None
         stats, aux = {"supervised_future": float(s + 1)}, None
+        bins = band_bins(cfg.grid, batch.lidar_to_ego) if cfg.occupancy_weight > 0 else None
+        offset = null.detach() if null is not None else 0.0  # the BCE moves the logits, not the return decision
+
+        def supervise(logits, points, valid, rays, mask, inside, name):
+            term = loss_fn(logits, rays, mask, cfg.grid, cfg.ray_step, null, inside)
+            stats[name] = float(term.detach())
+            if bins is not None:
+                target, labeled = seen_obstacle_map(points, valid, batch.lidar_to_ego, cfg.grid, max_range=cfg.occupancy_range)
+                occ = column_bce_loss(logits, target, labeled, bins, offset)
+                stats[name.replace("loss", "occ")] = float(occ.detach())
+                term = term + cfg.occupancy_weight * occ
+            return term
+
         if cfg.current_frame_weight > 0:
             # The official recipe's auxiliary supervision on the current frame: the encoder's BEV read
             # out against the current sweep, so geometry reaches the encoder directly.
-            rays, mask, inside = draw(batch.history_points[:, -1], batch.history_valid[:, -1])
-            aux = loss_fn(self.occupancy(state), rays, mask, cfg.grid, cfg.ray_step, null, inside)
-            stats["loss_t0"] = float(aux.detach())
+            pts, val = batch.history_points[:, -1], batch.history_valid[:, -1]
+            aux = supervise(self.occupancy(state), pts, val, *draw(pts, val), "loss_t0")
         if cfg.supervise_all_futures:
             s = T - 1  # every future keeps its graph and joins the loss (the paper's costlier alternative)
             stats["supervised_future"] = 0.0
@@ -230,9 +242,8 @@ class ViDAR(nn.Module):
                 state = self.step(state, batch.future_actions[:, t])
             rays, mask, inside = gt[t]
             if t == s or cfg.supervise_all_futures:
-                term = loss_fn(self.occupancy(state), rays, mask, cfg.grid, cfg.ray_step, null, inside)
-                terms.append(term)
-                stats[f"loss_t{t + 1}"] = float(term.detach())
+                terms.append(supervise(self.occupancy(state), batch.future_points[:, t], batch.future_valid[:, t],
+                                       rays, mask, inside, f"loss_t{t + 1}"))
                 stats["rays"] = float(mask.sum())
             elif log_futures:
                 with torch.no_grad():
