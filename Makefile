@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean checkpoint checkpoint-v4 checkpoint-v6 checkpoint-fast
+.PHONY: demo test bench clean checkpoint checkpoint-v4 checkpoint-v6 checkpoint-v7 checkpoint-fast
 
 # A resumable run must be newer than the weights it started from: $(call refuse_stale,<run folder>,<start file>,<folders to remove>)
 refuse_stale = @[ ! -f $(1)/last.pt ] || [ $(1)/last.pt -nt $(2) ] || \
@@ -45,8 +45,8 @@ checkpoint-v4: $(STAMP)
 		--readout readout_null_offset=-0.5 collision_threshold=0.45
 	$(call calibrate,vidar_v4,out/calibration-v4)
 
-# v6 (vidar_world/assets/vidar_v6.pt, the start of the shipped v7) from vidar_world/assets/vidar_v4.pt (the shipped one,
-# or the one `make checkpoint-v4` rebuilt; `make checkpoint-v4 checkpoint-v6 checkpoint` is everything from scratch):
+# v6 (vidar_world/assets/vidar_v6.pt, the start of v7) from vidar_world/assets/vidar_v4.pt (the shipped one,
+# or the one `make checkpoint-v4` rebuilt; `make checkpoint-v4 checkpoint-v6 checkpoint-v7 checkpoint` is everything from scratch):
 # v4 fine-tuned on 128 x 224 cameras (the cpu-v6 preset: 400 steps, continued to 800; the clips render on the fly
 # into their own cache folder), exported and its occupancy calibration refitted. About 40 min on one thread here;
 # both phases resume, so a run older than v4's file stops the target (remove runs/cpu-v6-400 and runs/cpu-v6).
@@ -58,15 +58,25 @@ checkpoint-v6: $(STAMP)
 		--readout collision_threshold=0.6
 	$(call calibrate,vidar_v6,out/calibration-v6)
 
-# The shipped checkpoint (v7) from vidar_world/assets/vidar_v6.pt: v6 fine-tuned 400 steps with half of the training
-# clips driven along counterfactual futures SynthTown renders (the cpu-v7 preset), exported as the default and its
-# occupancy calibration refitted. About 16 min on one thread here; the run resumes, so a run older than v6's file
-# stops the target (remove runs/cpu-v7 to retrain).
-checkpoint: $(STAMP)
+# v7 (vidar_world/assets/vidar_v7.pt, the start of the shipped v8) from vidar_world/assets/vidar_v6.pt: v6 fine-tuned
+# 400 steps with half of the training clips driven along counterfactual futures SynthTown renders (the cpu-v7
+# preset), exported and its occupancy calibration refitted. About 16 min on one thread here; the run resumes, so a
+# run older than v6's file stops the target (remove runs/cpu-v7 to retrain).
+checkpoint-v7: $(STAMP)
 	$(call refuse_stale,runs/cpu-v7,vidar_world/assets/vidar_v6.pt,runs/cpu-v7)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v7 --out runs/cpu-v7 --resume --threads 1
-	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v7/last.pt vidar_world/assets/vidar_default.pt \
+	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v7/last.pt vidar_world/assets/vidar_v7.pt \
 		--readout collision_threshold=0.75
+	$(call calibrate,vidar_v7,out/calibration-v7)
+
+# The shipped checkpoint (v8) from vidar_world/assets/vidar_v7.pt: v7 fine-tuned 400 more steps of the same recipe
+# with the column BCE (the cpu-v8 preset), exported as the default and its occupancy calibration refitted. About
+# 12 min on one thread here; the run resumes, so a run older than v7's file stops the target (remove runs/cpu-v8).
+checkpoint: $(STAMP)
+	$(call refuse_stale,runs/cpu-v8,vidar_world/assets/vidar_v7.pt,runs/cpu-v8)
+	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v8 --out runs/cpu-v8 --resume --threads 1
+	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v8/last.pt vidar_world/assets/vidar_default.pt \
+		--readout collision_threshold=0.25
 	$(call calibrate,vidar_default,out/calibration)
 
 # The fast simulator (vidar_world/assets/vidar_fast.pt, v5) from v4: its Future Decoder cut

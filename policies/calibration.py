@@ -207,8 +207,15 @@ def checkpoint_id(path) -> str:
         h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
         h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
     cfg = {k: v for k, v in to_dict(ckpt["model_config"]).items() if k not in READOUT_KEYS}
+    # Keys added to ModelConfig after calibrations were first tied to checkpoints count only where they differ from
+    # their default, so a config that predates them hashes as it did (its shipped calibration stays valid).
+    defaults = to_dict(type(ckpt["model_config"])())
+    cfg = {k: v for k, v in cfg.items() if k not in _LATER_KEYS or v != defaults[k]}
     h.update(json.dumps(cfg, sort_keys=True, default=str).encode())
     return "weights:" + h.hexdigest()[:16]
+
+
+_LATER_KEYS = ("occupancy_weight", "occupancy_range")
 
 
 def _file_id(path) -> str:

@@ -281,7 +281,27 @@ def test_calibration_refuses_another_checkpoint(tmp_path):
         cal.check_checkpoint(tmp_path / "a_offset.pt")
 
 
-@pytest.mark.parametrize("name", ["DEFAULT_CHECKPOINT", "V6_CHECKPOINT", "V4_CHECKPOINT", "FAST_CHECKPOINT"])
+def test_checkpoint_id_counts_a_later_config_key_only_where_it_is_set(tmp_path):
+    """A config written before `occupancy_weight` existed hashes as one that holds its default (the shipped
+    calibrations of older checkpoints stay valid), and setting it gives another id."""
+    import dataclasses
+
+    from vidar_world import checkpoints as ck
+    from vidar_world.config_utils import to_dict
+    from vidar_world.model import ViDAR, preset
+    from vidar_world.policies.calibration import checkpoint_id
+
+    torch.manual_seed(0)
+    m = ViDAR(preset("tiny", null_logit=True))
+    old = {k: v for k, v in to_dict(m.config).items() if k not in ("occupancy_weight", "occupancy_range")}
+    ids = []
+    for name, cfg in (("old", old), ("default", m.config), ("set", dataclasses.replace(m.config, occupancy_weight=1.0))):
+        ck.save_checkpoint(tmp_path / f"{name}.pt", model=m, model_config=cfg, step=0)
+        ids.append(checkpoint_id(tmp_path / f"{name}.pt"))
+    assert ids[0] == ids[1] != ids[2]
+
+
+@pytest.mark.parametrize("name", ["DEFAULT_CHECKPOINT", "V7_CHECKPOINT", "V6_CHECKPOINT", "V4_CHECKPOINT", "FAST_CHECKPOINT"])
 def test_shipped_calibration_belongs_to_the_shipped_checkpoint(name):
     from vidar_world import checkpoints
 

@@ -176,24 +176,37 @@ def test_v6_is_v4_fine_tuned_on_larger_cameras():
     assert not torch.equal(v4.state_dict()[name], v6.state_dict()[name])
 
 
-def test_default_checkpoint_is_v6_fine_tuned_on_counterfactual_futures():
+def test_v7_is_v6_fine_tuned_on_counterfactual_futures():
     """v7 is v6's model (the same config but for its own collision threshold), trained on counterfactual futures
     from v6's file, and its weights moved."""
-    v6, v7 = ck.load_model(ck.V6_CHECKPOINT), ck.load_model(ck.DEFAULT_CHECKPOINT)
+    v6, v7 = ck.load_model(ck.V6_CHECKPOINT), ck.load_model(ck.V7_CHECKPOINT)
     assert dataclasses.replace(v7.config, collision_threshold=v6.config.collision_threshold) == v6.config
-    tc = ck.load_checkpoint(ck.DEFAULT_CHECKPOINT)["train_config"]
+    tc = ck.load_checkpoint(ck.V7_CHECKPOINT)["train_config"]
     assert tc["counterfactual_futures"] == 0.5 and tc["init_from"] == "vidar_world/assets/vidar_v6.pt"
     name = "decoder.layers.0.ffn.net.0.weight"
     assert not torch.equal(v6.state_dict()[name], v7.state_dict()[name])
 
 
+def test_default_checkpoint_is_v7_fine_tuned_with_the_column_bce():
+    """v8 is v7's model trained with the column BCE (nothing else in the config differs but the threshold), from
+    v7's file, and its weights moved."""
+    v7, v8 = ck.load_model(ck.V7_CHECKPOINT), ck.load_model(ck.DEFAULT_CHECKPOINT)
+    assert v7.config.occupancy_weight == 0.0 and v8.config.occupancy_weight == 1.0
+    assert dataclasses.replace(v8.config, occupancy_weight=0.0, collision_threshold=v7.config.collision_threshold) == v7.config
+    tc = ck.load_checkpoint(ck.DEFAULT_CHECKPOINT)["train_config"]
+    assert tc["counterfactual_futures"] == 0.5 and tc["init_from"] == "vidar_world/assets/vidar_v7.pt"
+    name = "head.proj.weight"
+    assert not torch.equal(v7.state_dict()[name], v8.state_dict()[name])
+
+
 @pytest.mark.parametrize("checkpoint, preset_name, free", [("FAST_CHECKPOINT", "cpu-fast", {"name", "init_from"}),
                                                           ("V6_CHECKPOINT", "cpu-v6", {"name"}),
-                                                          ("DEFAULT_CHECKPOINT", "cpu-v7", {"name"})])
+                                                          ("V7_CHECKPOINT", "cpu-v7", {"name"}),
+                                                          ("DEFAULT_CHECKPOINT", "cpu-v8", {"name"})])
 def test_make_targets_train_the_recipe_the_shipped_checkpoints_record(checkpoint, preset_name, free):
-    """`make checkpoint` trains `cpu-v7`, `make checkpoint-v6` `cpu-v6` and `make checkpoint-fast` `cpu-fast`: each
-    must be the run that made the shipped file (its recorded train config, all but the preset's label and, for the fast one, where the cut
-    weights lay: the Makefile passes them) and build its model, and the Makefile's export must set the file's
+    """`make checkpoint` trains `cpu-v8`, `make checkpoint-v7` `cpu-v7`, `make checkpoint-v6` `cpu-v6` and `make
+    checkpoint-fast` `cpu-fast`: each must be the run that made the shipped file (its recorded train config, all but
+    the preset's label and, for the fast one, where the cut weights lay: the Makefile passes them) and build its model, and the Makefile's export must set the file's
     collision threshold (tuned on validation starts after training)."""
     import re
 

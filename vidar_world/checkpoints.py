@@ -37,9 +37,11 @@ VERSION = 1
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "vidar_default.pt"
 # v4, the default until v6 (docs/fidelity.md): v6 and the fast simulator were both fine-tuned from it.
 V4_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vidar_v4.pt")
-# v6, the default until v7: v4 fine-tuned on 128 x 224 cameras; v7 (the default) is v6 fine-tuned on
-# counterfactual futures (docs/fidelity.md, "v7").
+# v6, the default until v7: v4 fine-tuned on 128 x 224 cameras.
 V6_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vidar_v6.pt")
+# v7, the default until v8: v6 fine-tuned on counterfactual futures (docs/fidelity.md, "v7"); v8 (the default) is
+# v7 fine-tuned with the column BCE (docs/fidelity.md, "v8").
+V7_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vidar_v7.pt")
 # The fast simulator (v5): v4's weights with a 1-layer Future Decoder, fine-tuned; an imagined step costs about
 # half of v4's, its clouds are up to 11 % further from the truth than v4's (docs/fidelity.md, "v5").
 FAST_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vidar_fast.pt")

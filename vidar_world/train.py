@@ -158,12 +158,20 @@ PRESETS["cpu-v6"] = dataclasses.replace(
     init_from="vidar_world/assets/vidar_v4.pt", world_overrides=dict(PRESETS["cpu-v2"].world_overrides),
     model_overrides={**PRESETS["cpu-v2"].model_overrides, "readout_null_offset": -0.5, "image_size": [128, 224]})
 
-# v7, the shipped default (vidar_world/assets/vidar_default.pt; docs/fidelity.md, "v7"): v6 fine-tuned 400 steps with the
+# v7 (vidar_world/assets/vidar_v7.pt, the default until v8; docs/fidelity.md, "v7"): v6 fine-tuned 400 steps with the
 # same schedule, half of the training clips (fixed per clip) driven along a counterfactual future that SynthTown
-# renders (vidar_world/data/counterfactual.py), so the model learns what its action does (`make checkpoint`).
+# renders (vidar_world/data/counterfactual.py), so the model learns what its action does (`make checkpoint-v7`).
 PRESETS["cpu-v7"] = dataclasses.replace(
     PRESETS["cpu-v6"], name="cpu-v7", steps=400, init_from="vidar_world/assets/vidar_v6.pt", counterfactual_futures=0.5,
     world_overrides=dict(PRESETS["cpu-v6"].world_overrides), model_overrides=dict(PRESETS["cpu-v6"].model_overrides))
+
+# v8, the shipped default (vidar_world/assets/vidar_default.pt; docs/fidelity.md, "v8"): v7 fine-tuned 400 more steps
+# of its own recipe with the column BCE added (ModelConfig.occupancy_weight), which trains what the planners' map
+# and the env's collision flag read (`make checkpoint`).
+PRESETS["cpu-v8"] = dataclasses.replace(
+    PRESETS["cpu-v7"], name="cpu-v8", init_from="vidar_world/assets/vidar_v7.pt",
+    world_overrides=dict(PRESETS["cpu-v7"].world_overrides),
+    model_overrides={**PRESETS["cpu-v7"].model_overrides, "occupancy_weight": 1.0})
 
 # Fields that may change between a run and its resume without changing what is computed.
 # precision: a resume on another machine may resolve "auto" differently; each log record names the one used.
