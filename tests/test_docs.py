@@ -89,13 +89,13 @@ def test_readme_results_table_is_generated_from_the_evaluation_files():
     """The front page's fidelity table is `benchmarks/results_table.py` over docs/results/eval_paired_v*.json
     (both histories on the same scenes)."""
     rt = load_script("benchmarks/results_table.py")
-    versions = ("v1", "v4", "v6", "v7", "v5_fast")
+    versions = ("v1", "v7", "v8", "v5_fast")
     files = [ROOT / "docs" / "results" / f"eval_paired_{v}.json" for v in versions]
-    lines = rt.table(files, ["v1", "v4", "v6", "v7", "fast (v5)"])
+    lines = rt.table(files, ["v1", "v7", "v8", "fast (v5)"])
     readme = README.read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in readme]
     assert not missing, f"README results table differs from the evaluation files (regenerate it): {missing}"
-    assert len(lines) == 12  # header, rule, 5 models x 2 histories
+    assert len(lines) == 10  # header, rule, 4 models x 2 histories
     for f in files:  # paired: the LiDAR copy reads only "now" and the future, so it scores the same for both
         sim = json.loads(f.read_text())["simulator"]
         assert sim["1 s"]["LiDAR copy, logged"]["cd"] == sim["3 s"]["LiDAR copy, logged"]["cd"], f.name
