@@ -259,9 +259,9 @@ def test_readme_summary_rows_restate_their_result_files():
 
 
 def test_readme_counterfactual_and_world_rows_restate_their_result_files():
-    """The README's counterfactual row quotes the demo's cd.json (docs/results/counterfactual_v7.json), its clip
+    """The README's counterfactual row quotes the demo's cd.json (docs/results/counterfactual_v8.json), its clip
     generation row and docs/world.md's speed table quote docs/results/bench_world.json."""
-    cf = json.loads((ROOT / "docs" / "results" / "counterfactual_v7.json").read_text())
+    cf = json.loads((ROOT / "docs" / "results" / "counterfactual_v8.json").read_text())
     row = _readme_row("| Counterfactuals")
     off = [c for k, r in enumerate(cf["cross_mean_cd"]) for j, c in enumerate(r) if j != k]
     assert f"test town {cf['clip']['town_seed']}, clip {cf['clip']['index']}" in row
@@ -300,7 +300,7 @@ def test_docs_state_each_shipped_checkpoints_collision_threshold():
 
     envs = (ROOT / "docs" / "envs.md").read_text(encoding="utf-8")
     readme = README.read_text(encoding="utf-8")
-    for name, label in (("DEFAULT_CHECKPOINT", "v7 (shipped)"), ("V6_CHECKPOINT", "v6"), ("V4_CHECKPOINT", "v4"),
+    for name, label in (("DEFAULT_CHECKPOINT", "v8 (shipped)"), ("V7_CHECKPOINT", "v7"), ("V6_CHECKPOINT", "v6"), ("V4_CHECKPOINT", "v4"),
                         ("FAST_CHECKPOINT", "fast")):
         th = ck.load_checkpoint(getattr(ck, name))["model_config"].collision_threshold
         assert f"{label} {th:g}" in envs, (name, th)
