@@ -78,6 +78,18 @@ def test_seen_obstacle_map_respects_range_and_validity():
     assert not lab.any()  # no valid return: nothing is known
 
 
+def test_band_without_a_height_bin_is_refused_and_unlabelled_columns_never_poison_the_mean():
+    low = ForecastGrid(bev_size=8, z_bins=2, xy_range=6.4, z_min=-5.0, z_max=-3.0)  # every bin below the ground
+    with pytest.raises(ValueError, match="no height bin"):
+        band_bins(low, MOUNT[None])
+    score_nan = torch.full((1, 4, 8, 8), float("nan"))
+    score_nan[:, :, 0, 0] = 1.0  # one finite, labelled column; every other one NaN and unlabelled
+    labeled = torch.zeros(1, 8, 8, dtype=torch.bool)
+    labeled[0, 0, 0] = True
+    loss = column_bce_loss(score_nan, torch.ones(1, 8, 8), labeled, torch.ones(1, 4, dtype=torch.bool))
+    assert loss.item() == pytest.approx(math.log1p(math.exp(-1.0)))
+
+
 def test_band_bins_use_each_samples_mount():
     L = MOUNT[None].repeat(2, 1, 1)
     L[1, 2, 3] = 0.5
@@ -131,6 +143,36 @@ def test_vidar_loss_adds_the_weighted_column_bce():
     assert l1.item() == pytest.approx(l0.item() + 0.5 * s1[f"occ_t{t}"], rel=1e-5)
     assert torch.allclose(n1, n0)  # the BCE moves the logits, not the learned return decision (null)
     assert not torch.allclose(h1, h0)  # ... and it does reach the head
+    with pytest.raises(ValueError, match="ray_ce"):
+        preset("tiny", loss="dvr", occupancy_weight=1.0)
+
+
+def test_the_bce_scores_the_supervised_futures_logits_against_its_own_sweep_minus_null():
+    """Rebuilt by hand: the supervised future's state, its logits, the targets of that future's sweep, the
+    band of the batch's mount and the (non-zero) null logit as the offset; and the current frame's term."""
+    from vidar_world.model import ViDAR, preset
+    from vidar_world.model.synthetic import synthetic_batch
+
+    torch.manual_seed(0)
+    cfg = preset("tiny", null_logit=True, occupancy_weight=1.0, current_frame_weight=1.0)
+    model = ViDAR(cfg).eval()
+    with torch.no_grad():
+        model.null.fill_(1.5)
+    batch = synthetic_batch(cfg, 2, num_future=3, num_points=400)
+    with torch.no_grad():
+        _, stats = model.loss(batch, 3, torch.Generator().manual_seed(5))
+        s = int(stats["supervised_future"])
+        state = model.encode_batch(batch)
+        bins = band_bins(cfg.grid, batch.lidar_to_ego)
+        expect = lambda st, pts, val: column_bce_loss(model.occupancy(st), *seen_obstacle_map(
+            pts, val, batch.lidar_to_ego, cfg.grid, max_range=cfg.occupancy_range), bins, 1.5).item()
+        t0 = expect(state, batch.history_points[:, -1], batch.history_valid[:, -1])
+        for t in range(s):
+            state = model.step(state, batch.future_actions[:, t])
+        ts = expect(state, batch.future_points[:, s - 1], batch.future_valid[:, s - 1])
+        wrong = expect(state, batch.future_points[:, s % 3], batch.future_valid[:, s % 3])
+    assert stats["occ_t0"] == pytest.approx(t0, rel=1e-5)
+    assert stats[f"occ_t{s}"] == pytest.approx(ts, rel=1e-5) and ts != pytest.approx(wrong, rel=1e-3)
     with pytest.raises(ValueError, match="occupancy_weight"):
         preset("tiny", occupancy_weight=-1.0)
     with pytest.raises(ValueError, match="occupancy_range"):

@@ -57,8 +57,9 @@ class ModelConfig:
     current_frame_weight: float = 0.0  # ray CE on the encoder's BEV of the current sweep (official: always on)
     decoder_residual: bool = False  # F_t = LN(Dec(F_{t-1}, a_t) + warp(F_{t-1}, a_t)): the ego-warped state carries on
     supervise_all_futures: bool = False  # the paper's ablation: every training future supervised (mean), all with graph
-    occupancy_weight: float = 0.0  # + this x a BCE of each BEV column's obstacle-band score (logit - null) against what
-    #   the true sweep saw there (occupied / seen free / unknown), on every supervised BEV (losses.seen_obstacle_map)
+    occupancy_weight: float = 0.0  # + this x a BCE of each BEV column's obstacle-band score (logit - null; logit alone
+    #   without a null logit, as the env reads v1) against what the true sweep saw there (occupied / seen free /
+    #   unknown), on every supervised BEV (losses.seen_obstacle_map)
     occupancy_range: float = 20.0  # metres from the LiDAR within which that BCE labels columns
     readout_chunk: int = 65536  # (batch x rays) per chunk in read_out: bounds memory at batch 64 x 16384 rays
     # encode()/step() without grad run the batch in chunks of this size: bounds memory at batch 64 and
@@ -101,6 +102,8 @@ class ModelConfig:
         if not (self.occupancy_weight >= 0 and self.occupancy_range > 0):  # NaN fails too
             raise ValueError(f"ModelConfig: occupancy_weight must be >= 0 and occupancy_range > 0, got "
                              f"{self.occupancy_weight}, {self.occupancy_range}")
+        if self.occupancy_weight > 0 and self.loss != "ray_ce":
+            raise ValueError("ModelConfig.occupancy_weight needs loss='ray_ce' (DVR reads its logits as densities)")
         if self.ray_step <= 0:
             raise ValueError(f"ModelConfig.ray_step must be positive, got {self.ray_step}")
         th = self.collision_threshold

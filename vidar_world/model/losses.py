@@ -171,7 +171,10 @@ def band_bins(grid: ForecastGrid, lidar_to_ego: torch.Tensor, band=(0.4, 2.5)) -
     """`[B, Z]` bool: the height bins whose centre (ego frame, `lidar_to_ego [B, 4, 4]`) lies in `band`."""
     zc = grid.z_min + (torch.arange(grid.z_bins, device=lidar_to_ego.device) + 0.5) * grid.cell_z
     z = zc[None] + lidar_to_ego[:, 2, 3, None].float()
-    return (z >= band[0]) & (z <= band[1])
+    bins = (z >= band[0]) & (z <= band[1])
+    if not bool(bins.any(1).all()):
+        raise ValueError(f"band_bins: no height bin of the grid (ego-frame centres {z[0].tolist()}) lies in the band {band}")
+    return bins
 
 
 def column_bce_loss(logits: torch.Tensor, target: torch.Tensor, labeled: torch.Tensor, bins: torch.Tensor,
@@ -184,5 +187,5 @@ def column_bce_loss(logits: torch.Tensor, target: torch.Tensor, labeled: torch.T
     logits = full_precision(logits)
     score = logits.masked_fill(~bins[:, :, None, None], float("-inf")).amax(1) - offset  # [B, H, W]
     per = torch.nn.functional.binary_cross_entropy_with_logits(score, target.to(score.dtype), reduction="none")
-    m = labeled.to(per.dtype)
-    return (per * m).sum() / m.sum().clamp_min(1.0)
+    per = torch.where(labeled, per, torch.zeros_like(per))  # unlabelled columns count for nothing, NaN or not
+    return per.sum() / labeled.sum().clamp_min(1)
