@@ -131,6 +131,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v4_alpha025", "planning_safety_v6"), ("v4", "v6")),
     (("planning_safety_v6", "planning_safety_v7"), ("v6", "v7")),
     (("planning_safety_v7", "planning_safety_v7_testtowns"), ("default towns", "test towns")),
+    (("planning_safety_v7", "planning_safety_v8"), ("v7", "v8")),
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
