@@ -132,6 +132,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v6", "planning_safety_v7"), ("v6", "v7")),
     (("planning_safety_v7", "planning_safety_v7_testtowns"), ("default towns", "test towns")),
     (("planning_safety_v7", "planning_safety_v8"), ("v7", "v8")),
+    (("planning_safety_v8", "planning_safety_v8_testtowns"), ("default towns", "test towns")),
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
@@ -216,7 +217,7 @@ def test_readme_summary_rows_restate_their_result_files():
     from vidar_world.policies.scoring import episode_summary
 
     res = ROOT / "docs" / "results"
-    runs = json.loads((res / "planning_safety_v7.json").read_text())["results"]  # the shipped checkpoint
+    runs = json.loads((res / "planning_safety_v8.json").read_text())["results"]  # the shipped checkpoint
     s = {k: episode_summary(v) for k, v in runs.items()}
     row = _readme_row("| Planning in")
     lo, hi = sorted(round(100 * s[k]["progress"] / s["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
@@ -226,7 +227,7 @@ def test_readme_summary_rows_restate_their_result_files():
         if k != "cem_imagined":  # the risk planners' own collisions follow their success
             assert f"({s[k]['own']} own" in row.split(head)[1][:40], k
     assert f"at {lo}-{hi}% of the true-world planner's progress" in row
-    held_run = json.loads((res / "planning_safety_v7_testtowns.json").read_text())
+    held_run = json.loads((res / "planning_safety_v8_testtowns.json").read_text())
     assert held_run["args"]["town_seeds"] == "2000000,2000001,2000002,2000003"  # the test split's towns, as the row says
     held = {k: episode_summary(v) for k, v in held_run["results"].items()}
     lo, hi = sorted(round(100 * held[k]["progress"] / held["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
