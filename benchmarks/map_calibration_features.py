@@ -28,10 +28,9 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
-from calibrate_occupancy import FIT_TOWNS, collect, map_f1  # noqa: E402
+from calibrate_occupancy import FIT_TOWNS, best_threshold, collect, map_f1  # noqa: E402
 from mbrl_rollouts import load_model, world_config_for  # noqa: E402
 
-VAL_TOWNS = (1000000, 1000001, 1000002, 1000003)
 TEST_TOWNS = (2000000, 2000001, 2000002, 2000003)
 
 
@@ -91,9 +90,8 @@ def conv_readout(data, cal, grid, mask, steps: int = 300, seed: int = 0) -> dict
 
 
 def f1_rows(probs: dict, data: dict, mask) -> dict:
-    """The fit clips' best threshold (0.1-0.9 by 0.05, one for all horizons), and F1 per horizon on val and test."""
-    pf, yf = probs["fit"][:, :, mask].numpy().ravel(), data["fit"][1][:, :, mask].numpy().ravel()
-    thr = float(max(np.arange(0.1, 0.91, 0.05), key=lambda q: map_f1(pf > q, yf)[2]))
+    """The fit clips' best threshold (one for all horizons), and F1 per horizon on val and test."""
+    thr = best_threshold(probs["fit"][:, :, mask].numpy().ravel(), data["fit"][1][:, :, mask].numpy().ravel())
     row = {"threshold": thr}
     for split in ("val", "test"):
         p, y = probs[split][:, :, mask], data[split][1][:, :, mask]
@@ -109,6 +107,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    from vidar_world.envs.core import DEFAULT_TOWN_SEEDS as VAL_TOWNS
     from vidar_world.policies.calibration import fit_calibration, near_mask
 
     t0 = time.perf_counter()
@@ -129,11 +128,11 @@ def main(argv=None) -> int:
     print("| read-out | threshold (fit clips) | default (validation) towns | test towns |\n|---|---:|---|---|")
     for kind, r in rows.items():
         print(f"| {kind} | {r['threshold']:.2f} | " + " | ".join(" / ".join(f"{v:.2f}" for v in r[s]) for s in ("val", "test")) + " |")
-    # per town, the shipped read-out: clip i is of town i % 4, and each clip has 3 branches
+    # per town, the shipped read-out (refitted on the shipped file's fit clips): clip i is of town i % 4, and each clip has 3 branches
     base = {k: cal.probability(S, grid) for k, (S, _) in data.items()}
     thr = rows["base"]["threshold"]
     per_town = {}
-    print(f"\nThe shipped read-out (p > {thr:.2f}) per town, all horizons:\n\n| town | obstacle rate | precision | recall | F1 |\n|---|---:|---:|---:|---:|")
+    print(f"\nThe shipped read-out, refitted as shipped (p > {thr:.2f}), per town, all horizons:\n\n| town | obstacle rate | precision | recall | F1 |\n|---|---:|---:|---:|---:|")
     for split, towns in (("val", VAL_TOWNS), ("test", TEST_TOWNS)):
         town_of = (torch.arange(data[split][0].shape[0]) // 3) % len(towns)
         for k, town in enumerate(towns):

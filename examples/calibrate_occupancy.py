@@ -40,9 +40,11 @@ def branch_actions(clip) -> torch.Tensor:
 
 
 @torch.no_grad()
-def collect(model, world_config, towns, num_clips: int, seed: int, desc: str):
+def collect(model, world_config, towns, num_clips: int, seed: int, desc: str, on_clip=None):
     """Scores `[N, T, H, W]`, true maps `[N, T, H, W]`, raw footprint probabilities `[N, T]` (the env's rule),
-    true collisions `[N, T]` and actions `[N, T, 3]` of `num_clips` clips x 3 branches."""
+    true collisions `[N, T]` and actions `[N, T, 3]` of `num_clips` clips x 3 branches.
+    `on_clip(world, pose, now, actions [3, T, 3])`, if given, is called for each clip (benchmarks that need
+    more of the same clips)."""
     from tqdm import tqdm
 
     from vidar_world.clip import collate
@@ -63,7 +65,10 @@ def collect(model, world_config, towns, num_clips: int, seed: int, desc: str):
         acts = branch_actions(clip)
         out = branch_rollout(model, state, acts, directions=np.array([[1.0, 0.0, 0.0]]))
         now = float(clip.meta.get("start_time", 0.0)) + 0.5 * (clip.num_history - 1)
-        truth = synthtown_rollout(world, clip.ego_poses[clip.num_history - 1], now, grid, world.lidar_to_ego)(acts)
+        pose = clip.ego_poses[clip.num_history - 1]
+        truth = synthtown_rollout(world, pose, now, grid, world.lidar_to_ego)(acts)
+        if on_clip is not None:
+            on_clip(world, pose, now, acts)
         S.append(column_scores(out["logits"], grid, world.lidar_to_ego))
         Y.append(truth["occupancy"])
         P.append(out["collision_prob"])
@@ -112,6 +117,12 @@ def map_f1(pred: np.ndarray, true: np.ndarray) -> tuple[float, float, float]:
     return prec, rec, 2 * prec * rec / max(prec + rec, 1e-9)
 
 
+def best_threshold(p: np.ndarray, y: np.ndarray) -> float:
+    """The map threshold (0.1-0.9 by 0.05) with the best F1 of `p > threshold` against `y` (one for all horizons:
+    with 6-8 % obstacle cells, p > 0.5 is not where precision and recall balance)."""
+    return float(max(np.arange(0.1, 0.91, 0.05), key=lambda q: map_f1(np.asarray(p) > q, np.asarray(y))[2]))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", default="pretrained")
@@ -158,11 +169,8 @@ def main(argv=None) -> int:
     test_towns = parse_town_seeds(args.test_towns) if args.test_towns else DEFAULT_TOWN_SEEDS
     S, Y, P, C, A, L = collect(model, wc, test_towns, args.test_clips, args.seed + 1, "test clips")
     m = near_mask(grid, args.near)
-    # The map threshold with the best F1 on the fit clips (one for all horizons), applied to the test clips:
-    # with 7 % obstacle cells, p > 0.5 is not where precision and recall balance.
-    p_fit = cal.probability(fit[0], grid)[:, :, m].numpy().ravel()
-    y_fit = fit[1][:, :, m].numpy().ravel()
-    thr = max(np.arange(0.1, 0.91, 0.05), key=lambda q: map_f1(p_fit > q, y_fit)[2])
+    # the map threshold with the best F1 on the fit clips, applied to the test clips
+    thr = best_threshold(cal.probability(fit[0], grid)[:, :, m].numpy().ravel(), fit[1][:, :, m].numpy().ravel())
     p_cal, occ = cal.probability(S, grid, with_occlusion=True)
     p_raw = torch.sigmoid(S)
     p0 = torch.sigmoid(torch.tensor([r[0] for r in cal.score_only]).view(-1, 1, 1) * S

@@ -33,6 +33,7 @@ import argparse
 import json
 import os
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -287,12 +288,12 @@ def town_kwargs(args) -> dict:
 
 
 def run_episode(env, policy, seed: int, steps: int, bar=None):
-    from vidar_world.policies.scoring import collision_cause
+    from vidar_world.policies.scoring import collision_cause, static_obstacle_hit
 
     obs, info = env.reset(seed=seed)
     policy.reset(seed)
     policy.start_episode(env, info)
-    progress, collided, n, cause = 0.0, False, 0, None
+    progress, collided, n, cause, hit = 0.0, False, 0, None, None
     plan_before = len(getattr(policy, "plan_seconds", []))
     t0 = time.perf_counter()
     for n in range(1, steps + 1):
@@ -305,11 +306,13 @@ def run_episode(env, policy, seed: int, steps: int, bar=None):
             collided = True
             u = env.unwrapped
             cause = collision_cause(u.world, u.ego_pose, float(u.core.times[0]), info["ego_motion"])
+            hit = static_obstacle_hit(u.world, u.ego_pose) if cause == "static" else None
             break
     if bar is not None and n < steps:
         bar.update(steps - n)
     plans = getattr(policy, "plan_seconds", [])[plan_before:]
-    return {"seed": seed, "steps": n, "collision": collided, "cause": cause, "success": (not collided) and n == steps,
+    return {"seed": seed, "steps": n, "collision": collided, "cause": cause, "obstacle": hit,
+            "success": (not collided) and n == steps,
             "progress_m": progress, "seconds": time.perf_counter() - t0,
             "plan_s": float(np.mean(plans)) if plans else 0.0}
 
@@ -344,6 +347,10 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
     for name in PPO_POLICIES:
         if f"{name}_seconds" in extra:
             notes += f" {name}: {args.ppo_steps} imagined PPO steps ({args.ppo_envs} envs) in {extra[f'{name}_seconds']:.0f} s."
+    hits = {name: Counter("+".join(r["obstacle"]) for r in rows if r.get("obstacle")) for name, rows in rows_by_policy.items()}
+    if any(hits.values()):
+        notes += " Static collisions by what the ego box overlapped: " + "; ".join(
+            f"{name} " + ", ".join(f"{k} {n}" for k, n in sorted(c.items())) for name, c in hits.items() if c) + "."
     notes += f" Total {extra['total_seconds']:.0f} s, {args.threads} torch thread(s)."
     return "\n".join(lines) + "\n" + notes + "\n"
 

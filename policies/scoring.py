@@ -16,6 +16,9 @@ collision in SynthTown, and whether any policy could have avoided it from there:
 The scripted cars ignore the ego (world/actors.py), so rear and side hits are the
 traffic's fault, not the planner's; they are counted apart so policies compare on
 the collisions they own.
+
+`static_obstacle_hit(world, pose)`: which kinds of static box (`vidar_world.world.town.obstacle_kinds`: pole,
+trunk, parked car, building) the ego box overlaps, to tell a missed pole from a missed building.
 """
 from __future__ import annotations
 
@@ -78,12 +81,10 @@ def collision_cause(world, pose: np.ndarray, time: float, ego_motion, slow: floa
     central difference of its pose over `dt` s.
     """
     c0, h0, yaw0 = footprint(np.asarray(pose, np.float64))
-    ob = world.town.obstacles
-    near = np.linalg.norm(ob.center - c0, axis=1) < np.linalg.norm(ob.half, axis=1) + 3.0
     cc, ch, cy = world.cars.footprints(time)
     hit = boxes_overlap(c0, h0, yaw0, cc, ch, cy)
     if not hit.any():
-        return "static" if boxes_overlap(c0, h0, yaw0, ob.center[near], ob.half[near], ob.yaw[near]).any() else None
+        return "static" if static_overlaps(world, pose).any() else None
     m = int(np.flatnonzero(hit)[np.argmin(np.linalg.norm(cc[hit] - c0, axis=1))])
     R = np.array([[math.cos(yaw0), math.sin(yaw0)], [-math.sin(yaw0), math.cos(yaw0)]])  # world -> ego axes
     rel = R @ (cc[m] - c0)  # car centre in the ego box's frame
@@ -97,4 +98,21 @@ def collision_cause(world, pose: np.ndarray, time: float, ego_motion, slow: floa
     return "car"
 
 
-__all__ = ["UNAVOIDABLE", "wilson_interval", "mean_interval", "episode_summary", "precision_recall", "collision_cause"]
+def static_overlaps(world, pose: np.ndarray) -> np.ndarray:
+    """Bool `[M]`: which of `world.town.obstacles` the ego box at `pose [4, 4]` overlaps."""
+    c0, h0, yaw0 = footprint(np.asarray(pose, np.float64))
+    ob = world.town.obstacles
+    near = np.linalg.norm(ob.center - c0, axis=1) < np.linalg.norm(ob.half, axis=1) + 3.0  # skip the far boxes
+    hit = np.zeros(len(near), bool)
+    hit[near] = boxes_overlap(c0, h0, yaw0, ob.center[near], ob.half[near], ob.yaw[near])
+    return hit
+
+
+def static_obstacle_hit(world, pose: np.ndarray) -> list[str]:
+    """Sorted kinds of the static boxes the ego box at `pose [4, 4]` overlaps (`[]` if none)."""
+    from vidar_world.world.town import obstacle_kinds
+
+    return sorted(set(obstacle_kinds(world.town.obstacles.half[static_overlaps(world, pose)]).tolist()))
+
+
+__all__ = ["UNAVOIDABLE", "static_obstacle_hit", "wilson_interval", "mean_interval", "episode_summary", "precision_recall", "collision_cause"]

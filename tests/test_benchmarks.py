@@ -203,3 +203,44 @@ def test_footprint_oracle_fires_on_returns_in_the_footprints_voxels_only():
         {"logged": {"drives": 16, "true": 0, "cells": {64: (1, 1), 128: (0, 0)}, "box": (0, 0)}}, [64, 128], grid)
     assert rows[0].count("m cells") == 2 and "1.6 m cells" in rows[0] and "0.8 m cells" in rows[0]
     assert rows[2] == "| logged | 16 | 0 | 1 / 1 | 0 / 0 | 0 / 0 |"
+
+
+def test_map_errors_by_kind_splits_the_true_map_by_what_occupies_it():
+    """The kind maps of `map_errors_by_kind.py` add up to the planners' true map (policies/truth.py), and a cell
+    on a pole's box is the pole kind's: the per-kind recall it prints is over the true map's own cells."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    import torch
+
+    from vidar_world.geometry import ForecastGrid
+    from vidar_world.policies.truth import synthtown_rollout
+    from vidar_world.world.town import Obstacles
+
+    kinds = load_script("benchmarks/map_errors_by_kind.py")
+    grid = ForecastGrid()
+    # a building ahead, a pole to the left, a parked car to the right with a second pole at its front end, one
+    # moving car behind (world frame = ego frame)
+    ob = Obstacles.from_lists([(20.0, 0.0, 3.0, 5.0, 0.0), (6.0, 6.0, 0.15, 0.15, 0.0), (5.0, -6.0, 2.2, 0.9, 0.0),
+                               (7.6, -6.0, 0.15, 0.15, 0.0)])
+
+    class Cars:
+        def footprints(self, time):
+            return np.array([[-10.0 + time, 0.0]]), np.array([[2.2, 0.9]]), np.array([0.0])
+
+    world = SimpleNamespace(town=SimpleNamespace(obstacles=ob), cars=Cars(), lidar_to_ego=np.eye(4))
+    acts = torch.tensor([[[2.0, 0.0, 0.0]] * 3, [[1.0, 0.0, 0.1]] * 3])
+    K = kinds.kind_maps(world, np.eye(4), 0.0, grid, acts)  # [B, T, 4, H, W]
+    true = synthtown_rollout(world, np.eye(4), 0.0, grid, np.eye(4), exact_collision=False)(acts)["occupancy"].bool()
+    assert K.shape == (2, 3, len(kinds.KINDS), grid.bev_size, grid.bev_size)
+    assert torch.equal(K.any(2), true)
+    assert all(K[:, :, k].any() for k in range(len(kinds.KINDS)))  # each kind has cells here
+    # the pole's cell at step 1 of the straight branch: the ego moved 2 m, so the pole is at (4, 6) in that frame
+    i = lambda v: int((v + grid.xy_range) // grid.cell_xy)
+    thin, parked = kinds.KINDS.index("trunk or pole"), kinds.KINDS.index("parked car")
+    first = kinds.cell_kind(K)
+    assert K[0, 0, thin, i(4.0), i(6.0)] and first[0, 0, i(4.0), i(6.0)] == thin
+    # the cell the second pole shares with the car's front (both boxes reach into it) counts as the car's
+    assert K[0, 0, thin, i(5.6), i(-6.0)] and K[0, 0, parked, i(5.6), i(-6.0)]
+    assert first[0, 0, i(5.6), i(-6.0)] == parked
+    assert (first[K.any(2)] >= 0).all() and (first[~K.any(2)] == -1).all()

@@ -219,6 +219,17 @@ def test_collision_cause_tells_traffic_faults_from_the_ego_s():
     assert collision_cause(_World(far, obstacles=((3.0, 0.0, 0.5, 0.5, 0.0),)), ego, 0.0, (4.0, 0.0, 0.0)) == "static"
 
 
+def test_static_obstacle_hit_names_what_the_ego_box_overlaps():
+    from vidar_world.policies.scoring import static_obstacle_hit
+
+    ego = np.eye(4)  # the ego box: centre x = 1.3, half extents (2.25, 0.95): x in [-0.95, 3.55]
+    far = _Cars([[30.0, 0.0, 0.0]], [[0.0, 0.0]])
+    pole, trunk, building = (3.4, 0.8, 0.15, 0.15, 0.0), (-0.7, -0.8, 0.25, 0.25, 0.0), (1.3, 3.0, 6.0, 2.5, 0.0)
+    assert static_obstacle_hit(_World(far, obstacles=(pole, building)), ego) == ["building", "pole"]
+    assert static_obstacle_hit(_World(far, obstacles=(trunk, (1.3, 9.0, 6.0, 2.5, 0.0))), ego) == ["trunk"]
+    assert static_obstacle_hit(_World(far, obstacles=((3.9, 0.0, 0.15, 0.15, 0.0),)), ego) == []  # 0.2 m ahead of the nose
+
+
 def test_wilson_interval_by_hand():
     from vidar_world.policies.scoring import mean_interval, wilson_interval
 

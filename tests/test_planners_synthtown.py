@@ -68,6 +68,16 @@ def test_imagination_and_truth_planners_drive_synthtown(small):
     assert state.batch_size == 1
 
 
+def test_mbrl_table_counts_static_collisions_by_what_was_hit():
+    mod = _example("mbrl_rollouts")
+    row = lambda cause=None, obstacle=None: {"seed": 0, "steps": 10, "collision": cause is not None, "cause": cause,
+                                             "obstacle": obstacle, "success": cause is None, "progress_m": 30.0, "plan_s": 1.0}
+    rows = {"cem_truth": [row(), row()], "cem_risk": [row("static", ["pole"]), row("static", ["building", "pole"]), row("car_side")]}
+    md = mod.table(rows, mod.parse_args(["--episodes", "3"]), {"total_seconds": 1.0})
+    assert "Static collisions by what the ego box overlapped: cem_risk building+pole 1, pole 1." in md
+    assert "Static collisions" not in mod.table({"cem_truth": [row()]}, mod.parse_args([]), {"total_seconds": 1.0})
+
+
 def test_mbrl_script_smoke(tmp_path):
     import importlib.util
     from pathlib import Path
@@ -146,6 +156,7 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     assert "speed anchors 2 / 4 m per step" in md
     rows = json.loads((tmp_path / "mbrl" / "mbrl_results.json").read_text())["results"]
     assert all((r["cause"] is None) == (not r["collision"]) for rs in rows.values() for r in rs)
+    assert all((r["obstacle"] is not None) == (r["cause"] == "static") for rs in rows.values() for r in rs)
     rc = _example("collision_agreement").main(["--checkpoint", "random-tiny", "--calibration", str(cal_path), "--episodes", "1",
                                                "--town-seeds", "3", "--threads", "1", "--out", str(tmp_path / "agree")])
     assert rc == 0

@@ -9,7 +9,7 @@ from vidar_world.geometry import EGO_MOTION_HIGH, EGO_MOTION_LOW, KEYFRAME_DT, a
 from vidar_world.world.config import CameraConfig, LidarConfig, TownConfig, WorldConfig
 from vidar_world.world.sensors import CameraRig, LidarRig, RayScene, lidar_scan
 from vidar_world.world.synthtown import SynthTown
-from vidar_world.world.town import box_mesh
+from vidar_world.world.town import BUILDING, CAR, POLE, TRUNK, box_mesh, obstacle_kinds
 
 
 @pytest.fixture(scope="module")
@@ -224,6 +224,25 @@ def test_left_and_right_turns_and_lane_changes_are_common():
     assert ((np.abs(side) > 1.0) & (np.abs(yaw) < 0.15)).sum() >= 2, side
     speeds = np.concatenate([w.ego_trajectory(i, 8)[1][:, 0] for i in range(8)]) / KEYFRAME_DT
     assert speeds.max() > 6.0 and speeds.std() > 1.0
+
+
+def test_obstacle_kinds_name_each_collision_box_by_its_mesh(town):
+    assert obstacle_kinds(np.array([[0.15, 0.15], [0.25, 0.25], [2.2, 0.9], [6.0, 4.0]])).tolist() == \
+        ["pole", "trunk", "parked car", "building"]
+    # In a built town, the mesh inside each box (faces whose centroid lies in it) is of the material the kind the
+    # box's size gives: a size change in build_town that the classifier misses fails here.
+    tw, ob = town.town, town.town.obstacles
+    kinds = obstacle_kinds(ob.half)
+    assert {"pole", "trunk", "parked car", "building"} <= set(kinds.tolist())
+    face_xy = tw.vertices[tw.faces].mean(1)[:, :2]
+    material = {"pole": POLE, "trunk": TRUNK, "parked car": CAR, "building": BUILDING}
+    rng = np.random.default_rng(0)
+    for kind in material:
+        for b in rng.choice(np.flatnonzero(kinds == kind), 5):
+            c, s = np.cos(ob.yaw[b]), np.sin(ob.yaw[b])
+            d = face_xy - ob.center[b]
+            inside = (np.abs(d @ [c, s]) <= ob.half[b, 0] + 0.05) & (np.abs(d @ [-s, c]) <= ob.half[b, 1] + 0.05)
+            assert (tw.face_material[inside] == material[kind]).any(), (kind, b)
 
 
 def test_bad_config_errors():

@@ -37,6 +37,8 @@ CAR_PALETTE = np.array(
      [0.85, 0.65, 0.10], [0.12, 0.45, 0.18], [0.35, 0.22, 0.15]]
 )
 CAR_LENGTH, CAR_WIDTH = 4.4, 1.8
+# Collision half extents of the thin street furniture (its meshes are a little narrower: 0.35 m trunks, 0.22 m poles).
+TRUNK_HALF, POLE_HALF = 0.25, 0.15
 
 
 def box_mesh(center, size, yaw: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -85,6 +87,18 @@ class Obstacles:
     def from_lists(rows: list[tuple]) -> "Obstacles":
         a = np.asarray(rows, np.float64).reshape(-1, 5)
         return Obstacles(a[:, :2].copy(), a[:, 2:4].copy(), a[:, 4].copy())
+
+
+def obstacle_kinds(half: np.ndarray) -> np.ndarray:
+    """Collision half extents `[M, 2]` (`Obstacles.half`) -> what each box is, `[M]` of "pole", "trunk",
+    "parked car" or "building" (every other box: the buildings of the lots). `build_town` gives each kind
+    its own size, so the size says which it is."""
+    half = np.asarray(half, np.float64).reshape(-1, 2)
+    kind = np.full(len(half), "building", dtype=object)
+    kind[np.isclose(half, [CAR_LENGTH / 2, CAR_WIDTH / 2]).all(1)] = "parked car"
+    kind[np.isclose(half, TRUNK_HALF).all(1)] = "trunk"
+    kind[np.isclose(half, POLE_HALF).all(1)] = "pole"
+    return kind
 
 
 @dataclass
@@ -196,13 +210,13 @@ def build_town(seed: int, cfg: TownConfig) -> Town:
         r = rng.uniform(1.3, 2.3) * scale
         cv = ICO_V * np.array([r, r, r * rng.uniform(0.9, 1.3)]) + (x, y, h + r * 0.7)
         mb.add(cv, ICO_F, CROWN, (0.18, 0.42, 0.15) * rng.uniform(0.8, 1.2, 3))
-        obstacles.append((x, y, 0.25, 0.25, 0.0))
+        obstacles.append((x, y, TRUNK_HALF, TRUNK_HALF, 0.0))
 
     def add_pole(x, y):
         h = rng.uniform(5.0, 8.0)
         v, f = box_mesh((x, y, h / 2), (0.22, 0.22, h))
         mb.add(v, f, POLE, (0.5, 0.5, 0.52))
-        obstacles.append((x, y, 0.15, 0.15, 0.0))
+        obstacles.append((x, y, POLE_HALF, POLE_HALF, 0.0))
 
     for (bx0, bx1, by0, by1) in blocks:
         v, f = box_mesh(((bx0 + bx1) / 2, (by0 + by1) / 2, ch / 2), (bx1 - bx0, by1 - by0, ch))

@@ -1,0 +1,120 @@
+"""Which obstacles the imagined map misses: recall of the calibrated map within 12 m per kind of obstacle.
+
+The true map the planners and `calibrate_occupancy.py` score against (`policies/truth.py`) holds every
+collision box: buildings, parked cars, moving cars, tree trunks (0.5 m) and poles (0.3 m), each cell
+touched by a box counts as an obstacle. This splits the true cells by what occupies them (in that order of
+precedence: moving car, parked car, building, trunk or pole, so a trunk or pole cell holds nothing else) and
+reports, per horizon and kind, the share of the true cells, the map's recall at the fit clips' best
+threshold and the mean calibrated probability on the kind's cells (against the mean on free cells); and the map's F1 with the trunk and pole cells left out of the score (neither an obstacle to find
+nor a false alarm where the map marks one).
+
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/map_errors_by_kind.py --towns 2000000,2000001,2000002,2000003 \
+        --json docs/results/map_errors_by_kind_v8_testtowns.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+from calibrate_occupancy import FIT_TOWNS, best_threshold, collect, map_f1  # noqa: E402
+from mbrl_rollouts import load_model, parse_town_seeds, world_config_for  # noqa: E402
+
+KINDS = ("moving car", "parked car", "building", "trunk or pole")
+
+
+class _NoCars:
+    def footprints(self, time):
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+
+
+def kind_maps(world, pose, now, grid, acts) -> torch.Tensor:
+    """Bool `[B, T, len(KINDS), H, W]`: the true map of `acts [B, T, 3]` with one kind of box each."""
+    from vidar_world.policies.truth import synthtown_rollout
+    from vidar_world.world.town import Obstacles, obstacle_kinds
+
+    ob = world.town.obstacles
+    kind_of = obstacle_kinds(ob.half)
+    groups = {"moving car": (np.zeros(len(ob.half), bool), world.cars),
+              "trunk or pole": (np.isin(kind_of, ["trunk", "pole"]), _NoCars()),
+              "parked car": (kind_of == "parked car", _NoCars()), "building": (kind_of == "building", _NoCars())}
+    maps = []
+    for kind in KINDS:
+        keep, cars = groups[kind]
+        proxy = SimpleNamespace(town=SimpleNamespace(obstacles=Obstacles(ob.center[keep], ob.half[keep], ob.yaw[keep])),
+                                cars=cars, lidar_to_ego=world.lidar_to_ego)
+        maps.append(synthtown_rollout(proxy, pose, now, grid, world.lidar_to_ego, exact_collision=False)(acts)["occupancy"])
+    return torch.stack(maps, 2).bool()
+
+
+def cell_kind(K: torch.Tensor) -> torch.Tensor:
+    """Kind maps `[..., len(KINDS), H, W]` -> each cell's kind `[..., H, W]`: the index of the first kind in KINDS
+    that occupies it, -1 for a free cell."""
+    return torch.where(K.any(-3), K.float().argmax(-3), -1)  # argmax returns the first of equal maxima
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", default="pretrained")
+    ap.add_argument("--towns", default="2000000,2000001,2000002,2000003")
+    ap.add_argument("--fit-clips", type=int, default=32)
+    ap.add_argument("--clips", type=int, default=16)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    from vidar_world.policies.calibration import fit_calibration, near_mask
+
+    t0 = time.perf_counter()
+    model = load_model(args.checkpoint)
+    wc, grid = world_config_for(args.checkpoint, model), model.config.grid
+    towns = parse_town_seeds(args.towns)
+    fit = collect(model, wc, FIT_TOWNS, args.fit_clips, 0, "fit clips")
+    cal = fit_calibration(fit[0], fit[1], grid, 12.0)
+    m = near_mask(grid, 12.0)
+    thr = best_threshold(cal.probability(fit[0], grid)[:, :, m].numpy().ravel(), fit[1][:, :, m].numpy().ravel())
+    kinds = []
+    S, Y = collect(model, wc, towns, args.clips, 1, "clips",  # the seed calibrate_occupancy.py measures on
+                   on_clip=lambda world, pose, now, acts: kinds.append(kind_maps(world, pose, now, grid, acts)))[:2]
+    K = torch.cat(kinds)
+    if not torch.equal(K.any(2), Y):
+        raise RuntimeError("the kind maps do not add up to the true map")
+    prob = cal.probability(S, grid)
+    pred = prob > thr
+    first = cell_kind(K)
+    rows = []
+    print(f"\nMap within 12 m at p > {thr:.2f} (the fit clips' best), {args.clips} clips x 3 branches of towns {list(towns)}\n")
+    print("| horizon | " + " | ".join(f"{k}: share / recall / mean p" for k in KINDS)
+          + " | free cells: mean p | F1 | F1 without trunk and pole cells |")
+    print("|---|" + "---|" * (len(KINDS) + 3))
+    for t in range(S.shape[1]):
+        f, p, y, q = first[:, t][:, m], pred[:, t][:, m], Y[:, t][:, m], prob[:, t][:, m]
+        row = {"horizon_s": 0.5 * (t + 1), "free_mean_p": float(q[f == -1].mean())}
+        cells = []
+        for k, kind in enumerate(KINDS):
+            sel = f == k
+            nan = float("nan")
+            row[kind] = {"share": float(sel.sum() / max(y.sum(), 1)), "recall": float(p[sel].float().mean()) if sel.any() else nan,
+                         "mean_p": float(q[sel].mean()) if sel.any() else nan}
+            cells.append(f"{row[kind]['share']:.2f} / {row[kind]['recall']:.2f} / {row[kind]['mean_p']:.2f}")
+        cells.append(f"{row['free_mean_p']:.3f}")
+        row["f1"] = map_f1(p.numpy(), y.numpy())[2]
+        keep = f != KINDS.index("trunk or pole")
+        row["f1_without_thin"] = map_f1(p[keep].numpy(), y[keep].numpy())[2]
+        rows.append(row)
+        print(f"| {row['horizon_s']:.1f} s | " + " | ".join(cells) + f" | {row['f1']:.2f} | {row['f1_without_thin']:.2f} |")
+    print(f"\n{time.perf_counter() - t0:.0f} s, 1 torch thread.")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "threshold": thr, "horizons": rows}, indent=1) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
