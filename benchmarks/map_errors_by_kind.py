@@ -6,7 +6,8 @@ touched by a box counts as an obstacle. This splits the true cells by what occup
 precedence: moving car, parked car, building, trunk or pole, so a trunk or pole cell holds nothing else) and
 reports, per horizon and kind, the share of the true cells, the map's recall at the fit clips' best
 threshold and the mean calibrated probability on the kind's cells (against the mean on free cells); and the map's F1 with the trunk and pole cells left out of the score (neither an obstacle to find
-nor a false alarm where the map marks one).
+nor a false alarm where the map marks one). As a check of the truth's timing, the share of each kind's cells
+on the logged branches that hold a return of the clip's true future sweep in the obstacle band ("seen").
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/map_errors_by_kind.py --towns 2000000,2000001,2000002,2000003 \
         --json docs/results/map_errors_by_kind_v8_testtowns.json
@@ -14,6 +15,7 @@ nor a false alarm where the map marks one).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -54,6 +56,19 @@ def kind_maps(world, pose, now, grid, acts) -> torch.Tensor:
     return torch.stack(maps, 2).bool()
 
 
+def returns_map(points: np.ndarray, valid: np.ndarray, grid, lidar_to_ego, band=(0.4, 2.5)) -> np.ndarray:
+    """Bool `[H, W]`: cells holding a valid return of one sweep (`points [N, 3]`, LiDAR frame) at a height above
+    the ground (ego frame z) within `band`."""
+    pts = points[valid]
+    z = pts[:, 2] + float(lidar_to_ego[2, 3])
+    pts = pts[(z > band[0]) & (z < band[1])]
+    ij = np.floor((pts[:, :2] + grid.xy_range) / grid.cell_xy).astype(np.int64)
+    ij = ij[((ij >= 0) & (ij < grid.bev_size)).all(1)]
+    out = np.zeros((grid.bev_size, grid.bev_size), bool)
+    out[ij[:, 0], ij[:, 1]] = True
+    return out
+
+
 def cell_kind(K: torch.Tensor) -> torch.Tensor:
     """Kind maps `[..., len(KINDS), H, W]` -> each cell's kind `[..., H, W]`: the index of the first kind in KINDS
     that occupies it, -1 for a free cell."""
@@ -66,6 +81,7 @@ def main(argv=None) -> int:
     ap.add_argument("--towns", default="2000000,2000001,2000002,2000003")
     ap.add_argument("--fit-clips", type=int, default=32)
     ap.add_argument("--clips", type=int, default=16)
+    ap.add_argument("--history", type=int, default=None, help="camera frames of history (default: the env's 2)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -74,22 +90,37 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     model = load_model(args.checkpoint)
     wc, grid = world_config_for(args.checkpoint, model), model.config.grid
+    if args.history is not None:
+        if args.history < 1:
+            ap.error("--history must be >= 1")
+        wc = dataclasses.replace(wc, num_history=args.history)
     towns = parse_town_seeds(args.towns)
     fit = collect(model, wc, FIT_TOWNS, args.fit_clips, 0, "fit clips")
     cal = fit_calibration(fit[0], fit[1], grid, 12.0)
     m = near_mask(grid, 12.0)
     thr = best_threshold(cal.probability(fit[0], grid)[:, :, m].numpy().ravel(), fit[1][:, :, m].numpy().ravel())
-    kinds = []
-    S, Y = collect(model, wc, towns, args.clips, 1, "clips",  # the seed calibrate_occupancy.py measures on
-                   on_clip=lambda world, pose, now, acts: kinds.append(kind_maps(world, pose, now, grid, acts)))[:2]
-    K = torch.cat(kinds)
+    kinds, seen = [], []
+
+    def on_clip(world, clip, now, acts):
+        kinds.append(kind_maps(world, clip.ego_poses[clip.num_history - 1], now, grid, acts))
+        seen.append(np.stack([returns_map(clip.future_points[t], clip.future_valid[t], grid, world.lidar_to_ego)
+                              for t in range(acts.shape[1])]))  # the logged branch's true sweeps, [T, H, W]
+
+    S, Y = collect(model, wc, towns, args.clips, 1, "clips", on_clip=on_clip)[:2]  # calibrate_occupancy.py's seed
+    K, seen = torch.cat(kinds), torch.from_numpy(np.stack(seen))  # [N, T, K, H, W], [clips, T, H, W]
+    first_logged = cell_kind(K[0::3])  # the logged branch of each clip: the first of its 3
+    seen_rows = {}
+    for k, kind in enumerate(KINDS):
+        sel = (first_logged == k) & m
+        seen_rows[kind] = float(seen[sel].float().mean()) if sel.any() else float("nan")
     if not torch.equal(K.any(2), Y):
         raise RuntimeError("the kind maps do not add up to the true map")
     prob = cal.probability(S, grid)
     pred = prob > thr
     first = cell_kind(K)
     rows = []
-    print(f"\nMap within 12 m at p > {thr:.2f} (the fit clips' best), {args.clips} clips x 3 branches of towns {list(towns)}\n")
+    print(f"\nMap within 12 m at p > {thr:.2f} (the fit clips' best), {args.clips} clips x 3 branches of towns {list(towns)}, "
+          f"{wc.num_history}-frame histories\n")
     print("| horizon | " + " | ".join(f"{k}: share / recall / mean p" for k in KINDS)
           + " | free cells: mean p | F1 | F1 without trunk and pole cells |")
     print("|---|" + "---|" * (len(KINDS) + 3))
@@ -109,9 +140,12 @@ def main(argv=None) -> int:
         row["f1_without_thin"] = map_f1(p[keep].numpy(), y[keep].numpy())[2]
         rows.append(row)
         print(f"| {row['horizon_s']:.1f} s | " + " | ".join(cells) + f" | {row['f1']:.2f} | {row['f1_without_thin']:.2f} |")
+    print("\nSeen: of each kind's cells on the logged branches, the share holding a return of the true sweep in the band: "
+          + ", ".join(f"{k} {v:.2f}" for k, v in seen_rows.items()) + ".")
     print(f"\n{time.perf_counter() - t0:.0f} s, 1 torch thread.")
     if args.json:
-        Path(args.json).write_text(json.dumps({"args": vars(args), "threshold": thr, "horizons": rows}, indent=1) + "\n")
+        Path(args.json).write_text(json.dumps({"args": vars(args), "threshold": thr, "horizons": rows, "seen": seen_rows},
+                                              indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0
 

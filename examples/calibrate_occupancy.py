@@ -43,7 +43,7 @@ def branch_actions(clip) -> torch.Tensor:
 def collect(model, world_config, towns, num_clips: int, seed: int, desc: str, on_clip=None):
     """Scores `[N, T, H, W]`, true maps `[N, T, H, W]`, raw footprint probabilities `[N, T]` (the env's rule),
     true collisions `[N, T]` and actions `[N, T, 3]` of `num_clips` clips x 3 branches.
-    `on_clip(world, pose, now, actions [3, T, 3])`, if given, is called for each clip (benchmarks that need
+    `on_clip(world, clip, now, actions [3, T, 3])`, if given, is called for each clip (benchmarks that need
     more of the same clips)."""
     from tqdm import tqdm
 
@@ -65,10 +65,9 @@ def collect(model, world_config, towns, num_clips: int, seed: int, desc: str, on
         acts = branch_actions(clip)
         out = branch_rollout(model, state, acts, directions=np.array([[1.0, 0.0, 0.0]]))
         now = float(clip.meta.get("start_time", 0.0)) + 0.5 * (clip.num_history - 1)
-        pose = clip.ego_poses[clip.num_history - 1]
-        truth = synthtown_rollout(world, pose, now, grid, world.lidar_to_ego)(acts)
+        truth = synthtown_rollout(world, clip.ego_poses[clip.num_history - 1], now, grid, world.lidar_to_ego)(acts)
         if on_clip is not None:
-            on_clip(world, pose, now, acts)
+            on_clip(world, clip, now, acts)
         S.append(column_scores(out["logits"], grid, world.lidar_to_ego))
         Y.append(truth["occupancy"])
         P.append(out["collision_prob"])

@@ -244,3 +244,23 @@ def test_map_errors_by_kind_splits_the_true_map_by_what_occupies_it():
     assert K[0, 0, thin, i(5.6), i(-6.0)] and K[0, 0, parked, i(5.6), i(-6.0)]
     assert first[0, 0, i(5.6), i(-6.0)] == parked
     assert (first[K.any(2)] >= 0).all() and (first[~K.any(2)] == -1).all()
+
+
+def test_map_errors_by_kind_returns_map_keeps_valid_returns_in_the_band():
+    import numpy as np
+
+    from vidar_world.geometry import ForecastGrid
+
+    returns_map = load_script("benchmarks/map_errors_by_kind.py").returns_map
+    grid = ForecastGrid()
+    L = np.eye(4)
+    L[2, 3] = 1.8  # the LiDAR 1.8 m above the ground: z = -0.8 is 1 m up
+    pts = np.array([[4.0, 6.0, -0.8], [-10.0, 2.0, -0.8], [8.0, 0.0, -1.7], [8.0, 8.0, 1.0], [20.0, 20.0, -0.8],
+                    [200.0, 0.0, -0.8]], np.float32)
+    valid = np.array([True, True, True, True, False, True])
+    out = returns_map(pts, valid, grid, L)
+    i = lambda v: int((v + grid.xy_range) // grid.cell_xy)
+    assert out[i(4.0), i(6.0)] and out[i(-10.0), i(2.0)]  # 1 m up: in the band
+    assert not out[i(8.0), i(0.0)] and not out[i(8.0), i(8.0)]  # the ground, and 2.8 m up
+    assert not out[i(20.0), i(20.0)]  # an invalid ray
+    assert out.sum() == 2  # and the return outside the grid is dropped, not wrapped
