@@ -141,9 +141,11 @@ def main(argv=None) -> int:
             prec, rec, f1 = map_f1(p > thr, y)
             per_town[town] = {"rate": float(y.mean()), "precision": prec, "recall": rec, "f1": f1}
             print(f"| {town} | {y.mean():.3f} | {prec:.2f} | {rec:.2f} | {f1:.2f} |")
-    print(f"\n{time.perf_counter() - t0:.0f} s, 1 torch thread.")
+    seconds = time.perf_counter() - t0
+    print(f"\n{seconds:.0f} s, 1 torch thread.")
     if args.json:
-        Path(args.json).write_text(json.dumps({"args": vars(args), "readouts": rows, "per_town": per_town}, indent=1) + "\n")
+        Path(args.json).write_text(json.dumps({"args": vars(args), "readouts": rows, "per_town": per_town, "seconds": seconds},
+                                              indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0
 

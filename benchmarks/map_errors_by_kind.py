@@ -7,7 +7,7 @@ precedence: moving car, parked car, building, trunk or pole, so a trunk or pole 
 reports, per horizon and kind, the share of the true cells, the map's recall at the fit clips' best
 threshold and the mean calibrated probability on the kind's cells (against the mean on free cells); and the map's F1 with the trunk and pole cells left out of the score (neither an obstacle to find
 nor a false alarm where the map marks one). As a check of the truth's timing, the share of each kind's cells
-on the logged branches that hold a return of the clip's true future sweep in the obstacle band ("seen").
+on the logged branches that hold a return of the clip's true future sweep in the planners' obstacle band ("seen").
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/map_errors_by_kind.py --towns 2000000,2000001,2000002,2000003 \
         --json docs/results/map_errors_by_kind_v8_testtowns.json
@@ -56,12 +56,15 @@ def kind_maps(world, pose, now, grid, acts) -> torch.Tensor:
     return torch.stack(maps, 2).bool()
 
 
-def returns_map(points: np.ndarray, valid: np.ndarray, grid, lidar_to_ego, band=(0.4, 2.5)) -> np.ndarray:
+def returns_map(points: np.ndarray, valid: np.ndarray, grid, lidar_to_ego, band=None) -> np.ndarray:
     """Bool `[H, W]`: cells holding a valid return of one sweep (`points [N, 3]`, LiDAR frame) at a height above
-    the ground (ego frame z) within `band`."""
+    the ground (ego frame z) within `band` (default: the planners' obstacle band, `CostConfig.obstacle_z`)."""
+    from vidar_world.policies.costs import CostConfig
+
+    lo, hi = CostConfig().obstacle_z if band is None else band
     pts = points[valid]
     z = pts[:, 2] + float(lidar_to_ego[2, 3])
-    pts = pts[(z > band[0]) & (z < band[1])]
+    pts = pts[(z >= lo) & (z <= hi)]
     ij = np.floor((pts[:, :2] + grid.xy_range) / grid.cell_xy).astype(np.int64)
     ij = ij[((ij >= 0) & (ij < grid.bev_size)).all(1)]
     out = np.zeros((grid.bev_size, grid.bev_size), bool)
@@ -112,7 +115,7 @@ def main(argv=None) -> int:
     seen_rows = {}
     for k, kind in enumerate(KINDS):
         sel = (first_logged == k) & m
-        seen_rows[kind] = float(seen[sel].float().mean()) if sel.any() else float("nan")
+        seen_rows[kind] = float(seen[sel].float().mean()) if sel.any() else None
     if not torch.equal(K.any(2), Y):
         raise RuntimeError("the kind maps do not add up to the true map")
     prob = cal.probability(S, grid)
@@ -130,10 +133,11 @@ def main(argv=None) -> int:
         cells = []
         for k, kind in enumerate(KINDS):
             sel = f == k
-            nan = float("nan")
+            nan = None  # no cell of this kind (JSON null)
             row[kind] = {"share": float(sel.sum() / max(y.sum(), 1)), "recall": float(p[sel].float().mean()) if sel.any() else nan,
                          "mean_p": float(q[sel].mean()) if sel.any() else nan}
-            cells.append(f"{row[kind]['share']:.2f} / {row[kind]['recall']:.2f} / {row[kind]['mean_p']:.2f}")
+            cells.append(f"{row[kind]['share']:.2f} / " + " / ".join("-" if row[kind][c] is None else f"{row[kind][c]:.2f}"
+                                                                     for c in ("recall", "mean_p")))
         cells.append(f"{row['free_mean_p']:.3f}")
         row["f1"] = map_f1(p.numpy(), y.numpy())[2]
         keep = f != KINDS.index("trunk or pole")
@@ -141,11 +145,12 @@ def main(argv=None) -> int:
         rows.append(row)
         print(f"| {row['horizon_s']:.1f} s | " + " | ".join(cells) + f" | {row['f1']:.2f} | {row['f1_without_thin']:.2f} |")
     print("\nSeen: of each kind's cells on the logged branches, the share holding a return of the true sweep in the band: "
-          + ", ".join(f"{k} {v:.2f}" for k, v in seen_rows.items()) + ".")
-    print(f"\n{time.perf_counter() - t0:.0f} s, 1 torch thread.")
+          + ", ".join(f"{k} {'-' if v is None else f'{v:.2f}'}" for k, v in seen_rows.items()) + ".")
+    seconds = time.perf_counter() - t0
+    print(f"\n{seconds:.0f} s, 1 torch thread.")
     if args.json:
-        Path(args.json).write_text(json.dumps({"args": vars(args), "threshold": thr, "horizons": rows, "seen": seen_rows},
-                                              indent=1) + "\n")
+        Path(args.json).write_text(json.dumps({"args": vars(args), "threshold": thr, "horizons": rows, "seen": seen_rows,
+                                               "seconds": seconds}, indent=1) + "\n")
         print(f"wrote {args.json}")
     return 0
 

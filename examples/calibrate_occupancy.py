@@ -118,8 +118,8 @@ def map_f1(pred: np.ndarray, true: np.ndarray) -> tuple[float, float, float]:
 
 def best_threshold(p: np.ndarray, y: np.ndarray) -> float:
     """The map threshold (0.1-0.9 by 0.05) with the best F1 of `p > threshold` against `y` (one for all horizons:
-    with 6-8 % obstacle cells, p > 0.5 is not where precision and recall balance)."""
-    return float(max(np.arange(0.1, 0.91, 0.05), key=lambda q: map_f1(np.asarray(p) > q, np.asarray(y))[2]))
+    with 5-8 % obstacle cells, p > 0.5 is not where precision and recall balance)."""
+    return round(float(max(np.arange(0.1, 0.91, 0.05), key=lambda q: map_f1(np.asarray(p) > q, np.asarray(y))[2])), 2)
 
 
 def main(argv=None) -> int:

@@ -207,7 +207,7 @@ def test_footprint_oracle_fires_on_returns_in_the_footprints_voxels_only():
 
 def test_map_errors_by_kind_splits_the_true_map_by_what_occupies_it():
     """The kind maps of `map_errors_by_kind.py` add up to the planners' true map (policies/truth.py), and a cell
-    on a pole's box is the pole kind's: the per-kind recall it prints is over the true map's own cells."""
+    only a pole's box touches is the pole kind's, one it shares with a parked car the car's."""
     from types import SimpleNamespace
 
     import numpy as np
@@ -264,3 +264,31 @@ def test_map_errors_by_kind_returns_map_keeps_valid_returns_in_the_band():
     assert not out[i(8.0), i(0.0)] and not out[i(8.0), i(8.0)]  # the ground, and 2.8 m up
     assert not out[i(20.0), i(20.0)]  # an invalid ray
     assert out.sum() == 2  # and the return outside the grid is dropped, not wrapped
+
+
+def test_map_calibration_features_pool_the_scores_around_each_cell():
+    """`features` of `map_calibration_features.py`: the pooled columns are the max and mean of the score over the
+    cell's 3x3 (5x5) neighbourhood inside the grid (edges average only the cells that exist), by a loop."""
+    import numpy as np
+    import torch
+
+    from vidar_world.geometry import ForecastGrid
+
+    features = load_script("benchmarks/map_calibration_features.py").features
+    grid = ForecastGrid()
+    S = torch.randn(1, 2, grid.bev_size, grid.bev_size, generator=torch.Generator().manual_seed(0))
+
+    class Cal:
+        def probability(self, scores, grid, with_occlusion=False):
+            return torch.sigmoid(scores), torch.full_like(scores, 0.25)
+
+    X = features(S, Cal(), grid, "+pool3+pool5")
+    assert X.shape == (*S.shape, 7)
+    assert torch.equal(X[..., 0], S) and (X[..., 1] == 1).all() and (X[..., 2] == 0.25).all()
+    s = S.numpy()
+    for t, i, j in [(0, 0, 0), (1, 10, 63), (0, 31, 32)]:
+        for col, r in ((3, 1), (5, 2)):
+            win = s[0, t, max(i - r, 0):i + r + 1, max(j - r, 0):j + r + 1]
+            assert float(X[0, t, i, j, col]) == np.float32(win.max())
+            np.testing.assert_allclose(float(X[0, t, i, j, col + 1]), win.mean(), rtol=1e-5)
+    assert features(S, Cal(), grid, "base").shape[-1] == 3

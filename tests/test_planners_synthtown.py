@@ -157,6 +157,7 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     rows = json.loads((tmp_path / "mbrl" / "mbrl_results.json").read_text())["results"]
     assert all((r["cause"] is None) == (not r["collision"]) for rs in rows.values() for r in rs)
     assert all((r["obstacle"] is not None) == (r["cause"] == "static") for rs in rows.values() for r in rs)
+    assert all(r["town"] == 3 for rs in rows.values() for r in rs)  # the episode's town, from --town-seeds 3
     rc = _example("collision_agreement").main(["--checkpoint", "random-tiny", "--calibration", str(cal_path), "--episodes", "1",
                                                "--town-seeds", "3", "--threads", "1", "--out", str(tmp_path / "agree")])
     assert rc == 0
