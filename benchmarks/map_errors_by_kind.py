@@ -1,13 +1,14 @@
 """Which obstacles the imagined map misses: recall of the calibrated map within 12 m per kind of obstacle.
 
 The true map the planners and `calibrate_occupancy.py` score against (`policies/truth.py`) holds every
-collision box: buildings, parked cars, moving cars, tree trunks (0.5 m) and poles (0.3 m), each cell
-touched by a box counts as an obstacle. This splits the true cells by what occupies them (in that order of
-precedence: moving car, parked car, building, trunk or pole, so a trunk or pole cell holds nothing else) and
-reports, per horizon and kind, the share of the true cells, the map's recall at the fit clips' best
-threshold and the mean calibrated probability on the kind's cells (against the mean on free cells); and the map's F1 with the trunk and pole cells left out of the score (neither an obstacle to find
-nor a false alarm where the map marks one). As a check of the truth's timing, the share of each kind's cells
-on the logged branches that hold a return of the clip's true future sweep in the planners' obstacle band ("seen").
+collision box: buildings, parked cars, moving cars, tree trunks (0.5 m) and poles (0.3 m); each cell touched
+by a box counts as an obstacle. This splits the true cells by what occupies them (in that order of
+precedence: moving car, parked car, building, trunk or pole, so a trunk or pole cell holds nothing else)
+and reports, per horizon and kind: the share of the true cells, the map's recall at the fit clips' best
+threshold and the mean calibrated probability on the kind's cells (against the mean on free cells); and the
+map's F1 with the trunk and pole cells left out of the score (neither an obstacle to find nor a false alarm
+where the map marks one). As a check of the truth's timing: the share of each kind's cells on the logged
+branches that hold a return of the clip's true future sweep in the planners' obstacle band ("seen").
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/map_errors_by_kind.py --towns 2000000,2000001,2000002,2000003 \
         --json docs/results/map_errors_by_kind_v8_testtowns.json

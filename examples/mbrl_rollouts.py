@@ -311,9 +311,8 @@ def run_episode(env, policy, seed: int, steps: int, bar=None):
     if bar is not None and n < steps:
         bar.update(steps - n)
     plans = getattr(policy, "plan_seconds", [])[plan_before:]
-    return {"seed": seed, "town": int(env.unwrapped.world.seed), "steps": n, "collision": collided, "cause": cause, "obstacle": hit,
-            "success": (not collided) and n == steps,
-            "progress_m": progress, "seconds": time.perf_counter() - t0,
+    return {"seed": seed, "town": int(env.unwrapped.world.seed), "steps": n, "collision": collided, "cause": cause,
+            "obstacle": hit, "success": (not collided) and n == steps, "progress_m": progress, "seconds": time.perf_counter() - t0,
             "plan_s": float(np.mean(plans)) if plans else 0.0}
 
 

@@ -115,4 +115,4 @@ def static_obstacle_hit(world, pose: np.ndarray) -> list[str]:
     return sorted(set(obstacle_kinds(world.town.obstacles.half[static_overlaps(world, pose)]).tolist()))
 
 
-__all__ = ["UNAVOIDABLE", "static_obstacle_hit", "wilson_interval", "mean_interval", "episode_summary", "precision_recall", "collision_cause"]
+__all__ = ["UNAVOIDABLE", "static_overlaps", "static_obstacle_hit", "wilson_interval", "mean_interval", "episode_summary", "precision_recall", "collision_cause"]
