@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from vidar_world.atomic import atomic_write_text
-from vidar_world.geometry import ForecastGrid
+from vidar_world.geometry import OBSTACLE_BAND, ForecastGrid
 
 from .costs import CostConfig, obstacle_bins
 
@@ -126,7 +126,7 @@ class OccupancyCalibration:
     score_only: list
     full: list
     near: float = 12.0
-    obstacle_z: tuple = (0.4, 2.5)
+    obstacle_z: tuple = OBSTACLE_BAND
     fitted_on: str = ""  # what data (towns, clips) the fit saw
     checkpoint: str = ""  # `checkpoint_id` of the checkpoint the scores came from ("" unknown)
 
@@ -226,7 +226,7 @@ def _file_id(path) -> str:
 
 
 def fit_calibration(scores: torch.Tensor, truth: torch.Tensor, grid: ForecastGrid, near: float = 12.0,
-                    obstacle_z=(0.4, 2.5), fitted_on: str = "", checkpoint: str = "") -> OccupancyCalibration:
+                    obstacle_z=OBSTACLE_BAND, fitted_on: str = "", checkpoint: str = "") -> OccupancyCalibration:
     """`scores [N, T, H, W]`, true obstacle maps `truth [N, T, H, W]` (bool) -> `OccupancyCalibration`
     fitted on the cells within `near` m, one pair of fits per horizon."""
     if scores.shape != truth.shape or scores.ndim != 4:

@@ -50,7 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from vidar_world.geometry import ForecastGrid
+from vidar_world.geometry import OBSTACLE_BAND, ForecastGrid
 
 
 @dataclass(frozen=True)
@@ -81,7 +81,7 @@ class CostConfig:
     lateral: float = 1.0  # per metre of |dy| (weaving costs: the cloud shows no lanes, so keep to the heading)
     yaw: float = 4.0  # per radian of |dyaw|
     discount: float = 0.95
-    obstacle_z: tuple[float, float] = (0.4, 2.5)  # ego-frame heights that block the ego
+    obstacle_z: tuple[float, float] = OBSTACLE_BAND  # ego-frame heights that block the ego
     min_overlap: float = 0.25  # share of a cell's area inside the footprint for it to count as footprint
     logit_threshold: float = 0.0
     logit_temperature: float = 0.0  # 0: hard threshold; > 0: sigmoid((logit - threshold) / temperature)

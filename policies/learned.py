@@ -20,12 +20,14 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
+from vidar_world.geometry import OBSTACLE_BAND
+
 from .base import Policy
 from .scripted import LaneKeepingPolicy, from_normalized, to_normalized
 
 
 def sector_features(points, valid, lidar_height: float = 1.8, sectors: int = 16, max_range: float = 30.0,
-                    obstacle_z=(0.4, 2.5)) -> np.ndarray:
+                    obstacle_z=OBSTACLE_BAND) -> np.ndarray:
     """Clouds `[B, N, 3]` (or flat `[B, 3N]`), `valid [B, N]` -> `[B, sectors]` float32 in [0, 1].
 
     Entry s is the distance of the nearest obstacle return whose azimuth falls in

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vidar_world.geometry import EGO_MOTION_HIGH, EGO_MOTION_LOW, check_action
+from vidar_world.geometry import EGO_MOTION_HIGH, EGO_MOTION_LOW, OBSTACLE_BAND, check_action
 
 from .base import Policy
 
@@ -49,7 +49,7 @@ def right(speed: float = 4.0, yaw: float = 0.15) -> ConstantPolicy:
     return ConstantPolicy((speed, 0.0, -yaw), "right")
 
 
-def obstacle_points(obs: dict, lidar_height: float, obstacle_z=(0.4, 2.5)) -> np.ndarray:
+def obstacle_points(obs: dict, lidar_height: float, obstacle_z=OBSTACLE_BAND) -> np.ndarray:
     """Valid points of an observation that stand above the ground: `[M, 2]` (x, y) in the LiDAR frame."""
     pts = np.asarray(obs["points"], dtype=np.float64)
     valid = np.asarray(obs["valid"]).astype(bool)

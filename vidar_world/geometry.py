@@ -16,6 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 
 KEYFRAME_DT = 0.5  # seconds between keyframes (nuScenes 2 Hz)
+# Ego-frame heights (m above the ground) of what blocks the ego: the planners' obstacle map, the env's collision
+# rule and the column BCE's labels all read this band.
+OBSTACLE_BAND = (0.4, 2.5)
 
 
 def wrap_angle(a):

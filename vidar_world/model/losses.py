@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from vidar_world.geometry import ForecastGrid
+from vidar_world.geometry import OBSTACLE_BAND, ForecastGrid
 from vidar_world.model.fused import full_precision
 from vidar_world.raycast import ray_waypoints, trilinear
 
@@ -128,7 +128,7 @@ def dvr_loss(logits: torch.Tensor, rays: torch.Tensor, mask: torch.Tensor, grid:
 
 
 def seen_obstacle_map(points: torch.Tensor, valid: torch.Tensor, lidar_to_ego: torch.Tensor, grid: ForecastGrid,
-                      band=(0.4, 2.5), max_range: float = 20.0, azimuth_bins: int = 360):
+                      band=OBSTACLE_BAND, max_range: float = 20.0, azimuth_bins: int = 360):
     """What a true sweep says about the obstacle band of each BEV column within `max_range` m of the LiDAR.
 
     `points [B, N, 3]` (own LiDAR frame, whose axes are the ego's), `valid [B, N]`, `lidar_to_ego [B, 4, 4]`
@@ -167,7 +167,7 @@ def seen_obstacle_map(points: torch.Tensor, valid: torch.Tensor, lidar_to_ego: t
     return target.view(B, C, C).to(dev), labeled.view(B, C, C).to(dev)
 
 
-def band_bins(grid: ForecastGrid, lidar_to_ego: torch.Tensor, band=(0.4, 2.5)) -> torch.Tensor:
+def band_bins(grid: ForecastGrid, lidar_to_ego: torch.Tensor, band=OBSTACLE_BAND) -> torch.Tensor:
     """`[B, Z]` bool: the height bins whose centre (ego frame, `lidar_to_ego [B, 4, 4]`) lies in `band`."""
     zc = grid.z_min + (torch.arange(grid.z_bins, device=lidar_to_ego.device) + 0.5) * grid.cell_z
     z = zc[None] + lidar_to_ego[:, 2, 3, None].float()
