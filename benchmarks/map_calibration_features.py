@@ -8,6 +8,8 @@ clips' best threshold, on the default (validation) towns and on the test split's
 - `base`: the shipped features `[s, 1, o]`;
 - `+pool3`, `+pool5`: the 3x3 (5x5) max and mean of `s` around the cell;
 - `+pool3+range`: and the cell's distance from the LiDAR (and `s` times it);
+- `+persist`: and the cell's persistent score: the max of its own score and of every earlier horizon's score
+  carried into this horizon's frame by the branch's ego-motions (what a static street keeps; `persistent_scores`);
 - `conv`: a small CNN (3x3, 16 channels, two layers) on `[s, o, horizon one-hot]`, trained by BCE on the fit cells.
 
 It also prints the shipped read-out's F1 per town, to show how much of the gap between the two sets of towns
@@ -34,8 +36,23 @@ from mbrl_rollouts import load_model, world_config_for  # noqa: E402
 TEST_TOWNS = (2000000, 2000001, 2000002, 2000003)
 
 
-def features(S, cal, grid, kind: str) -> torch.Tensor:
-    """Scores `[N, T, H, W]` -> features `[N, T, H, W, d]` of the read-out `kind`."""
+def persistent_scores(S: torch.Tensor, actions: torch.Tensor, lidar_to_ego, grid) -> torch.Tensor:
+    """`P_t = max(S_t, P_{t-1} carried into frame t by action t)`, `P_0 = S_0`: scores `[N, T, H, W]`, `actions
+    [N, T, 3]` -> `[N, T, H, W]`. Cells carried in from outside the grid keep their own score."""
+    from vidar_world.model.attention import carry_bev
+
+    N, T, H, W = S.shape
+    L = torch.as_tensor(np.asarray(lidar_to_ego), dtype=torch.float32).expand(N, 4, 4)
+    lift = float(S.max() - S.min()) + 1.0  # carry S + lift: zeros from outside stay below every score
+    P = [S[:, 0]]
+    for t in range(1, T):
+        carried = carry_bev((P[-1] + lift)[:, None], actions[:, t:t + 1].float(), L, grid)[:, 0] - lift
+        P.append(torch.maximum(S[:, t], carried))
+    return torch.stack(P, 1)
+
+
+def features(S, cal, grid, kind: str, P=None) -> torch.Tensor:
+    """Scores `[N, T, H, W]` -> features `[N, T, H, W, d]` of the read-out `kind` (`P`: `persistent_scores`)."""
     _, occ = cal.probability(S, grid, with_occlusion=True)
     N, T, H, W = S.shape
     x = S.reshape(N * T, 1, H, W)
@@ -50,6 +67,8 @@ def features(S, cal, grid, kind: str) -> torch.Tensor:
         c = -grid.xy_range + (torch.arange(H) + 0.5) * grid.cell_xy
         r = ((c[:, None] ** 2 + c[None, :] ** 2).sqrt() / 12.0).expand(N, T, H, W)
         fs += [r, S * r]
+    if "persist" in kind:
+        fs += [P]
     return torch.stack(fs, -1)
 
 
@@ -57,11 +76,11 @@ def logistic_readout(data, cal, grid, mask, kind: str) -> dict:
     """Per-horizon logistic regression on `features(kind)` fitted on data["fit"] -> probabilities per split."""
     from vidar_world.policies.calibration import fit_logistic
 
-    X, Y = features(data["fit"][0], cal, grid, kind), data["fit"][1]
+    X, Y = features(data["fit"][0], cal, grid, kind, data["fit"][2]), data["fit"][1]
     w = torch.tensor([fit_logistic(X[:, t][:, mask].reshape(-1, X.shape[-1]).numpy(), Y[:, t][:, mask].numpy().ravel())
                       for t in range(X.shape[1])], dtype=torch.float32)  # [T, d]
-    return {k: torch.sigmoid((features(S, cal, grid, kind) * w.view(1, -1, 1, 1, w.shape[-1])).sum(-1))
-            for k, (S, _) in data.items()}
+    return {k: torch.sigmoid((features(S, cal, grid, kind, P) * w.view(1, -1, 1, 1, w.shape[-1])).sum(-1))
+            for k, (S, _, P) in data.items()}
 
 
 def conv_readout(data, cal, grid, mask, steps: int = 300, seed: int = 0) -> dict:
@@ -86,7 +105,7 @@ def conv_readout(data, cal, grid, mask, steps: int = 300, seed: int = 0) -> dict
         loss.backward()
         opt.step()
     with torch.no_grad():
-        return {k: torch.sigmoid(net(inputs(S))).view(S.shape) for k, (S, _) in data.items()}
+        return {k: torch.sigmoid(net(inputs(S))).view(S.shape) for k, (S, _, _) in data.items()}
 
 
 def f1_rows(probs: dict, data: dict, mask) -> dict:
@@ -114,13 +133,16 @@ def main(argv=None) -> int:
     model = load_model(args.checkpoint)
     wc, grid = world_config_for(args.checkpoint, model), model.config.grid
     # the seeds calibrate_occupancy.py uses: fit clips seed 0, measured clips seed 1
-    data = {"fit": collect(model, wc, FIT_TOWNS, args.fit_clips, 0, "fit clips")[:2],
-            "val": collect(model, wc, VAL_TOWNS, args.test_clips, 1, "default towns")[:2],
-            "test": collect(model, wc, TEST_TOWNS, args.test_clips, 1, "test towns")[:2]}
+    data = {}
+    for split, towns, n, seed, desc in (("fit", FIT_TOWNS, args.fit_clips, 0, "fit clips"),
+                                        ("val", VAL_TOWNS, args.test_clips, 1, "default towns"),
+                                        ("test", TEST_TOWNS, args.test_clips, 1, "test towns")):
+        S, Y, _, _, A, L = collect(model, wc, towns, n, seed, desc)
+        data[split] = (S, Y, persistent_scores(S, A, L, grid))  # [N, T, H, W] each
     mask = near_mask(grid, 12.0)
     cal = fit_calibration(data["fit"][0], data["fit"][1], grid, 12.0)
     rows = {kind: f1_rows(logistic_readout(data, cal, grid, mask, kind), data, mask)
-            for kind in ("base", "+pool3", "+pool5", "+pool3+range")}
+            for kind in ("base", "+pool3", "+pool5", "+pool3+range", "+persist", "+pool3+persist")}
     rows["conv"] = f1_rows(conv_readout(data, cal, grid, mask), data, mask)
     T = data["fit"][0].shape[1]
     hz = " / ".join(f"{0.5 * (t + 1):g}" for t in range(T))
@@ -129,7 +151,7 @@ def main(argv=None) -> int:
     for kind, r in rows.items():
         print(f"| {kind} | {r['threshold']:.2f} | " + " | ".join(" / ".join(f"{v:.2f}" for v in r[s]) for s in ("val", "test")) + " |")
     # per town, the shipped read-out (refitted on the shipped file's fit clips): clip i is of town i % 4, and each clip has 3 branches
-    base = {k: cal.probability(S, grid) for k, (S, _) in data.items()}
+    base = {k: cal.probability(S, grid) for k, (S, _, _) in data.items()}
     thr = rows["base"]["threshold"]
     per_town = {}
     print(f"\nThe shipped read-out, refitted as shipped (p > {thr:.2f}), per town, all horizons:\n\n| town | obstacle rate | precision | recall | F1 |\n|---|---:|---:|---:|---:|")

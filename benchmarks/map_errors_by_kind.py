@@ -38,6 +38,27 @@ class _NoCars:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
 
 
+class _FrozenCars:
+    """The moving cars standing still where they were at `time` (the last history frame)."""
+
+    def __init__(self, cars, time):
+        self.at = cars.footprints(time)
+
+    def footprints(self, time):
+        return self.at
+
+
+def stale_car_map(world, pose, now, grid, acts) -> torch.Tensor:
+    """Bool `[B, T, H, W]`: where the moving cars stood at `now`, seen from each future pose of `acts`."""
+    from vidar_world.policies.truth import synthtown_rollout
+    from vidar_world.world.town import Obstacles
+
+    none = Obstacles(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+    proxy = SimpleNamespace(town=SimpleNamespace(obstacles=none), cars=_FrozenCars(world.cars, now),
+                            lidar_to_ego=world.lidar_to_ego)
+    return synthtown_rollout(proxy, pose, now, grid, world.lidar_to_ego, exact_collision=False)(acts)["occupancy"].bool()
+
+
 def kind_maps(world, pose, now, grid, acts) -> torch.Tensor:
     """Bool `[B, T, len(KINDS), H, W]`: the true map of `acts [B, T, 3]` with one kind of box each."""
     from vidar_world.policies.truth import synthtown_rollout
@@ -103,15 +124,17 @@ def main(argv=None) -> int:
     cal = fit_calibration(fit[0], fit[1], grid, 12.0)
     m = near_mask(grid, 12.0)
     thr = best_threshold(cal.probability(fit[0], grid)[:, :, m].numpy().ravel(), fit[1][:, :, m].numpy().ravel())
-    kinds, seen = [], []
+    kinds, seen, stale = [], [], []
 
     def on_clip(world, clip, now, acts):
         kinds.append(kind_maps(world, clip.ego_poses[clip.num_history - 1], now, grid, acts))
+        stale.append(stale_car_map(world, clip.ego_poses[clip.num_history - 1], now, grid, acts))
         seen.append(np.stack([returns_map(clip.future_points[t], clip.future_valid[t], grid, world.lidar_to_ego)
                               for t in range(acts.shape[1])]))  # the logged branch's true sweeps, [T, H, W]
 
     S, Y = collect(model, wc, towns, args.clips, 1, "clips", on_clip=on_clip)[:2]  # calibrate_occupancy.py's seed
     K, seen = torch.cat(kinds), torch.from_numpy(np.stack(seen))  # [N, T, K, H, W], [clips, T, H, W]
+    stale = torch.cat(stale)  # [N, T, H, W]
     first_logged = cell_kind(K[0::3])  # the logged branch of each clip: the first of its 3
     seen_rows = {}
     for k, kind in enumerate(KINDS):
@@ -126,11 +149,15 @@ def main(argv=None) -> int:
     print(f"\nMap within 12 m at p > {thr:.2f} (the fit clips' best), {args.clips} clips x 3 branches of towns {list(towns)}, "
           f"{wc.num_history}-frame histories\n")
     print("| horizon | " + " | ".join(f"{k}: share / recall / mean p" for k in KINDS)
-          + " | free cells: mean p | F1 | F1 without trunk and pole cells |")
-    print("|---|" + "---|" * (len(KINDS) + 3))
+          + " | free cells: mean p | vacated cells: mean p | F1 | F1 without trunk and pole cells |")
+    print("|---|" + "---|" * (len(KINDS) + 4))
     for t in range(S.shape[1]):
         f, p, y, q = first[:, t][:, m], pred[:, t][:, m], Y[:, t][:, m], prob[:, t][:, m]
         row = {"horizon_s": 0.5 * (t + 1), "free_mean_p": float(q[f == -1].mean())}
+        # Free cells where a moving car stood at the last history frame: a map that copies the last frame
+        # instead of moving the cars marks these.
+        left = stale[:, t][:, m] & (f == -1)
+        row["vacated"] = {"share_of_free": float(left.float().mean()), "mean_p": float(q[left].mean()) if left.any() else None}
         cells = []
         for k, kind in enumerate(KINDS):
             sel = f == k
@@ -140,6 +167,7 @@ def main(argv=None) -> int:
             cells.append(f"{row[kind]['share']:.2f} / " + " / ".join("-" if row[kind][c] is None else f"{row[kind][c]:.2f}"
                                                                      for c in ("recall", "mean_p")))
         cells.append(f"{row['free_mean_p']:.3f}")
+        cells.append("-" if row["vacated"]["mean_p"] is None else f"{row['vacated']['mean_p']:.3f}")
         row["f1"] = map_f1(p.numpy(), y.numpy())[2]
         keep = f != KINDS.index("trunk or pole")
         row["f1_without_thin"] = map_f1(p[keep].numpy(), y[keep].numpy())[2]

@@ -215,7 +215,7 @@ def checkpoint_id(path) -> str:
     return "weights:" + h.hexdigest()[:16]
 
 
-_LATER_KEYS = ("occupancy_weight", "occupancy_range")
+_LATER_KEYS = ("occupancy_weight", "occupancy_range", "moving_weight")
 
 
 def _file_id(path) -> str:

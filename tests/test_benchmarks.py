@@ -244,6 +244,16 @@ def test_map_errors_by_kind_splits_the_true_map_by_what_occupies_it():
     assert K[0, 0, thin, i(5.6), i(-6.0)] and K[0, 0, parked, i(5.6), i(-6.0)]
     assert first[0, 0, i(5.6), i(-6.0)] == parked
     assert (first[K.any(2)] >= 0).all() and (first[~K.any(2)] == -1).all()
+    # where the moving car stood at time 0, seen from each future pose: the moving kind of a world whose car stands there
+    class Standing:
+        def footprints(self, time):
+            return Cars().footprints(0.0)
+
+    standing = SimpleNamespace(town=world.town, cars=Standing(), lidar_to_ego=np.eye(4))
+    stood = kinds.stale_car_map(world, np.eye(4), 0.0, grid, acts)
+    moving = kinds.KINDS.index("moving car")
+    assert torch.equal(stood, kinds.kind_maps(standing, np.eye(4), 0.0, grid, acts)[:, :, moving])
+    assert stood.any() and not torch.equal(stood[:, 2], K[:, 2, moving])  # 1.5 s on, the car has moved on
 
 
 def test_map_errors_by_kind_returns_map_keeps_valid_returns_in_the_band():
@@ -292,3 +302,25 @@ def test_map_calibration_features_pool_the_scores_around_each_cell():
             assert float(X[0, t, i, j, col]) == np.float32(win.max())
             np.testing.assert_allclose(float(X[0, t, i, j, col + 1]), win.mean(), rtol=1e-5)
     assert features(S, Cal(), grid, "base").shape[-1] == 3
+
+
+def test_map_calibration_features_persistent_scores_carry_the_earlier_horizons_forward():
+    """`persistent_scores`: standing still it is the running max over the horizons; driving exactly one cell forward
+    a cell keeps the max of its own score and the previous horizon's one cell further ahead, and the last row, which
+    the previous frame did not cover, keeps its own."""
+    import numpy as np
+    import torch
+
+    from vidar_world.geometry import ForecastGrid
+
+    persistent_scores = load_script("benchmarks/map_calibration_features.py").persistent_scores
+    grid = ForecastGrid(bev_size=8, z_bins=4, xy_range=6.4, z_min=-2.0, z_max=2.0)
+    S = torch.randn(2, 3, 8, 8, generator=torch.Generator().manual_seed(0)) * 3
+    still = persistent_scores(S, torch.zeros(2, 3, 3), np.eye(4), grid)
+    assert torch.allclose(still, S.cummax(1).values, atol=1e-5)
+    ahead = torch.tensor([grid.cell_xy, 0.0, 0.0]).expand(2, 3, 3)
+    P = persistent_scores(S, ahead, np.eye(4), grid)
+    assert torch.equal(P[:, 0], S[:, 0])
+    assert torch.allclose(P[:, 1, :-1], torch.maximum(S[:, 1, :-1], S[:, 0, 1:]), atol=1e-5)
+    assert torch.allclose(P[:, 1, -1], S[:, 1, -1])
+    assert torch.allclose(P[:, 2, :-1], torch.maximum(S[:, 2, :-1], P[:, 1, 1:]), atol=1e-5)

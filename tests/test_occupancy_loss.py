@@ -177,3 +177,117 @@ def test_the_bce_scores_the_supervised_futures_logits_against_its_own_sweep_minu
         preset("tiny", occupancy_weight=-1.0)
     with pytest.raises(ValueError, match="occupancy_range"):
         preset("tiny", occupancy_range=0.0)
+
+
+def reference_changed(target0, labeled0, target, labeled, actions, mount, grid):
+    """Loops: carry each column centre of frame t into frame 0 (numpy `geometry.lidar_motion`), look up the
+    column it falls in, and compare occupancy with one column of slack, as the docstring says."""
+    import numpy as np
+
+    from vidar_world.geometry import lidar_motion
+
+    C, cell = grid.bev_size, grid.cell_xy
+    T = np.eye(4)
+    for a in actions:
+        T = T @ lidar_motion(a.tolist(), mount.numpy())
+    col = lambda v: int(math.floor((v + grid.xy_range) / cell))
+    old_occ, old_lab = torch.zeros(C, C, dtype=torch.bool), torch.zeros(C, C, dtype=torch.bool)
+    for i in range(C):
+        for j in range(C):
+            x, y = -grid.xy_range + (i + 0.5) * cell, -grid.xy_range + (j + 0.5) * cell
+            p = T[:2, :2] @ [x, y] + T[:2, 3]
+            a, b = col(p[0]), col(p[1])
+            if 0 <= a < C and 0 <= b < C:
+                old_occ[i, j], old_lab[i, j] = bool(target0[a, b] > 0.5), bool(labeled0[a, b])
+    now_occ = target > 0.5
+    near = lambda occ, i, j: bool(occ[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2].any())
+    out = torch.zeros(C, C, dtype=torch.bool)
+    for i in range(C):
+        for j in range(C):
+            if labeled[i, j] and old_lab[i, j]:
+                out[i, j] = (now_occ[i, j] and not near(old_occ, i, j)) or (old_occ[i, j] and not near(now_occ, i, j))
+    return out
+
+
+def test_changed_columns_match_the_loop_reference():
+    from vidar_world.model.losses import changed_columns
+
+    gen = torch.Generator().manual_seed(2)
+    B = 3
+    target0, target = [(torch.rand(B, 8, 8, generator=gen) > 0.85).float() for _ in range(2)]
+    labeled0, labeled = [torch.rand(B, 8, 8, generator=gen) > 0.2 for _ in range(2)]
+    actions = torch.rand(B, 2, 3, generator=gen, dtype=torch.float64) * torch.tensor([2.0, 0.6, 0.3]) - torch.tensor([0.2, 0.3, 0.15])
+    L = MOUNT[None].repeat(B, 1, 1)
+    L[:, 0, 3] = 1.2  # a lever arm: the LiDAR ahead of the rear axle
+    got = changed_columns(target0, labeled0, target, labeled, actions.float(), L, GRID)
+    for b in range(B):
+        assert torch.equal(got[b], reference_changed(target0[b], labeled0[b], target[b], labeled[b], actions[b], L[b], GRID))
+    assert got.any()
+
+
+def test_a_standing_box_does_not_change_and_a_moving_one_changes_where_it_arrived_and_where_it_left():
+    from vidar_world.model.losses import changed_columns
+
+    everywhere = torch.ones(1, 8, 8, dtype=torch.bool)
+    step = torch.tensor([[[GRID.cell_xy, 0.0, 0.0]]])  # the ego drives one column forward
+    before = torch.zeros(1, 8, 8)
+    before[0, 5, 4] = 1.0
+    standing = torch.zeros(1, 8, 8)
+    standing[0, 4, 4] = 1.0  # the same place in the world, one column nearer
+    assert not changed_columns(before, everywhere, standing, everywhere, step, MOUNT[None], GRID).any()
+    moved = torch.zeros(1, 8, 8)
+    moved[0, 6, 4] = 1.0  # it drove away from the ego, 3.2 m
+    got = changed_columns(before, everywhere, moved, everywhere, step, MOUNT[None], GRID)
+    assert got[0].nonzero().tolist() == [[4, 4], [6, 4]]  # where it left, where it arrived
+    unseen = everywhere.clone()
+    unseen[0, 6, 4] = False  # the future sweep did not see its new place: no label, no change
+    assert changed_columns(before, everywhere, moved, unseen, step, MOUNT[None], GRID)[0].nonzero().tolist() == [[4, 4]]
+
+
+def test_weighted_column_bce_is_the_weighted_mean_of_the_loop_terms():
+    gen = torch.Generator().manual_seed(4)
+    logits = torch.randn(2, 4, 8, 8, generator=gen, dtype=torch.float64)
+    target = (torch.rand(2, 8, 8, generator=gen) > 0.7).double()
+    labeled = torch.rand(2, 8, 8, generator=gen) > 0.4
+    weight = 1.0 + 5.0 * (torch.rand(2, 8, 8, generator=gen) > 0.8).double()
+    bins = torch.tensor([[False, True, True, False], [False, False, True, True]])
+    num = den = 0.0
+    for b in range(2):
+        for i in range(8):
+            for j in range(8):
+                if labeled[b, i, j]:
+                    s = max(float(logits[b, k, i, j]) for k in range(4) if bins[b, k])
+                    y, p = float(target[b, i, j]), 1 / (1 + math.exp(-s))
+                    num += float(weight[b, i, j]) * -(y * math.log(p) + (1 - y) * math.log(1 - p))
+                    den += float(weight[b, i, j])
+    assert column_bce_loss(logits, target, labeled, bins, 0.0, weight).item() == pytest.approx(num / den, rel=1e-10)
+    ones = torch.ones_like(weight)
+    assert column_bce_loss(logits, target, labeled, bins, 0.0, ones).item() == pytest.approx(
+        column_bce_loss(logits, target, labeled, bins).item(), rel=1e-12)  # weight 1 is the plain mean
+
+
+def test_moving_weight_reweighs_the_supervised_futures_bce_only():
+    from vidar_world.model import ViDAR, preset
+    from vidar_world.model.synthetic import synthetic_batch
+
+    fine = ForecastGrid(bev_size=24, z_bins=4, xy_range=19.2, z_min=-5.0, z_max=3.0)  # 1.6 m columns, as shipped
+    kw = dict(null_logit=True, occupancy_weight=1.0, grid=fine)
+    batch = synthetic_batch(preset("tiny", **kw), 2, num_future=3, num_points=400)
+    # The current sweep: the first future's, turned half round, so that the futures differ from it.
+    batch.history_points[:, -1] = batch.future_points[:, 0] * torch.tensor([-1.0, -1.0, 1.0])
+    batch.history_valid[:, -1] = batch.future_valid[:, 0]
+    out = {}
+    for w in (0.0, 20.0):
+        torch.manual_seed(0)
+        model = ViDAR(preset("tiny", moving_weight=w, **kw)).eval()
+        with torch.no_grad():
+            out[w] = model.loss(batch, 3, torch.Generator().manual_seed(6))[1]
+    s0, s1 = out[0.0], out[20.0]
+    t = int(s0["supervised_future"])
+    assert t == int(s1["supervised_future"]) and s1[f"loss_t{t}"] == pytest.approx(s0[f"loss_t{t}"], rel=1e-6)
+    assert f"changed_t{t}" not in s0 and s1[f"changed_t{t}"] > 0
+    assert s1[f"occ_t{t}"] != pytest.approx(s0[f"occ_t{t}"], rel=1e-4)
+    with pytest.raises(ValueError, match="moving_weight"):
+        preset("tiny", moving_weight=-1.0)
+    with pytest.raises(ValueError, match="occupancy_weight > 0"):
+        preset("tiny", moving_weight=2.0)

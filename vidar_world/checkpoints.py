@@ -51,7 +51,7 @@ _REQUIRED = ("format", "version", "step", "model_config", "model")
 # silent default. A new ModelConfig field belongs here only if its default keeps the old checkpoints' model.
 POST_V1_MODEL_KEYS = frozenset({"null_logit", "ray_sampling", "ray_voxel", "current_frame_weight", "decoder_residual",
                                 "readout_window", "supervise_all_futures", "readout_null_offset",
-                                "collision_threshold", "occupancy_weight", "occupancy_range"})
+                                "collision_threshold", "occupancy_weight", "occupancy_range", "moving_weight"})
 
 
 def rng_state() -> dict[str, Any]:

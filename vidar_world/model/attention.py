@@ -70,6 +70,20 @@ def warp_bev(bev: torch.Tensor, action: torch.Tensor, lidar_to_ego: torch.Tensor
     return resample_bev(bev, ref)
 
 
+def carry_bev(bev: torch.Tensor, actions: torch.Tensor, lidar_to_ego: torch.Tensor, grid: ForecastGrid,
+              mode: str = "bilinear") -> torch.Tensor:
+    """Resample frame 0's BEV `[B, C, H, W]` into frame t, `actions [B, t, 3]` the ego-motions from frame 0 to
+    frame t, in one lookup (`mode` of `grid_sample`, zeros outside) -> `[B, C, H, W]`; t = 0 returns `bev`."""
+    B, C, H, W = bev.shape
+    T = torch.eye(4, dtype=torch.float64, device=bev.device).expand(B, 4, 4)
+    for k in range(actions.shape[1]):  # frame t -> frame 0 = M_1 M_2 ... M_t (M_k: frame k -> frame k-1)
+        T = T @ lidar_motion_torch(actions[:, k].double(), lidar_to_ego.double())
+    xy = bev_cell_centres(grid).to(bev.device).double()
+    moved = xy @ T[:, :2, :2].transpose(1, 2) + T[:, None, :2, 3]  # [B, HW, 2] in frame 0
+    ref = metric_to_bev_grid(moved, grid).to(bev.dtype).view(B, H, W, 2)
+    return F.grid_sample(bev, ref, mode=mode, padding_mode="zeros", align_corners=False)
+
+
 def resample_bev(bev: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """Read `bev [B, C, H, W]` at one `grid_sample` point per cell, `ref [B, H*W, 2]` (bilinear, zeros
     outside) -> `[B, C, H, W]`."""

@@ -61,6 +61,8 @@ class ModelConfig:
     #   without a null logit, as the env reads v1) against what the true sweep saw there (occupied / seen free /
     #   unknown), on every supervised BEV (losses.seen_obstacle_map)
     occupancy_range: float = 20.0  # metres from the LiDAR within which that BCE labels columns
+    moving_weight: float = 0.0  # that BCE weighs by 1 + this the columns of a future whose state differs from the
+    #   current sweep's (both saw them; losses.changed_columns): where moving cars arrive and the places they leave
     readout_chunk: int = 65536  # (batch x rays) per chunk in read_out: bounds memory at batch 64 x 16384 rays
     # encode()/step() without grad run the batch in chunks of this size: bounds memory at batch 64 and
     # keeps the working set in cache (measured, decoder step at batch 64: chunk 64 -> 4.1 s, chunk 2 -> ~1.7 s).
@@ -102,6 +104,10 @@ class ModelConfig:
         if not (self.occupancy_weight >= 0 and self.occupancy_range > 0):  # NaN fails too
             raise ValueError(f"ModelConfig: occupancy_weight must be >= 0 and occupancy_range > 0, got "
                              f"{self.occupancy_weight}, {self.occupancy_range}")
+        if not self.moving_weight >= 0:
+            raise ValueError(f"ModelConfig.moving_weight must be >= 0, got {self.moving_weight}")
+        if self.moving_weight > 0 and self.occupancy_weight <= 0:
+            raise ValueError("ModelConfig.moving_weight weighs the column BCE: it needs occupancy_weight > 0")
         if self.occupancy_weight > 0 and self.loss != "ray_ce":
             raise ValueError("ModelConfig.occupancy_weight needs loss='ray_ce' (DVR reads its logits as densities)")
         if self.ray_step <= 0:

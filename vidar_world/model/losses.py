@@ -178,14 +178,37 @@ def band_bins(grid: ForecastGrid, lidar_to_ego: torch.Tensor, band=OBSTACLE_BAND
 
 
 def column_bce_loss(logits: torch.Tensor, target: torch.Tensor, labeled: torch.Tensor, bins: torch.Tensor,
-                    offset: torch.Tensor | float = 0.0) -> torch.Tensor:
+                    offset: torch.Tensor | float = 0.0, weight: torch.Tensor | None = None) -> torch.Tensor:
     """Binary cross-entropy of each column's score, `max over bins of logits - offset` (what the planners'
     map and the env's collision flag read), against `target [B, H, W]` on the `labeled [B, H, W]` columns.
 
-    `logits [B, Z, H, W]`, `bins [B, Z]` bool -> scalar (mean over labeled columns; 0 when there are none).
+    `logits [B, Z, H, W]`, `bins [B, Z]` bool, optional per-column `weight [B, H, W]` -> scalar (weighted mean
+    over labeled columns; 0 when there are none).
     """
     logits = full_precision(logits)
     score = logits.masked_fill(~bins[:, :, None, None], float("-inf")).amax(1) - offset  # [B, H, W]
     per = torch.nn.functional.binary_cross_entropy_with_logits(score, target.to(score.dtype), reduction="none")
-    per = torch.where(labeled, per, torch.zeros_like(per))  # unlabelled columns count for nothing, NaN or not
-    return per.sum() / labeled.sum().clamp_min(1)
+    w = labeled.to(per.dtype) if weight is None else torch.where(labeled, weight.to(per.dtype), torch.zeros_like(per))
+    per = torch.where(labeled, per * w, torch.zeros_like(per))  # unlabelled columns count for nothing, NaN or not
+    return per.sum() / w.sum().clamp_min(1e-6) if weight is not None else per.sum() / labeled.sum().clamp_min(1)
+
+
+def changed_columns(target0: torch.Tensor, labeled0: torch.Tensor, target: torch.Tensor, labeled: torch.Tensor,
+                    actions: torch.Tensor, lidar_to_ego: torch.Tensor, grid: ForecastGrid) -> torch.Tensor:
+    """`[B, H, W]` bool: the columns of a future sweep whose obstacle-band state differs from the current sweep's.
+
+    `target0, labeled0 [B, H, W]` (`seen_obstacle_map` of the current sweep, frame 0), `target, labeled [B, H, W]`
+    (of the future sweep, frame t), `actions [B, t, 3]` the ego-motions from frame 0 to frame t. Each column
+    centre of frame t is carried into frame 0 and looks up the nearest column there; a column changed where both
+    sweeps saw it (labeled in both) and one saw an obstacle where the other saw no obstacle within one column.
+    What is left is where moving cars arrived and the places they left (and a little noise at occlusion edges).
+    """
+    from vidar_world.model.attention import carry_bev
+
+    maps = torch.stack([target0.float(), labeled0.float()], 1)  # [B, 2, H, W]
+    old = carry_bev(maps, actions, lidar_to_ego, grid, mode="nearest")
+    near = lambda occ: torch.nn.functional.max_pool2d(occ.float()[:, None], 3, 1, 1)[:, 0] > 0  # within one column
+    seen_both = labeled & (old[:, 1] > 0.5)
+    now_occ, old_occ = target > 0.5, old[:, 0] > 0.5
+    # One column of slack each way: a wall's edge falls into a neighbouring column after the ego has moved.
+    return seen_both & ((now_occ & ~near(old_occ)) | (old_occ & ~near(now_occ)))

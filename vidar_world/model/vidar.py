@@ -20,7 +20,7 @@ from vidar_world.model.config import ModelConfig
 from vidar_world.model.decoder import FutureDecoder
 from vidar_world.model.encoder import HistoryEncoder
 from vidar_world.model.head import OccupancyHead
-from vidar_world.model.losses import band_bins, column_bce_loss, dvr_loss, ray_ce_loss, sample_gt_rays, seen_obstacle_map
+from vidar_world.model.losses import band_bins, changed_columns, column_bce_loss, dvr_loss, ray_ce_loss, sample_gt_rays, seen_obstacle_map
 
 
 @dataclass
@@ -218,12 +218,22 @@ class ViDAR(nn.Module):
         bins = band_bins(cfg.grid, batch.lidar_to_ego) if cfg.occupancy_weight > 0 else None
         offset = null.detach() if null is not None else 0.0  # the BCE moves the logits, not the return decision
 
-        def supervise(logits, points, valid, rays, mask, inside, name):
+        seen0 = None
+        if bins is not None and cfg.moving_weight > 0:  # the current sweep's map, against which a future's changes show
+            seen0 = seen_obstacle_map(batch.history_points[:, -1], batch.history_valid[:, -1], batch.lidar_to_ego,
+                                      cfg.grid, max_range=cfg.occupancy_range)
+
+        def supervise(logits, points, valid, rays, mask, inside, name, t=0):
             term = loss_fn(logits, rays, mask, cfg.grid, cfg.ray_step, null, inside)
             stats[name] = float(term.detach())
             if bins is not None:
                 target, labeled = seen_obstacle_map(points, valid, batch.lidar_to_ego, cfg.grid, max_range=cfg.occupancy_range)
-                occ = column_bce_loss(logits, target, labeled, bins, offset)
+                weight = None
+                if seen0 is not None and t > 0:  # moving traffic: where cars arrive and the places they leave
+                    changed = changed_columns(*seen0, target, labeled, batch.future_actions[:, :t], batch.lidar_to_ego, cfg.grid)
+                    weight = 1.0 + cfg.moving_weight * changed.float()
+                    stats[name.replace("loss", "changed")] = float(changed.sum() / labeled.sum().clamp_min(1))
+                occ = column_bce_loss(logits, target, labeled, bins, offset, weight)
                 stats[name.replace("loss", "occ")] = float(occ.detach())
                 term = term + cfg.occupancy_weight * occ
             return term
@@ -243,7 +253,7 @@ class ViDAR(nn.Module):
             rays, mask, inside = gt[t]
             if t == s or cfg.supervise_all_futures:
                 terms.append(supervise(self.occupancy(state), batch.future_points[:, t], batch.future_valid[:, t],
-                                       rays, mask, inside, f"loss_t{t + 1}"))
+                                       rays, mask, inside, f"loss_t{t + 1}", t + 1))
                 stats["rays"] = float(mask.sum())
             elif log_futures:
                 with torch.no_grad():
