@@ -324,3 +324,33 @@ def test_map_calibration_features_persistent_scores_carry_the_earlier_horizons_f
     assert torch.allclose(P[:, 1, :-1], torch.maximum(S[:, 1, :-1], S[:, 0, 1:]), atol=1e-5)
     assert torch.allclose(P[:, 1, -1], S[:, 1, -1])
     assert torch.allclose(P[:, 2, :-1], torch.maximum(S[:, 2, :-1], P[:, 1, 1:]), atol=1e-5)
+
+
+def test_tsa_memory_share_reads_the_softmax_mass_on_the_memory_map():
+    """`memory_shares` of `tsa_memory_share.py`: a fresh TSA (zero weight layer) splits evenly, 0.5; a bias of
+    b on every memory point gives each head e^b P / (e^b P + P) on the memory, in every layer."""
+    import math
+
+    import torch
+
+    from vidar_world.model import ViDAR, preset
+    from vidar_world.model.synthetic import synthetic_batch
+
+    memory_shares = load_script("benchmarks/tsa_memory_share.py").memory_shares
+    torch.manual_seed(0)
+    cfg = preset("tiny")
+    model = ViDAR(cfg).eval()
+    batch = synthetic_batch(cfg, 2, num_history=3)
+    tsa = [layer.tsa for layer in model.encoder.layers]
+    for t in tsa:
+        torch.nn.init.zeros_(t.weights.weight)
+        torch.nn.init.zeros_(t.weights.bias)
+    even = memory_shares(model, batch)
+    assert even.shape == (cfg.encoder_layers, 2, cfg.grid.bev_size, cfg.grid.bev_size)
+    assert torch.allclose(even, torch.full_like(even, 0.5))
+    for t in tsa:  # bias layout [heads, maps, points]: raise map 0, the memory
+        b = torch.zeros(t.heads, t.maps, t.points)
+        b[:, 0] = 1.0
+        t.weights.bias.data.copy_(b.reshape(-1))
+    share = memory_shares(model, batch)
+    assert torch.allclose(share, torch.full_like(share, math.e / (math.e + 1)), atol=1e-5)
