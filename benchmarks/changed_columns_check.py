@@ -7,11 +7,12 @@ leave; `map_errors_by_kind.kind_maps`, `stale_car_map`), and how many of the col
 where the future sweep sees an obstacle on a moving car's cell are changed. fidelity.md, "Weighing moving
 traffic in the BCE".
 
-    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/changed_columns_check.py --clips 6
+    OMP_NUM_THREADS=1 .venv/bin/python benchmarks/changed_columns_check.py --clips 24 --json docs/results/changed_columns_check.json
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -26,6 +27,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clips", type=int, default=6)
     ap.add_argument("--cache-dir", default="cache/synthtown")
+    ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     from vidar_world.clip import collate
@@ -42,7 +44,7 @@ def main(argv=None) -> int:
         clip = ds[int(item)]
         world = ds.town(ds.locate(int(item))[0])
         b = collate([clip])
-        now = float(clip.meta.get("start_time", 0.0)) + 0.5 * (clip.num_history - 1)
+        now = clip.now
         acts = torch.from_numpy(clip.future_actions[None, :3].astype(np.float32))
         pose = clip.ego_poses[clip.num_history - 1]
         moving = cell_kind(kind_maps(world, pose, now, mc.grid, acts)[0]) == KINDS.index("moving car")  # [3, H, W]
@@ -65,6 +67,9 @@ def main(argv=None) -> int:
     print(f"changed columns: {n['changed'] / max(n['labelled'], 1):.1%} of the labelled ones, "
           f"{n['changed near a moving car or its last place'] / max(n['changed'], 1):.0%} of them near a moving car or where one stood; "
           f"they hold {n['of them changed'] / max(n['moving-car obstacles seen'], 1):.0%} of the moving-car obstacle columns")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "items": items.tolist(), "counts": n}, indent=1) + "\n")
+        print(f"wrote {args.json}")
     return 0
 
 

@@ -68,6 +68,8 @@ def features(S, cal, grid, kind: str, P=None) -> torch.Tensor:
         r = ((c[:, None] ** 2 + c[None, :] ** 2).sqrt() / 12.0).expand(N, T, H, W)
         fs += [r, S * r]
     if "persist" in kind:
+        if P is None:
+            raise ValueError(f"features: read-out {kind!r} needs the persistent scores (P)")
         fs += [P]
     return torch.stack(fs, -1)
 

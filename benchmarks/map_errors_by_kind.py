@@ -7,7 +7,9 @@ precedence: moving car, parked car, building, trunk or pole, so a trunk or pole 
 and reports, per horizon and kind: the share of the true cells, the map's recall at the fit clips' best
 threshold and the mean calibrated probability on the kind's cells (against the mean on free cells); and the
 map's F1 with the trunk and pole cells left out of the score (neither an obstacle to find nor a false alarm
-where the map marks one). As a check of the truth's timing: the share of each kind's cells on the logged
+where the map marks one). Two more mean probabilities: on "vacated" free cells, where a moving car stood at
+the last history frame (a map that keeps the cars where they were marks these), and, as the control for a
+merely blurred map, on the other free cells next to (within one cell of) a true obstacle. As a check of the truth's timing: the share of each kind's cells on the logged
 branches that hold a return of the clip's true future sweep in the planners' obstacle band ("seen").
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/map_errors_by_kind.py --towns 2000000,2000001,2000002,2000003 \
@@ -48,34 +50,32 @@ class _FrozenCars:
         return self.at
 
 
-def stale_car_map(world, pose, now, grid, acts) -> torch.Tensor:
-    """Bool `[B, T, H, W]`: where the moving cars stood at `now`, seen from each future pose of `acts`."""
+def box_map(world, keep: np.ndarray, cars, pose, now, grid, acts) -> torch.Tensor:
+    """Bool `[B, T, H, W]`: the true map of `acts [B, T, 3]` (policies/truth.py) with only the town's obstacles
+    `keep` (bool per box) and the cars `cars` (anything with `footprints(time)`)."""
     from vidar_world.policies.truth import synthtown_rollout
     from vidar_world.world.town import Obstacles
 
-    none = Obstacles(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
-    proxy = SimpleNamespace(town=SimpleNamespace(obstacles=none), cars=_FrozenCars(world.cars, now),
-                            lidar_to_ego=world.lidar_to_ego)
+    ob = world.town.obstacles
+    proxy = SimpleNamespace(town=SimpleNamespace(obstacles=Obstacles(ob.center[keep], ob.half[keep], ob.yaw[keep])),
+                            cars=cars, lidar_to_ego=world.lidar_to_ego)
     return synthtown_rollout(proxy, pose, now, grid, world.lidar_to_ego, exact_collision=False)(acts)["occupancy"].bool()
+
+
+def stale_car_map(world, pose, now, grid, acts) -> torch.Tensor:
+    """Bool `[B, T, H, W]`: where the moving cars stood at `now`, seen from each future pose of `acts`."""
+    return box_map(world, np.zeros(len(world.town.obstacles.half), bool), _FrozenCars(world.cars, now), pose, now, grid, acts)
 
 
 def kind_maps(world, pose, now, grid, acts) -> torch.Tensor:
     """Bool `[B, T, len(KINDS), H, W]`: the true map of `acts [B, T, 3]` with one kind of box each."""
-    from vidar_world.policies.truth import synthtown_rollout
-    from vidar_world.world.town import Obstacles, obstacle_kinds
+    from vidar_world.world.town import obstacle_kinds
 
-    ob = world.town.obstacles
-    kind_of = obstacle_kinds(ob.half)
-    groups = {"moving car": (np.zeros(len(ob.half), bool), world.cars),
+    kind_of = obstacle_kinds(world.town.obstacles.half)
+    groups = {"moving car": (np.zeros(len(kind_of), bool), world.cars),
               "trunk or pole": (np.isin(kind_of, ["trunk", "pole"]), _NoCars()),
               "parked car": (kind_of == "parked car", _NoCars()), "building": (kind_of == "building", _NoCars())}
-    maps = []
-    for kind in KINDS:
-        keep, cars = groups[kind]
-        proxy = SimpleNamespace(town=SimpleNamespace(obstacles=Obstacles(ob.center[keep], ob.half[keep], ob.yaw[keep])),
-                                cars=cars, lidar_to_ego=world.lidar_to_ego)
-        maps.append(synthtown_rollout(proxy, pose, now, grid, world.lidar_to_ego, exact_collision=False)(acts)["occupancy"])
-    return torch.stack(maps, 2).bool()
+    return torch.stack([box_map(world, *groups[kind], pose, now, grid, acts) for kind in KINDS], 2)
 
 
 def returns_map(points: np.ndarray, valid: np.ndarray, grid, lidar_to_ego, band=None) -> np.ndarray:
@@ -149,15 +149,18 @@ def main(argv=None) -> int:
     print(f"\nMap within 12 m at p > {thr:.2f} (the fit clips' best), {args.clips} clips x 3 branches of towns {list(towns)}, "
           f"{wc.num_history}-frame histories\n")
     print("| horizon | " + " | ".join(f"{k}: share / recall / mean p" for k in KINDS)
-          + " | free cells: mean p | vacated cells: mean p | F1 | F1 without trunk and pole cells |")
-    print("|---|" + "---|" * (len(KINDS) + 4))
+          + " | free cells: mean p | vacated cells: mean p | free next to an obstacle: mean p | F1 | F1 without trunk and pole cells |")
+    print("|---|" + "---|" * (len(KINDS) + 5))
     for t in range(S.shape[1]):
         f, p, y, q = first[:, t][:, m], pred[:, t][:, m], Y[:, t][:, m], prob[:, t][:, m]
         row = {"horizon_s": 0.5 * (t + 1), "free_mean_p": float(q[f == -1].mean())}
         # Free cells where a moving car stood at the last history frame: a map that copies the last frame
         # instead of moving the cars marks these.
         left = stale[:, t][:, m] & (f == -1)
-        row["vacated"] = {"share_of_free": float(left.float().mean()), "mean_p": float(q[left].mean()) if left.any() else None}
+        # the control: free cells next to (within one cell of) a true obstacle, where a blurred map reads high too
+        edge = torch.nn.functional.max_pool2d(Y[:, t].float()[:, None], 3, 1, 1)[:, 0].bool()[:, m] & (f == -1) & ~left
+        row["next_to_obstacle_mean_p"] = float(q[edge].mean()) if edge.any() else None
+        row["vacated"] = {"share_of_free": float(left.sum() / max(int((f == -1).sum()), 1)), "cells": int(left.sum()), "mean_p": float(q[left].mean()) if left.any() else None}
         cells = []
         for k, kind in enumerate(KINDS):
             sel = f == k
@@ -167,7 +170,7 @@ def main(argv=None) -> int:
             cells.append(f"{row[kind]['share']:.2f} / " + " / ".join("-" if row[kind][c] is None else f"{row[kind][c]:.2f}"
                                                                      for c in ("recall", "mean_p")))
         cells.append(f"{row['free_mean_p']:.3f}")
-        cells.append("-" if row["vacated"]["mean_p"] is None else f"{row['vacated']['mean_p']:.3f}")
+        cells += ["-" if v is None else f"{v:.3f}" for v in (row["vacated"]["mean_p"], row["next_to_obstacle_mean_p"])]
         row["f1"] = map_f1(p.numpy(), y.numpy())[2]
         keep = f != KINDS.index("trunk or pole")
         row["f1_without_thin"] = map_f1(p[keep].numpy(), y[keep].numpy())[2]

@@ -44,7 +44,7 @@ def main(argv=None) -> int:
         world = get_world(DEFAULT_TOWN_SEEDS[i % len(DEFAULT_TOWN_SEEDS)], wc)
         clip = world.clip(int(rng.integers(256)), num_history=2, num_future=args.steps)
         acts = torch.as_tensor(np.asarray(clip.future_actions[: args.steps]), dtype=torch.float32)[None]
-        now = float(clip.meta.get("start_time", 0.0)) + 0.5 * (clip.num_history - 1)
+        now = clip.now
         box = synthtown_rollout(world, clip.ego_poses[clip.num_history - 1], now, grid, world.lidar_to_ego,
                                 exact_collision=False)(acts)["occupancy"][0] > 0.5
         L = torch.as_tensor(np.asarray(world.lidar_to_ego), dtype=torch.float32)[None].expand(args.steps, 4, 4)

@@ -79,7 +79,7 @@ def main(argv=None) -> int:
         world = get_world(towns[i % len(towns)], wc)
         clip = world.clip(int(rng.integers(256)), num_history=wc.num_history, num_future=1)
         share = memory_shares(model, collate([clip]))[:, 0]  # [layers, H, W]
-        now = float(clip.meta.get("start_time", 0.0)) + 0.5 * (clip.num_history - 1)
+        now = clip.now
         # the true boxes at the last history frame, seen from there (one standing step from 0.5 s before it)
         kind = cell_kind(kind_maps(world, clip.ego_poses[clip.num_history - 1], now - 0.5, grid, torch.zeros(1, 1, 3))[0, 0])
         sel = {"all": torch.ones_like(kind, dtype=torch.bool), "moving car": kind == KINDS.index("moving car"),

@@ -64,7 +64,7 @@ def collect(model, world_config, towns, num_clips: int, seed: int, desc: str, on
         state = model.encode_batch(batch)
         acts = branch_actions(clip)
         out = branch_rollout(model, state, acts, directions=np.array([[1.0, 0.0, 0.0]]))
-        now = float(clip.meta.get("start_time", 0.0)) + 0.5 * (clip.num_history - 1)
+        now = clip.now
         truth = synthtown_rollout(world, clip.ego_poses[clip.num_history - 1], now, grid, world.lidar_to_ego)(acts)
         if on_clip is not None:
             on_clip(world, clip, now, acts)

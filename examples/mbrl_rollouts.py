@@ -135,7 +135,7 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-3.0, -2.0, -1.0,
         fan.append(occupancy_from_points(out["points"], out["valid"], grid, world.lidar_to_ego, CostConfig())[0])
         lidar.append(occupancy_from_points(torch.from_numpy(clip.future_points[None]), torch.from_numpy(clip.future_valid[None]),
                                            grid, world.lidar_to_ego, CostConfig())[0])
-        now = float(clip.meta.get("start_time", 0.0)) + 0.5 * (clip.num_history - 1)
+        now = clip.now
         truth = synthtown_rollout(world, clip.ego_poses[clip.num_history - 1], now, grid, world.lidar_to_ego)(acts)
         preds.append(out["logits"][0])
         trues.append(truth["occupancy"][0])

@@ -324,6 +324,11 @@ def test_map_calibration_features_persistent_scores_carry_the_earlier_horizons_f
     assert torch.allclose(P[:, 1, :-1], torch.maximum(S[:, 1, :-1], S[:, 0, 1:]), atol=1e-5)
     assert torch.allclose(P[:, 1, -1], S[:, 1, -1])
     assert torch.allclose(P[:, 2, :-1], torch.maximum(S[:, 2, :-1], P[:, 1, 1:]), atol=1e-5)
+    # one cell forward, then standing: step t carries horizon t-1 by action t (not action t-1)
+    mixed = torch.stack([ahead[:, 0], ahead[:, 0], torch.zeros(2, 3)], 1)
+    Q = persistent_scores(S, mixed, np.eye(4), grid)
+    assert torch.allclose(Q[:, 1, :-1], torch.maximum(S[:, 1, :-1], S[:, 0, 1:]), atol=1e-5)
+    assert torch.allclose(Q[:, 2], torch.maximum(S[:, 2], Q[:, 1]), atol=1e-5)
 
 
 def test_tsa_memory_share_reads_the_softmax_mass_on_the_memory_map():

@@ -72,6 +72,31 @@ def test_action_changes_the_future(tiny):
     assert (a - b).abs().max() > 1e-4
 
 
+def test_carry_bev_is_the_chained_one_step_warps_in_one_lookup():
+    from vidar_world.model.attention import carry_bev
+
+    grid = ForecastGrid(bev_size=64, z_bins=16)
+    c = bev_cell_centres(grid).view(64, 64, 2)
+    field = torch.stack([torch.sin(c[..., 0] / 4), torch.cos(c[..., 1] / 5), torch.sin((c[..., 0] + c[..., 1]) / 6)])
+    bev = field[None].repeat(2, 1, 1, 1)  # smooth over a few cells: bilinear reads of it agree
+    L = torch.eye(4)[None].repeat(2, 1, 1)
+    L[:, :3, 3] = torch.tensor([1.2, 0.1, 1.8])  # a lever arm, with yaw below
+    a = torch.tensor([[[4.0, 0.5, 0.3], [3.0, -0.2, -0.1]], [[2.0, 0.0, 0.0], [5.0, 0.3, 0.2]]])
+    assert torch.equal(carry_bev(bev, a[:, :0], L, grid), bev)  # no step: the map itself
+    assert torch.allclose(carry_bev(bev, a[:, :1], L, grid), warp_bev(bev, a[:, 0], L, grid), atol=1e-5)
+    two = warp_bev(warp_bev(bev, a[:, 0], L, grid), a[:, 1], L, grid)
+    one = carry_bev(bev, a, L, grid)
+    inner = (slice(None), slice(None), slice(12, 52), slice(12, 52))  # away from the zeros carried in from outside
+    # two bilinear reads blur a little more than one (0.04 here); the motions in the wrong order are far off (0.26)
+    assert (one - two)[inner].abs().max() < 0.05 and (carry_bev(bev, a.flip(1), L, grid) - two)[inner].abs().max() > 0.2
+    # whole cells, nearest: a blob two cells forward then one to the left of the ego's path lands where expected
+    blob = torch.zeros(1, 1, 64, 64)
+    blob[0, 0, 40, 20] = 1.0
+    steps = torch.tensor([[[3.2, 0.0, 0.0], [0.0, 1.6, 0.0]]])
+    out = carry_bev(blob, steps, torch.eye(4)[None], grid, mode="nearest")
+    assert out[0, 0].nonzero().tolist() == [[38, 19]]
+
+
 def test_warp_shifts_a_blob_by_the_ego_motion():
     grid = ForecastGrid(bev_size=64, z_bins=16)
     prev = torch.zeros(1, 1, 64, 64)

@@ -56,6 +56,12 @@ class Clip:
     def future_actions(self) -> np.ndarray:
         return self.actions[self.num_history - 1 :]
 
+    @property
+    def now(self) -> float:
+        """World time (s) of the last history frame: `meta["start_time"]` (SynthTown's first frame; 0 when absent)
+        plus the history's keyframe steps."""
+        return float(self.meta.get("start_time", 0.0)) + KEYFRAME_DT * (self.num_history - 1)
+
     def current_speed(self) -> float:
         """dx of the last history step (m per 0.5 s), or of the first future step for a 1-frame history."""
         return float(self.history_actions[-1][0] if self.num_history > 1 else self.future_actions[0][0])

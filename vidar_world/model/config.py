@@ -104,8 +104,8 @@ class ModelConfig:
         if not (self.occupancy_weight >= 0 and self.occupancy_range > 0):  # NaN fails too
             raise ValueError(f"ModelConfig: occupancy_weight must be >= 0 and occupancy_range > 0, got "
                              f"{self.occupancy_weight}, {self.occupancy_range}")
-        if not self.moving_weight >= 0:
-            raise ValueError(f"ModelConfig.moving_weight must be >= 0, got {self.moving_weight}")
+        if not (self.moving_weight >= 0 and math.isfinite(self.moving_weight)):
+            raise ValueError(f"ModelConfig.moving_weight must be finite and >= 0, got {self.moving_weight}")
         if self.moving_weight > 0 and self.occupancy_weight <= 0:
             raise ValueError("ModelConfig.moving_weight weighs the column BCE: it needs occupancy_weight > 0")
         if self.occupancy_weight > 0 and self.loss != "ray_ce":

@@ -190,7 +190,10 @@ def column_bce_loss(logits: torch.Tensor, target: torch.Tensor, labeled: torch.T
     per = torch.nn.functional.binary_cross_entropy_with_logits(score, target.to(score.dtype), reduction="none")
     w = labeled.to(per.dtype) if weight is None else torch.where(labeled, weight.to(per.dtype), torch.zeros_like(per))
     per = torch.where(labeled, per * w, torch.zeros_like(per))  # unlabelled columns count for nothing, NaN or not
-    return per.sum() / w.sum().clamp_min(1e-6) if weight is not None else per.sum() / labeled.sum().clamp_min(1)
+    if weight is None:
+        return per.sum() / labeled.sum().clamp_min(1)
+    den = w.sum()
+    return torch.where(den > 0, per.sum() / torch.where(den > 0, den, torch.ones_like(den)), torch.zeros_like(den))
 
 
 def changed_columns(target0: torch.Tensor, labeled0: torch.Tensor, target: torch.Tensor, labeled: torch.Tensor,
