@@ -215,7 +215,7 @@ def checkpoint_id(path) -> str:
     return "weights:" + h.hexdigest()[:16]
 
 
-_LATER_KEYS = ("occupancy_weight", "occupancy_range", "moving_weight")
+_LATER_KEYS = ("occupancy_weight", "occupancy_range", "moving_weight", "motion_features")
 
 
 def _file_id(path) -> str:

@@ -355,3 +355,27 @@ def synthetic_batch_for(model):
     from vidar_world.model.synthetic import synthetic_batch
 
     return synthetic_batch(model.config, 1, num_future=1, num_points=64)
+
+
+def test_motion_features_start_as_the_model_without_them_and_can_learn():
+    """`motion_features`: zero-initialised, the state equals the plain model's (same other weights); the gradient
+    reaches its last layer; a trained model's weights load into it with `new_modules=("motion.",)` only."""
+    from vidar_world.checkpoints import load_state_into
+    from vidar_world.model.synthetic import synthetic_batch
+
+    torch.manual_seed(0)
+    plain = ViDAR(preset("tiny")).eval()
+    moving = ViDAR(preset("tiny", motion_features=True)).eval()
+    with pytest.raises(ValueError, match="missing"):
+        load_state_into(moving, plain.state_dict())
+    load_state_into(moving, plain.state_dict(), new_modules=("motion.",))
+    batch = synthetic_batch(plain.config, 2, num_history=3)
+    with torch.no_grad():
+        assert torch.equal(moving.encode_batch(batch).bev, plain.encode_batch(batch).bev)
+        one = batch.last_history(1)  # no previous frame: zeros stand in for it
+        assert torch.equal(moving.encode_batch(one).bev, plain.encode_batch(one).bev)
+    moving.train()
+    moving.encode_batch(batch).bev.square().sum().backward()
+    assert moving.motion.out.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="unexpected"):
+        load_state_into(plain, moving.state_dict(), new_modules=("motion.",))

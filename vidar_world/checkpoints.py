@@ -51,7 +51,8 @@ _REQUIRED = ("format", "version", "step", "model_config", "model")
 # silent default. A new ModelConfig field belongs here only if its default keeps the old checkpoints' model.
 POST_V1_MODEL_KEYS = frozenset({"null_logit", "ray_sampling", "ray_voxel", "current_frame_weight", "decoder_residual",
                                 "readout_window", "supervise_all_futures", "readout_null_offset",
-                                "collision_threshold", "occupancy_weight", "occupancy_range", "moving_weight"})
+                                "collision_threshold", "occupancy_weight", "occupancy_range", "moving_weight",
+                                "motion_features"})
 
 
 def rng_state() -> dict[str, Any]:
@@ -211,10 +212,13 @@ def load_checkpoint(path, *, config_cls=None, map_location="cpu", allow_nonfinit
     return ckpt
 
 
-def load_state_into(model: torch.nn.Module, state: dict[str, torch.Tensor], where: str = "checkpoint") -> None:
-    """`load_state_dict(strict=True)` with an error that names the mismatched keys and shapes."""
+def load_state_into(model: torch.nn.Module, state: dict[str, torch.Tensor], where: str = "checkpoint",
+                    new_modules: tuple[str, ...] = ()) -> None:
+    """`load_state_dict(strict=True)` with an error that names the mismatched keys and shapes. Weights of the
+    `new_modules` (name prefixes, e.g. `"motion."`) may be missing from `state`: they keep their initialisation
+    (a fine-tune that adds a zero-initialised module to a trained model)."""
     own = model.state_dict()
-    missing = sorted(set(own) - set(state))
+    missing = sorted(k for k in set(own) - set(state) if not k.startswith(tuple(new_modules)))
     unexpected = sorted(set(state) - set(own))
     shapes = [f"{k}: {tuple(state[k].shape)} vs model {tuple(own[k].shape)}" for k in own if k in state and own[k].shape != state[k].shape]
     if missing or unexpected or shapes:
@@ -223,7 +227,7 @@ def load_state_into(model: torch.nn.Module, state: dict[str, torch.Tensor], wher
             f"missing {missing[:8]}{'...' if len(missing) > 8 else ''}, unexpected {unexpected[:8]}{'...' if len(unexpected) > 8 else ''}, "
             f"shape mismatches {shapes[:8]}"
         )
-    model.load_state_dict(state)  # copy_ casts fp16 weights back to the model's fp32
+    model.load_state_dict(state, strict=not new_modules)  # copy_ casts fp16 weights back to the model's fp32
 
 
 def load_model(path, device="cpu"):

@@ -559,7 +559,7 @@ def train(
         from vidar_world.checkpoints import load_checkpoint, load_state_into
 
         load_state_into(model, load_checkpoint(cfg.init_from, map_location=dev)["model"],
-                        where=f"TrainConfig.init_from {cfg.init_from}")
+                        where=f"TrainConfig.init_from {cfg.init_from}", new_modules=("motion.",))
     if not resume and rank == 0 and (ckpt_path.exists() or (out / "log.jsonl").exists()):
         # Starting over would empty log.jsonl now and overwrite last.pt at the first checkpoint.
         raise FileExistsError(f"{out} already holds a run (last.pt / log.jsonl): add --resume to continue it, "

@@ -56,6 +56,9 @@ class ModelConfig:
     ray_voxel: float = 1.0  # metres (the official code voxel-downsamples the truth at 1 m)
     current_frame_weight: float = 0.0  # ray CE on the encoder's BEV of the current sweep (official: always on)
     decoder_residual: bool = False  # F_t = LN(Dec(F_{t-1}, a_t) + warp(F_{t-1}, a_t)): the ego-warped state carries on
+    motion_features: bool = False  # the current BEV plus a small conv of [BEV, ego-warped previous frame's BEV]
+    #   (zero-initialised: starts as the model without it), so that what moved between the last two frames reaches
+    #   the decoder (encoder.MotionFeatures; docs/fidelity.md, "Motion into the decoder")
     supervise_all_futures: bool = False  # the paper's ablation: every training future supervised (mean), all with graph
     occupancy_weight: float = 0.0  # + this x a BCE of each BEV column's obstacle-band score (logit - null; logit alone
     #   without a null logit, as the env reads v1) against what the true sweep saw there (occupied / seen free /

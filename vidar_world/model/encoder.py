@@ -145,3 +145,24 @@ class HistoryEncoder(nn.Module):
             if i + 1 == self.render_after:
                 q = self.render(q.transpose(1, 2).reshape(B, C, S, S)).flatten(2).transpose(1, 2)
         return q.transpose(1, 2).reshape(B, C, S, S)
+
+
+class MotionFeatures(nn.Module):
+    """What moved between the last two frames, for the decoder: `bev + f([bev, prev])`, `bev, prev [B, C, H, W]`
+    (prev: the previous frame's BEV warped into this frame; zeros for a one-frame history).
+
+    f is depthwise-separable (1x1 mix of the two maps, a 7x7 depthwise conv: a car moves up to ~3 cells in 0.5 s,
+    a 1x1 projection) with its last layer zero-initialised, so a trained model fine-tuned with it starts unchanged.
+    """
+
+    def __init__(self, dim: int, kernel: int = 7):
+        super().__init__()
+        self.mix = nn.Conv2d(2 * dim, dim, 1)
+        self.spread = nn.Conv2d(dim, dim, kernel, padding=kernel // 2, groups=dim)
+        self.out = nn.Conv2d(dim, dim, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, bev: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
+        h = torch.nn.functional.gelu(self.spread(torch.nn.functional.gelu(self.mix(torch.cat([bev, prev], 1)))))
+        return bev + self.out(h)

@@ -15,10 +15,11 @@ import torch
 from torch import nn
 
 from vidar_world import raycast
+from vidar_world.model.attention import warp_bev
 from vidar_world.model.backbone import Backbone
 from vidar_world.model.config import ModelConfig
 from vidar_world.model.decoder import FutureDecoder
-from vidar_world.model.encoder import HistoryEncoder
+from vidar_world.model.encoder import HistoryEncoder, MotionFeatures
 from vidar_world.model.head import OccupancyHead
 from vidar_world.model.losses import band_bins, changed_columns, column_bce_loss, dvr_loss, ray_ce_loss, sample_gt_rays, seen_obstacle_map
 
@@ -72,6 +73,7 @@ class ViDAR(nn.Module):
         self.encoder = HistoryEncoder(cfg)
         self.decoder = FutureDecoder(cfg)
         self.head = OccupancyHead(cfg.embed_dim, cfg.grid.z_bins)
+        self.motion = MotionFeatures(cfg.embed_dim) if cfg.motion_features else None
         if cfg.null_logit:
             self.null = nn.Parameter(torch.zeros(()))  # "no return inside the volume" (a ray's extra class)
 
@@ -123,16 +125,20 @@ class ViDAR(nn.Module):
         images = images.contiguous()
         B, H = images.shape[:2]
         hw = tuple(images.shape[-2:])
-        prev = None
+        prev = before = None
         for h in range(H):
             last = h == H - 1
             with torch.set_grad_enabled(torch.is_grad_enabled() and (last or self.config.history_grad)):
                 feats = self.backbone(images[:, h].flatten(0, 1))
                 feats = feats.reshape(B, self.config.num_cameras, *feats.shape[1:])
                 action = history_actions[:, h - 1] if h > 0 else None
-                prev = self.encoder(feats, intrinsics, cam_to_ego, lidar_to_ego, hw, prev, action)
+                before, prev = prev, self.encoder(feats, intrinsics, cam_to_ego, lidar_to_ego, hw, prev, action)
         if self.config.render_placement == "between":
             prev = self.encoder.render(prev)
+        if self.motion is not None:
+            warped = torch.zeros_like(prev) if before is None else warp_bev(before, history_actions[:, -1], lidar_to_ego,
+                                                                            self.config.grid)
+            prev = self.motion(prev, warped)
         return BEVState(prev, lidar_to_ego)
 
     def encode_batch(self, batch) -> BEVState:
