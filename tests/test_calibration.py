@@ -293,7 +293,7 @@ def test_calibration_refuses_another_checkpoint(tmp_path):
 
 
 def test_checkpoint_id_counts_a_later_config_key_only_where_it_is_set(tmp_path):
-    """A config written before `occupancy_weight` existed hashes as one that holds its default (the shipped
+    """A config written before `occupancy_weight` (or a later key) existed hashes as one that holds its default (the shipped
     calibrations of older checkpoints stay valid), and setting it gives another id."""
     import dataclasses
 
@@ -304,12 +304,16 @@ def test_checkpoint_id_counts_a_later_config_key_only_where_it_is_set(tmp_path):
 
     torch.manual_seed(0)
     m = ViDAR(preset("tiny", null_logit=True))
-    old = {k: v for k, v in to_dict(m.config).items() if k not in ("occupancy_weight", "occupancy_range")}
+    from vidar_world.policies.calibration import _LATER_KEYS
+
+    assert {"occupancy_weight", "occupancy_range", "moving_weight", "motion_features"} <= set(_LATER_KEYS)
+    old = {k: v for k, v in to_dict(m.config).items() if k not in _LATER_KEYS}
     ids = []
-    for name, cfg in (("old", old), ("default", m.config), ("set", dataclasses.replace(m.config, occupancy_weight=1.0))):
+    for name, cfg in (("old", old), ("default", m.config), ("set", dataclasses.replace(m.config, occupancy_weight=1.0)),
+                      ("moving", dataclasses.replace(m.config, occupancy_weight=1.0, moving_weight=2.0))):
         ck.save_checkpoint(tmp_path / f"{name}.pt", model=m, model_config=cfg, step=0)
         ids.append(checkpoint_id(tmp_path / f"{name}.pt"))
-    assert ids[0] == ids[1] != ids[2]
+    assert ids[0] == ids[1] != ids[2] != ids[3]
 
 
 @pytest.mark.parametrize("name", ["DEFAULT_CHECKPOINT", "V7_CHECKPOINT", "V6_CHECKPOINT", "V4_CHECKPOINT", "FAST_CHECKPOINT"])
