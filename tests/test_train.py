@@ -204,3 +204,13 @@ def test_init_from_starts_a_fine_tune_from_a_checkpoints_weights(tmp_path):
     with pytest.raises(ValueError, match="init_from.*do not match"):
         T.train(tiny(steps=1, model_overrides={"embed_dim": 48}, init_from=str(tmp_path / "base" / "last.pt")),
                 tmp_path / "bad", progress=False)
+    # A module the fine-tune adds (motion_features): it starts at its zero init, learns at new_module_lr_scale x lr
+    # while the loaded weights barely move (lr 1e-12).
+    moving = {**tiny().model_overrides, "motion_features": True}
+    T.train(tiny(steps=1, lr=1e-12, new_module_lr_scale=1e10, model_overrides=moving,
+                 init_from=str(tmp_path / "base" / "last.pt")), tmp_path / "motion", progress=False)
+    mo = torch.load(tmp_path / "motion" / "last.pt", weights_only=True)
+    assert all(torch.allclose(mo["model"][k], base[k], atol=1e-6) for k in base)
+    assert mo["model"]["motion.out.weight"].abs().max() > 1e-4  # off zero in one step: its lr is 1e-2
+    lrs = [g["lr"] for g in mo["optimizer"]["param_groups"]]
+    assert len(lrs) == 2 and lrs[1] == pytest.approx(1e10 * lrs[0])

@@ -76,6 +76,9 @@ class TrainConfig:
     # Share of the training clips (fixed per clip) whose future is a counterfactual drive rendered by SynthTown
     # (vidar_world/data/counterfactual.py): random speed and yaw rate from the clip's now. 0: logged futures only.
     counterfactual_futures: float = 0.0
+    # Learning-rate multiplier for the weights of modules a fine-tune adds to its init_from model (zero-initialised,
+    # `NEW_MODULES`): at a fine-tune's small lr they would barely leave zero in a few hundred steps.
+    new_module_lr_scale: float = 1.0
 
     def __post_init__(self):
         for name in ("train_clips", "val_clips", "batch_size", "steps", "num_train_futures", "ckpt_every", "log_every",
@@ -86,7 +89,7 @@ class TrainConfig:
         for name in ("train_clips", "val_clips", "batch_size", "steps", "num_train_futures", "ckpt_every", "log_every"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"TrainConfig.{name} must be positive, got {getattr(self, name)}")
-        for name in ("lr", "grad_clip"):
+        for name in ("lr", "grad_clip", "new_module_lr_scale"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not v > 0:
                 raise ValueError(f"TrainConfig.{name} must be a positive finite number, got {v!r}")
@@ -180,7 +183,9 @@ PRESETS["cpu-v8"] = dataclasses.replace(
 _RESUME_FREE = {"name", "val_every", "ckpt_every", "log_every", "num_workers", "cache_dir", "val_clips", "precision",
                 "init_from"}
 # TrainConfig fields added after runs were written without them, with the value that reproduces those runs.
-ADDED_TRAIN_KEYS = {"counterfactual_futures": 0.0}
+ADDED_TRAIN_KEYS = {"counterfactual_futures": 0.0, "new_module_lr_scale": 1.0}
+# Modules (parameter name prefixes) a fine-tune may add to its init_from model, zero-initialised (ModelConfig.motion_features).
+NEW_MODULES = ("motion.",)
 
 
 def recorded_train_config(ckpt: dict) -> dict:
@@ -534,7 +539,10 @@ def train(
     wcfg = world_config(cfg, mcfg)
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank (DDP also broadcasts rank 0's)
     model = build_model(mcfg).to(dev)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    new = [p for n, p in model.named_parameters() if n.startswith(NEW_MODULES)]
+    rest = [p for n, p in model.named_parameters() if not n.startswith(NEW_MODULES)]
+    groups = [{"params": rest}] + ([{"params": new, "lr": cfg.lr * cfg.new_module_lr_scale}] if new else [])
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg))
 
     # ---- resume, or refuse to start over a run that is already there
@@ -559,7 +567,7 @@ def train(
         from vidar_world.checkpoints import load_checkpoint, load_state_into
 
         load_state_into(model, load_checkpoint(cfg.init_from, map_location=dev)["model"],
-                        where=f"TrainConfig.init_from {cfg.init_from}", new_modules=("motion.",))
+                        where=f"TrainConfig.init_from {cfg.init_from}", new_modules=NEW_MODULES)
     if not resume and rank == 0 and (ckpt_path.exists() or (out / "log.jsonl").exists()):
         # Starting over would empty log.jsonl now and overwrite last.pt at the first checkpoint.
         raise FileExistsError(f"{out} already holds a run (last.pt / log.jsonl): add --resume to continue it, "
