@@ -204,8 +204,9 @@ def test_counterfactual_futures_need_synthtown_and_a_share():
     loader = _loader(cfg, small_cfg(), 0, 0, 1, False)
     assert isinstance(loader.dataset, CounterfactualClips) and loader.dataset.share == 0.5
     assert not isinstance(_loader(get_preset("tiny"), small_cfg(), 0, 0, 1, False).dataset, CounterfactualClips)
-    # a run written before the field existed resumes as a run without counterfactual futures
-    assert recorded_train_config({"train_config": {"steps": 3}}) == {"counterfactual_futures": 0.0, "steps": 3}
+    # a run written before the fields existed resumes as a run without counterfactual futures (or new modules)
+    assert recorded_train_config({"train_config": {"steps": 3}}) == {"counterfactual_futures": 0.0,
+                                                                      "new_module_lr_scale": 1.0, "steps": 3}
 
 
 def test_counterfactual_drives_into_obstacles_are_redrawn_then_dropped(monkeypatch):
