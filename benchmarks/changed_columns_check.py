@@ -25,7 +25,7 @@ from map_errors_by_kind import KINDS, cell_kind, kind_maps, stale_car_map  # noq
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--clips", type=int, default=6)
+    ap.add_argument("--clips", type=int, default=24)
     ap.add_argument("--cache-dir", default="cache/synthtown")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
