@@ -379,3 +379,25 @@ def test_motion_features_start_as_the_model_without_them_and_can_learn():
     assert moving.motion.out.weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="unexpected"):
         load_state_into(plain, moving.state_dict(), new_modules=("motion.",))
+    with pytest.raises(ValueError, match="render_placement"):
+        preset("tiny", motion_features=True, render_placement="between")
+
+
+def test_motion_features_read_the_frame_before_the_last_warped_by_the_last_history_action():
+    from vidar_world.model.attention import warp_bev
+
+    torch.manual_seed(0)
+    model = ViDAR(preset("tiny", motion_features=True)).eval()
+    batch = synthetic_batch(model.config, 2, num_history=3)
+    batch.history_actions = torch.tensor([[[1.0, 0.0, 0.0], [4.0, 0.5, 0.2]], [[2.0, -0.3, -0.1], [3.0, 0.2, 0.1]]])
+    frames, seen = [], []
+    h1 = model.encoder.register_forward_hook(lambda m, a, out: frames.append(out.detach()))
+    h2 = model.motion.register_forward_hook(lambda m, a, out: seen.append([x.detach() for x in a]))
+    with torch.no_grad():
+        model.encode_batch(batch)
+    h1.remove(), h2.remove()
+    assert len(frames) == 3 and len(seen) == 1
+    bev, prev = seen[0]
+    assert torch.equal(bev, frames[2])
+    assert torch.allclose(prev, warp_bev(frames[1], batch.history_actions[:, -1], batch.lidar_to_ego, model.config.grid))
+    assert not torch.allclose(prev, warp_bev(frames[1], batch.history_actions[:, 0], batch.lidar_to_ego, model.config.grid))

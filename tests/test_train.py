@@ -211,6 +211,12 @@ def test_init_from_starts_a_fine_tune_from_a_checkpoints_weights(tmp_path):
                  init_from=str(tmp_path / "base" / "last.pt")), tmp_path / "motion", progress=False)
     mo = torch.load(tmp_path / "motion" / "last.pt", weights_only=True)
     assert all(torch.allclose(mo["model"][k], base[k], atol=1e-6) for k in base)
-    assert mo["model"]["motion.out.weight"].abs().max() > 1e-4  # off zero in one step: its lr is 1e-2
+    assert mo["model"]["motion.out.weight"].abs().max() > 1e-4  # off zero in one step (its lr: 1e-2, warm-up scaled)
     lrs = [g["lr"] for g in mo["optimizer"]["param_groups"]]
     assert len(lrs) == 2 and lrs[1] == pytest.approx(1e10 * lrs[0])
+    # at the default scale the optimizer keeps one group, so a motion run written before the option resumes
+    T.train(tiny(steps=1, model_overrides=moving, init_from=str(tmp_path / "base" / "last.pt")), tmp_path / "one", progress=False)
+    assert len(torch.load(tmp_path / "one" / "last.pt", weights_only=True)["optimizer"]["param_groups"]) == 1
+    res = T.train(tiny(steps=2, model_overrides=moving, init_from=str(tmp_path / "base" / "last.pt")), tmp_path / "one",
+                  resume=True, extend_schedule=True, progress=False)
+    assert torch.load(tmp_path / "one" / "last.pt", weights_only=True)["step"] == 2

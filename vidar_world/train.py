@@ -539,10 +539,12 @@ def train(
     wcfg = world_config(cfg, mcfg)
     torch.manual_seed(cfg.seed)  # identical initial weights on every rank (DDP also broadcasts rank 0's)
     model = build_model(mcfg).to(dev)
-    new = [p for n, p in model.named_parameters() if n.startswith(NEW_MODULES)]
-    rest = [p for n, p in model.named_parameters() if not n.startswith(NEW_MODULES)]
-    groups = [{"params": rest}] + ([{"params": new, "lr": cfg.lr * cfg.new_module_lr_scale}] if new else [])
-    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    params = model.parameters()  # one group: the layout every run before new_module_lr_scale resumes into
+    if cfg.new_module_lr_scale != 1.0:
+        new = [p for n, p in model.named_parameters() if n.startswith(NEW_MODULES)]
+        rest = [p for n, p in model.named_parameters() if not n.startswith(NEW_MODULES)]
+        params = [{"params": rest}] + ([{"params": new, "lr": cfg.lr * cfg.new_module_lr_scale}] if new else [])
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, cfg))
 
     # ---- resume, or refuse to start over a run that is already there

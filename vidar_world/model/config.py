@@ -107,6 +107,9 @@ class ModelConfig:
         if not (self.occupancy_weight >= 0 and self.occupancy_range > 0):  # NaN fails too
             raise ValueError(f"ModelConfig: occupancy_weight must be >= 0 and occupancy_range > 0, got "
                              f"{self.occupancy_weight}, {self.occupancy_range}")
+        if self.motion_features and self.render_placement != "encoder":
+            raise ValueError("ModelConfig.motion_features compares two encoder outputs: it needs render_placement='encoder' "
+                             "(with 'between' the current BEV is rendered and the previous one not)")
         if not (self.moving_weight >= 0 and math.isfinite(self.moving_weight)):
             raise ValueError(f"ModelConfig.moving_weight must be finite and >= 0, got {self.moving_weight}")
         if self.moving_weight > 0 and self.occupancy_weight <= 0:
