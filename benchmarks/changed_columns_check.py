@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     from vidar_world.clip import collate
     from vidar_world.data.dataset import SynthTownDataset
-    from vidar_world.model.losses import changed_columns, seen_obstacle_map
+    from vidar_world.model.losses import changed_columns, seen_obstacle_map, within_one_column
     from vidar_world.train import get_preset, model_config, world_config
 
     cfg = get_preset("cpu-v8")
@@ -54,7 +54,7 @@ def main(argv=None) -> int:
             target, labeled = seen_obstacle_map(b.future_points[:, t], b.future_valid[:, t], b.lidar_to_ego, mc.grid,
                                                 max_range=mc.occupancy_range)
             ch = changed_columns(*seen0, target, labeled, b.future_actions[:, :t + 1], b.lidar_to_ego, mc.grid)[0]
-            near = torch.nn.functional.max_pool2d((moving[t] | stood[t])[None, None].float(), 3, 1, 1)[0, 0] > 0
+            near = within_one_column((moving[t] | stood[t])[None])[0]
             obstacle = moving[t] & labeled[0] & (target[0] > 0.5)
             n["labelled"] += int(labeled.sum())
             n["changed"] += int(ch.sum())

@@ -18,7 +18,6 @@ branches that hold a return of the clip's true future sweep in the planners' obs
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -110,15 +109,14 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    from vidar_world.model.losses import within_one_column
     from vidar_world.policies.calibration import fit_calibration, near_mask
 
     t0 = time.perf_counter()
     model = load_model(args.checkpoint)
-    wc, grid = world_config_for(args.checkpoint, model), model.config.grid
-    if args.history is not None:
-        if args.history < 1:
-            ap.error("--history must be >= 1")
-        wc = dataclasses.replace(wc, num_history=args.history)
+    if args.history is not None and args.history < 1:
+        ap.error("--history must be >= 1")
+    wc, grid = world_config_for(args.checkpoint, model, args.history), model.config.grid
     towns = parse_town_seeds(args.towns)
     fit = collect(model, wc, FIT_TOWNS, args.fit_clips, 0, "fit clips")
     cal = fit_calibration(fit[0], fit[1], grid, 12.0)
@@ -158,7 +156,7 @@ def main(argv=None) -> int:
         # instead of moving the cars marks these.
         left = stale[:, t][:, m] & (f == -1)
         # the control: free cells next to (within one cell of) a true obstacle, where a blurred map reads high too
-        edge = torch.nn.functional.max_pool2d(Y[:, t].float()[:, None], 3, 1, 1)[:, 0].bool()[:, m] & (f == -1) & ~left
+        edge = within_one_column(Y[:, t])[:, m] & (f == -1) & ~left
         row["next_to_obstacle_mean_p"] = float(q[edge].mean()) if edge.any() else None
         row["vacated"] = {"share_of_free": float(left.sum() / max(int((f == -1).sum()), 1)), "cells": int(left.sum()), "mean_p": float(q[left].mean()) if left.any() else None}
         cells = []

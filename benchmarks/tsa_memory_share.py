@@ -12,7 +12,6 @@ holds would read differently where something moves. fidelity.md, "Weighing movin
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -66,9 +65,7 @@ def main(argv=None) -> int:
     from vidar_world.envs.core import get_world
 
     model = load_model(args.checkpoint)
-    wc, grid = world_config_for(args.checkpoint, model), model.config.grid
-    if args.history is not None:
-        wc = dataclasses.replace(wc, num_history=args.history)
+    wc, grid = world_config_for(args.checkpoint, model, args.history), model.config.grid
     if wc.num_history < 2:
         ap.error("the memory exists from the second history frame on: --history >= 2")
     towns = parse_town_seeds(args.towns)

@@ -14,7 +14,6 @@ branches (precision / recall of `P_crash > 0.5` and of the env's present rule).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -153,9 +152,7 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     model = load_model(args.checkpoint)
-    wc = world_config_for(args.checkpoint, model)
-    if args.history is not None:
-        wc = dataclasses.replace(wc, num_history=args.history)
+    wc = world_config_for(args.checkpoint, model, args.history)
     grid = model.config.grid
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

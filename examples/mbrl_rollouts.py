@@ -167,9 +167,20 @@ def calibrate(model, world_config, num_clips: int, thresholds=(-3.0, -2.0, -1.0,
     return "\n".join(lines) + "\n", best[1]
 
 
-def world_config_for(spec: str, model):
+def world_config_for(spec: str, model, history: int | None = None):
     """The world the checkpoint was trained on (its train_config world overrides), else the default world
-    with the cameras at the model's image size."""
+    with the cameras at the model's image size; with `history`, clips of that many camera frames."""
+    import dataclasses
+
+    wc = _trained_world_config(spec, model)
+    if history is None:
+        return wc
+    if history < 1:
+        raise ValueError(f"history must be >= 1 camera frame, got {history}")
+    return dataclasses.replace(wc, num_history=int(history))
+
+
+def _trained_world_config(spec: str, model):
     import dataclasses
 
     from vidar_world.envs.core import default_world_config

@@ -58,10 +58,12 @@ def warp_reference_points(centres: torch.Tensor, action: torch.Tensor, lidar_to_
     points gives a map aligned to frame t (the BEV is a planar map, so the z of the
     lever-arm transform is dropped).
     """
-    T = lidar_motion_torch(action, lidar_to_ego)  # [B, 4, 4]
-    xy = centres.to(action.dtype)
-    moved = xy @ T[:, :2, :2].transpose(1, 2) + T[:, None, :2, 3]  # [B, HW, 2]
-    return metric_to_bev_grid(moved, grid).float()
+    return _cells_in(lidar_motion_torch(action, lidar_to_ego), centres.to(action.dtype), grid).float()
+
+
+def _cells_in(T: torch.Tensor, xy: torch.Tensor, grid: ForecastGrid) -> torch.Tensor:
+    """Metric points `xy [HW, 2]` of one frame moved by `T [B, 4, 4]` into another -> its `grid_sample` coords `[B, HW, 2]`."""
+    return metric_to_bev_grid(xy @ T[:, :2, :2].transpose(1, 2) + T[:, None, :2, 3], grid)
 
 
 def warp_bev(bev: torch.Tensor, action: torch.Tensor, lidar_to_ego: torch.Tensor, grid: ForecastGrid) -> torch.Tensor:
@@ -78,9 +80,7 @@ def carry_bev(bev: torch.Tensor, actions: torch.Tensor, lidar_to_ego: torch.Tens
     T = torch.eye(4, dtype=torch.float64, device=bev.device).expand(B, 4, 4)
     for k in range(actions.shape[1]):  # frame t -> frame 0 = M_1 M_2 ... M_t (M_k: frame k -> frame k-1)
         T = T @ lidar_motion_torch(actions[:, k].double(), lidar_to_ego.double())
-    xy = bev_cell_centres(grid).to(bev.device).double()
-    moved = xy @ T[:, :2, :2].transpose(1, 2) + T[:, None, :2, 3]  # [B, HW, 2] in frame 0
-    ref = metric_to_bev_grid(moved, grid).to(bev.dtype).view(B, H, W, 2)
+    ref = _cells_in(T, bev_cell_centres(grid).to(bev.device).double(), grid).to(bev.dtype).view(B, H, W, 2)
     return F.grid_sample(bev, ref, mode=mode, padding_mode="zeros", align_corners=False)
 
 

@@ -190,10 +190,12 @@ def column_bce_loss(logits: torch.Tensor, target: torch.Tensor, labeled: torch.T
     per = torch.nn.functional.binary_cross_entropy_with_logits(score, target.to(score.dtype), reduction="none")
     w = labeled.to(per.dtype) if weight is None else torch.where(labeled, weight.to(per.dtype), torch.zeros_like(per))
     per = torch.where(labeled, per * w, torch.zeros_like(per))  # unlabelled columns count for nothing, NaN or not
-    if weight is None:
-        return per.sum() / labeled.sum().clamp_min(1)
-    den = w.sum()
-    return torch.where(den > 0, per.sum() / torch.where(den > 0, den, torch.ones_like(den)), torch.zeros_like(den))
+    return per.sum() / w.sum().clamp_min(torch.finfo(per.dtype).tiny)  # no labelled column: 0 / tiny = 0
+
+
+def within_one_column(mask: torch.Tensor) -> torch.Tensor:
+    """`[B, H, W]` bool: the columns of `mask` and their 8 neighbours."""
+    return torch.nn.functional.max_pool2d(mask.float()[:, None], 3, 1, 1)[:, 0] > 0
 
 
 def changed_columns(target0: torch.Tensor, labeled0: torch.Tensor, target: torch.Tensor, labeled: torch.Tensor,
@@ -210,8 +212,7 @@ def changed_columns(target0: torch.Tensor, labeled0: torch.Tensor, target: torch
 
     maps = torch.stack([target0.float(), labeled0.float()], 1)  # [B, 2, H, W]
     old = carry_bev(maps, actions, lidar_to_ego, grid, mode="nearest")
-    near = lambda occ: torch.nn.functional.max_pool2d(occ.float()[:, None], 3, 1, 1)[:, 0] > 0  # within one column
     seen_both = labeled & (old[:, 1] > 0.5)
     now_occ, old_occ = target > 0.5, old[:, 0] > 0.5
     # One column of slack each way: a wall's edge falls into a neighbouring column after the ego has moved.
-    return seen_both & ((now_occ & ~near(old_occ)) | (old_occ & ~near(now_occ)))
+    return seen_both & ((now_occ & ~within_one_column(old_occ)) | (old_occ & ~within_one_column(now_occ)))
