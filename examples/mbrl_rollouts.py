@@ -10,6 +10,8 @@ scenes) with ego-motion actions:
 - `cem_risk` / `mppi_risk`: the same planners on the *calibrated* occupancy
   probability (policies/calibration.py: occluded cells read as likely as they were on
   validation, not free) with the risk-aware cost (footprint union, CVaR of the crash);
+- `cem_risk_obs` / `mppi_risk_obs`: the risk planners on the union of that map with the
+  returns of the ego's own last true sweeps that stood still (policies/observed.py);
 - `cem_truth`: the same planner and cost with the true simulator as its model
   (SynthTown's obstacle boxes and collision check): the upper bound;
 - `ppo_imagined`: stable-baselines3 PPO trained only in `ViDAR-Imagine-v0`
@@ -39,9 +41,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-ALL = ("straight", "left", "right", "lane_keeping", "cem_imagined", "mppi_imagined", "cem_risk", "mppi_risk", "cem_truth",
-       "ppo_imagined", "ppo_residual")
-DEFAULT = ALL
+ALL = ("straight", "left", "right", "lane_keeping", "cem_imagined", "mppi_imagined", "cem_risk", "mppi_risk",
+       "cem_risk_obs", "mppi_risk_obs", "cem_truth", "ppo_imagined", "ppo_residual")
+DEFAULT = tuple(n for n in ALL if not n.endswith("_obs"))
 PPO_POLICIES = ("ppo_imagined", "ppo_residual")
 
 
@@ -83,6 +85,10 @@ def parse_args(argv=None):
     p.add_argument("--footprint-union", action="store_true",
                    help="risk planners: a step's collision probability is 1 - prod(1 - p) over the footprint cells "
                         "(cells independent) instead of their max")
+    p.add_argument("--observed-frames", type=int, default=3,
+                   help="*_risk_obs planners: true sweeps kept; a return counts as standing still when all of them saw it")
+    p.add_argument("--observed-radius", type=float, default=0.5,
+                   help="*_risk_obs planners: metres within which an older sweep must have a return")
     p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     p.add_argument("--out", default="out/mbrl")
     return p.parse_args(argv)
@@ -227,13 +233,14 @@ def make_policies(names, model, args, world_config):
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), ImaginationObjective(model, cost_cfg, source=args.imagined_source), n, args.replan_every)
         elif n == "mppi_imagined":
             out[n] = P.RecedingHorizon(P.MPPIPlanner(pc), ImaginationObjective(model, cost_cfg, source=args.imagined_source), n, args.replan_every)
-        elif n in ("cem_risk", "mppi_risk"):
+        elif n in ("cem_risk", "mppi_risk", "cem_risk_obs", "mppi_risk_obs"):
             cal = load_calibration(args)
             risk_cfg = cal.cost_config(footprint_union=args.footprint_union, risk="cvar", cvar_alpha=args.cvar_alpha,
                                        risk_steps=args.risk_steps)
-            planner = P.CEMPlanner(pc) if n == "cem_risk" else P.MPPIPlanner(pc)
-            out[n] = P.RecedingHorizon(planner, ImaginationObjective(model, risk_cfg, source="calibrated", calibration=cal),
-                                       n, args.replan_every)
+            planner = P.CEMPlanner(pc) if n.startswith("cem") else P.MPPIPlanner(pc)
+            seen = dict(observed_frames=args.observed_frames, observed_radius=args.observed_radius) if n.endswith("_obs") else {}
+            out[n] = P.RecedingHorizon(planner, ImaginationObjective(model, risk_cfg, source="calibrated", calibration=cal,
+                                                                     **seen), n, args.replan_every)
         elif n == "cem_truth":
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), TruthObjective(grid), n, args.replan_every)
         elif n in PPO_POLICIES:
@@ -353,7 +360,9 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
              + {"points": "the read-out (points)", "logits": "logits", "both": "read-out or logits"}[args.imagined_source]
              + ("" if args.imagined_source == "points" else
                 f" > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}")
-             + f"; risk planners: calibrated occupancy, CVaR at alpha {args.cvar_alpha}.")
+             + f"; risk planners: calibrated occupancy, CVaR at alpha {args.cvar_alpha}"
+             + (f"; *_obs: or the returns that stood still over the last {args.observed_frames} true sweeps "
+                f"(within {args.observed_radius:g} m)" if any(n.endswith("_obs") for n in rows_by_policy) else "") + ".")
     for name in PPO_POLICIES:
         if f"{name}_seconds" in extra:
             notes += f" {name}: {args.ppo_steps} imagined PPO steps ({args.ppo_envs} envs) in {extra[f'{name}_seconds']:.0f} s."

@@ -7,6 +7,10 @@ turns that state into the planner's objective through the env's branching call
 (`branch_rollout`: K sequences x T steps in one batch), so the planner sees only
 what the model imagines from the cameras, never the true future.
 
+With `observed_frames`, the objective also keeps the ego's own last true LiDAR sweeps
+(`observed.ObservedStatic`) and plans on the union of the imagined map and the returns that
+stood still over them: the sweeps catch the poles the model's 1.6 m grid loses.
+
 `TruthObjective` is the same interface over the true simulator (`truth.py`):
 swap one for the other and the planner, its cost and its settings stay the same.
 """
@@ -15,9 +19,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from vidar_world.geometry import ego_motion
+from vidar_world.geometry import KEYFRAME_DT, ego_motion
 
 from .costs import CostConfig, Footprint, OccupancyCost
+from .observed import ObservedStatic
 from .rollouts import imagination_rollout, make_objective
 from .truth import synthtown_rollout
 
@@ -37,8 +42,9 @@ class CameraHistory:
         self.image_size = tuple(cfg.image_size)
         self.frames: list[tuple[np.ndarray, np.ndarray, float]] = []  # (images [6, h, w, 3], pose [4, 4], time)
 
-    def start_episode(self, env, info: dict) -> None:
-        """Seed the history with the reset clip's frames (same town seed and scene index as the env drew)."""
+    def start_episode(self, env, info: dict):
+        """Seed the history with the reset clip's frames (same town seed and scene index as the env drew);
+        returns that clip."""
         world = env.unwrapped.world
         if (world.config.camera.height, world.config.camera.width) != self.image_size:
             raise ValueError(f"CameraHistory: the env renders {world.config.camera.height}x{world.config.camera.width} "
@@ -46,6 +52,7 @@ class CameraHistory:
         clip = world.clip(int(info["scene_index"]), num_history=self.num_history, num_future=0)
         st = float(clip.meta.get("start_time", 0.0))
         self.frames = [(clip.images[k], clip.ego_poses[k], st + 0.5 * k) for k in range(self.num_history)]
+        return clip
 
     def observe(self, env) -> None:
         """Add the env's current frame if it is new (one camera render per step)."""
@@ -70,27 +77,59 @@ class CameraHistory:
 
 
 class ImaginationObjective:
-    """`make_objective(obs, env)` for `RecedingHorizon`: plan in the ViDAR model's imagination."""
+    """`make_objective(obs, env)` for `RecedingHorizon`: plan in the ViDAR model's imagination.
+
+    `observed_frames` (None: off): also keep that many of the ego's true sweeps and plan on the union of the
+    imagined map with the returns that stood still over them (`ObservedStatic`, within `observed_radius` m).
+    """
 
     def __init__(self, model, cost_cfg: CostConfig | None = None, footprint: Footprint | None = None, num_history: int = 2,
-                 source: str = "points", calibration=None):
+                 source: str = "points", calibration=None, observed_frames: int | None = None,
+                 observed_radius: float = 0.5):
         cfg = getattr(model, "config", None) or getattr(model, "cfg")
         self.model, self.grid, self.source, self.calibration = model, cfg.grid, source, calibration
         self.cost_cfg, self.footprint = cost_cfg or CostConfig(), footprint or Footprint()
         self.history = CameraHistory(model, num_history)
+        self.observed_frames, self.observed_radius = observed_frames, float(observed_radius)
+        self.observed: ObservedStatic | None = None
         self.cost = None
 
     def start_episode(self, env, info: dict) -> None:
-        self.history.start_episode(env, info)
+        clip = self.history.start_episode(env, info)
         self.cost = OccupancyCost(self.grid, env.unwrapped.lidar_to_ego, self.cost_cfg, self.footprint)
+        if self.observed_frames is not None:
+            self.observed = ObservedStatic(self.grid, env.unwrapped.lidar_to_ego, self.observed_frames,
+                                           self.observed_radius, self.cost_cfg.obstacle_z)
+            for k in range(clip.num_history):
+                self.observed.add(clip.history_points[k], clip.history_valid[k], clip.ego_poses[k],
+                                  clip.now - KEYFRAME_DT * (clip.num_history - 1 - k))
 
     def observe(self, env) -> None:
         self.history.observe(env)
+        if self.observed is not None:
+            pose, t = _env_now(env)
+            if abs(self.observed.sweeps[-1][1] - t) > 1e-6:  # a new frame: the ego's own sweep of it
+                self.observed.add(*env.unwrapped.world.render_lidar(pose, t), pose, t)
 
     def __call__(self, obs, env):
-        self.history.observe(env)
+        self.observe(env)
         state = self.history.encode(env)
-        return make_objective(imagination_rollout(self.model, state, self.source, calibration=self.calibration), self.cost)
+        rollout = imagination_rollout(self.model, state, self.source, calibration=self.calibration)
+        if self.observed is not None:
+            rollout = _with_observed(rollout, self.observed)
+        return make_objective(rollout, self.cost)
+
+
+def _with_observed(rollout, observed: ObservedStatic):
+    """The rollout with the standing-still returns or-ed into its map (`occupancy`: cell-wise max)."""
+
+    def wrapped(actions):
+        out = dict(rollout(actions))
+        seen = observed.maps(actions)
+        out["occupancy"] = seen if out.get("occupancy") is None else torch.maximum(out["occupancy"].float(), seen)
+        return out
+
+    return wrapped
 
 
 class TruthObjective:

@@ -68,6 +68,31 @@ def test_imagination_and_truth_planners_drive_synthtown(small):
     assert state.batch_size == 1
 
 
+def test_observed_sweeps_are_the_clips_then_the_envs_own(small):
+    from vidar_world.envs.synthtown_env import SynthTownEnv
+
+    model, wc = small
+    env = SynthTownEnv(world_config=wc, town_seeds=(3,), num_scenes=4, action_mode="ego_motion", horizon=4)
+    imag = ImaginationObjective(model, observed_frames=3)
+    obs, info = env.reset(seed=1)
+    imag.start_episode(env, info)
+    clip = env.unwrapped.world.clip(int(info["scene_index"]), num_history=2, num_future=0)
+    sweeps = [s.copy() for s, _ in imag.observed.sweeps]
+    assert [t for _, t in imag.observed.sweeps] == pytest.approx([clip.now - 0.5, clip.now])
+    for k in range(2):  # a sweep held = its obstacle-band returns in the world plane
+        fresh = type(imag.observed)(model.config.grid, env.unwrapped.lidar_to_ego, 2)
+        fresh.add(clip.history_points[k], clip.history_valid[k], clip.ego_poses[k], float(k))
+        assert np.array_equal(fresh.sweeps[0][0], sweeps[k]) and len(sweeps[k]) > 10
+    assert np.allclose(imag.observed.pose, env.unwrapped.ego_pose)
+    obs, *_ = env.step(np.array([3.0, 0.0, 0.0]))
+    imag.observe(env)
+    imag.observe(env)  # the same frame again adds nothing
+    assert len(imag.observed.sweeps) == 3 and np.allclose(imag.observed.pose, env.unwrapped.ego_pose)
+    fresh = type(imag.observed)(model.config.grid, env.unwrapped.lidar_to_ego, 2)
+    fresh.add(obs["points"], obs["valid"].astype(bool), env.unwrapped.ego_pose, 0.0)  # the env's own observation
+    assert np.allclose(fresh.sweeps[0][0], imag.observed.sweeps[-1][0])
+
+
 def test_mbrl_table_counts_static_collisions_by_what_was_hit():
     mod = _example("mbrl_rollouts")
     row = lambda cause=None, obstacle=None: {"seed": 0, "steps": 10, "collision": cause is not None, "cause": cause,
@@ -147,10 +172,11 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     rc = _example("mbrl_rollouts").main(["--checkpoint", "random-tiny", "--episodes", "2", "--steps", "2", "--samples", "8",
                                          "--horizon", "2", "--elites", "2", "--anchor-speeds", "2", "4", "--small-town", "--town-seeds", "3", "--threads", "1",
                                          "--calibration", str(cal_path), "--out", str(tmp_path / "mbrl"),
-                                         "--policies", "lane_keeping,cem_risk,mppi_risk,cem_truth"])
+                                         "--policies", "lane_keeping,cem_risk,mppi_risk,cem_risk_obs,cem_truth"])
     assert rc == 0
     md = (tmp_path / "mbrl" / "mbrl_table.md").read_text()
-    for name in ("lane_keeping", "cem_risk", "mppi_risk", "cem_truth"):
+    assert "*_obs: or the returns that stood still over the last 3 true sweeps (within 0.5 m)" in md
+    for name in ("lane_keeping", "cem_risk", "mppi_risk", "cem_risk_obs", "cem_truth"):
         assert f"| {name} | " in md
     assert "| cem_truth | " in md and "| 100% |" in md  # cem_truth's progress is its own reference
     assert "speed anchors 2 / 4 m per step" in md

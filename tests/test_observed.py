@@ -1,0 +1,121 @@
+"""`ObservedStatic`: which returns stood still, and where they land in each planned step's frame."""
+import numpy as np
+import pytest
+import torch
+
+from vidar_world.geometry import ForecastGrid, apply_action, se2_matrix
+from vidar_world.policies import Box, BoxWorld, CEMPlanner, CostConfig, OccupancyCost, PlannerConfig, make_objective
+from vidar_world.policies.observed import ObservedStatic
+from vidar_world.policies.imagination import _with_observed
+
+GRID = ForecastGrid(bev_size=64, z_bins=4, xy_range=25.6)
+LIDAR = np.array([[1, 0, 0, 0.5], [0, 1, 0, 0.0], [0, 0, 1, 1.8], [0, 0, 0, 1.0]])  # 0.5 m ahead, 1.8 m up
+
+
+def sweep(world_xy, pose, z_ego=1.0):
+    """LiDAR-frame points `[N, 3]` of world points `[N, 2]` at ego-frame height `z_ego`, seen from `pose`."""
+    w = np.c_[np.asarray(world_xy, float), np.full(len(world_xy), z_ego), np.ones(len(world_xy))]
+    local = np.linalg.inv(pose @ LIDAR) @ w.T
+    return local[:3].T.astype(np.float32), np.ones(len(world_xy), bool)
+
+
+def drive(n, dx=3.0):
+    """Ego poses of `n` frames driving straight at `dx` m a frame, with a little yaw."""
+    poses = [se2_matrix(0.0, 0.0, 0.1)]
+    for _ in range(n - 1):
+        poses.append(apply_action(poses[-1], (dx, 0.2, 0.05)))
+    return poses
+
+
+def test_poles_stand_still_cars_that_moved_do_not():
+    pole, wall = [[20.0, 3.0]], [[15.0, -4.0 + 0.3 * i] for i in range(10)]
+    obs = ObservedStatic(GRID, LIDAR, frames=3, radius=0.5)
+    for k, pose in enumerate(drive(3)):
+        car = [[10.0 + 2.0 * k, 6.0], [11.0 + 2.0 * k, 6.0]]  # 4 m/s: moves 2 m a frame
+        jitter = np.random.default_rng(k).normal(0, 0.05, (11, 2))  # returns land on a surface at random spots
+        obs.add(*sweep(np.r_[pole, wall] + jitter, pose), pose, 0.5 * k)
+        obs.add(*sweep(car, pose), pose, 0.5 * k)  # same time again: ignored (the env's frame seen twice)
+    got = obs.static_points()
+    assert len(obs.sweeps) == 3 and got.shape == (11, 2)
+    assert np.abs(got[:, 0] - 15.0).max() > 4.0  # the pole is in
+    assert not (np.abs(got[:, 1] - 6.0) < 1.0).any()  # the car is not
+
+
+def test_standing_still_matches_a_loop_reference():
+    rng = np.random.default_rng(0)
+    obs = ObservedStatic(GRID, LIDAR, frames=3, radius=0.7)
+    for k, pose in enumerate(drive(4)):  # 4 sweeps, 3 kept
+        obs.add(*sweep(rng.uniform(0, 1, (40, 2)) * [8, 4] + [10, 0], pose), pose, 0.5 * k)
+    ref = [p for p in obs.sweeps[-1][0]
+           if all(min(np.hypot(*(p - q)) for q in older) <= 0.7 for older, _ in obs.sweeps[:-1])]
+    got = obs.static_points()
+    assert 0 < len(got) < len(obs.sweeps[-1][0])  # the draw is a real test: some kept, some not
+    np.testing.assert_allclose(got, np.array(ref))
+
+
+def test_one_sweep_and_the_height_band():
+    obs = ObservedStatic(GRID, LIDAR, frames=2)
+    pose = np.eye(4)
+    obs.add(*sweep([[8.0, 0.0]], pose), pose, 0.0)
+    assert len(obs.static_points()) == 0  # nothing seen standing still yet
+    obs.add(*sweep([[8.0, 0.0]], pose, z_ego=0.1), pose, 0.5)  # the same spot on the ground: not an obstacle
+    assert len(obs.sweeps[-1][0]) == 0 and len(obs.static_points()) == 0
+
+
+def test_maps_bin_each_point_in_each_steps_lidar_frame():
+    rng = np.random.default_rng(1)
+    obs = ObservedStatic(GRID, LIDAR, frames=2)
+    pose = se2_matrix(3.0, -2.0, 0.4)
+    pts = rng.uniform(-24, 24, (40, 2))
+    for k in range(2):
+        obs.add(*sweep(pts, pose), pose, 0.5 * k)
+    actions = torch.tensor(rng.uniform([0, -1, -0.3], [6, 1, 0.3], (3, 2, 3)), dtype=torch.float32)
+    got = obs.maps(actions)
+    ref = torch.zeros_like(got)
+    for k in range(3):
+        p = pose.copy()
+        for t in range(2):
+            p = apply_action(p, actions[k, t].double().numpy())
+            for w in pts:  # world point -> this step's LiDAR frame, the cell it falls in
+                x, y = (np.linalg.inv(p @ LIDAR) @ [w[0], w[1], 1.0, 1.0])[:2]
+                i, j = int(np.floor((x + 25.6) / 0.8)), int(np.floor((y + 25.6) / 0.8))
+                if 0 <= i < 64 and 0 <= j < 64:
+                    ref[k, t, i, j] = 1.0
+    assert ref.sum() > 50
+    assert torch.equal(got, ref)
+
+
+def test_planner_stops_for_a_pole_the_model_does_not_show():
+    # a "model" whose map is empty, and sweeps that saw a pole 12 m ahead: the union stops the ego short of it
+    obs = ObservedStatic(GRID, np.eye(4), frames=2)
+    for k in range(2):
+        obs.add(np.array([[12.0, 0.0, 1.0]], np.float32), np.ones(1, bool), np.eye(4), 0.5 * k)
+    blind = lambda a: {"occupancy": torch.zeros(a.shape[0], a.shape[1], 64, 64)}
+    cost = OccupancyCost(GRID, np.eye(4), CostConfig())
+    pc = PlannerConfig(num_samples=32, horizon=4, iterations=2, num_elites=6, seed=0)
+    straight = torch.tensor([[[6.0, 0.0, 0.0]] * 4])
+    assert make_objective(blind, cost)(straight)[1]["collision"].item() == 0.0
+    assert make_objective(_with_observed(blind, obs), cost)(straight)[1]["collision"].item() >= 1.0
+    blind_plan = CEMPlanner(pc).plan(make_objective(blind, cost)).actions
+    seen_plan = CEMPlanner(pc).plan(make_objective(_with_observed(blind, obs), cost)).actions
+    truth = BoxWorld([Box(x=12.0, y=0.0, length=0.3, width=0.3)], GRID).rollout(np.eye(4))  # the pole itself
+    hits = lambda plan: truth(torch.tensor(plan[None], dtype=torch.float32))["collision"][0].any().item()
+    assert hits(blind_plan)  # blind: drives into the pole
+    assert not hits(seen_plan) and seen_plan[:, 0].sum() > 3.0  # seen: gets by or stops short, and still moves
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="frames must be >= 2"):
+        ObservedStatic(GRID, LIDAR, frames=1)
+    with pytest.raises(ValueError, match="radius"):
+        ObservedStatic(GRID, LIDAR, radius=0.0)
+    with pytest.raises(ValueError, match="lidar_to_ego"):
+        ObservedStatic(GRID, np.eye(3))
+    obs = ObservedStatic(GRID, LIDAR)
+    with pytest.raises(RuntimeError, match="no sweep"):
+        obs.maps(torch.zeros(1, 2, 3))
+    with pytest.raises(ValueError, match=r"points \[N, 3\]"):
+        obs.add(np.zeros((5, 2)), np.ones(5, bool), np.eye(4), 0.0)
+    obs.add(np.zeros((1, 3)), np.ones(1, bool), np.eye(4), 0.0)
+    with pytest.raises(ValueError, match=r"\[K, T, 3\]"):
+        obs.maps(torch.zeros(2, 3))
