@@ -13,7 +13,11 @@ exceeds 0.5 (or `--threshold`), under four rules:
   (`ModelConfig.collision_threshold`, the default of `--threshold`);
 - box read: the same score read by trilinear interpolation at points inside the ego box
   (`envs.rewards.box_occupancy`) instead of over every cell the box touches: a diagnostic of
-  whether the footprint's 1.6 m cells, not the model, make the flag's errors (read in the sweep).
+  whether the footprint's 1.6 m cells, not the model, make the flag's errors (read in the sweep);
+- "... or returns": a branch also collides on a return that stood still over the episode's two
+  history sweeps (policies/observed.py: what the ego's own LiDAR shows): for the env flag where
+  such a return lies inside the ego box along the branch (the points themselves), for calibrated
+  (max) where the swept footprint's cells hold one (the map the `*_risk_obs` planners plan on).
 A second table sweeps the threshold (precision / recall of each rule at 0.1 ... 0.95), and the
 last line names the env flag's threshold with the highest min(precision, recall) on these starts.
 Choose it on validation starts (`--seed 1000 --episodes 48`: other clips of the envs' default towns, the
@@ -44,7 +48,8 @@ SPEEDS = (2.5, 5.0, 7.5)  # m per 0.5 s
 SWEEP = tuple(round(0.05 * i, 2) for i in range(2, 20))  # 0.1 ... 0.95
 YAWS = (0.0, 0.12, -0.12)  # rad per 0.5 s
 STEPS = 6
-SCORES = ("env flag", "box read")  # scores with a threshold of their own (the rest are calibrated probabilities)
+SCORES = ("env flag", "box read", "env flag or returns")  # scores with a threshold of their own (the rest: probabilities)
+FLAG_RULES = ("env flag", "env flag or returns")  # read at the checkpoint's collision_threshold
 
 
 def fan() -> torch.Tensor:
@@ -60,12 +65,13 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     from vidar_world.policies.calibration import column_scores
     from vidar_world.policies.costs import OccupancyCost
     from vidar_world.policies.imagination import CameraHistory, _env_now
+    from vidar_world.policies.observed import ObservedStatic
     from vidar_world.policies.truth import synthtown_rollout
 
     grid = model.config.grid
     _, info = env.reset(seed=seed)
     history = CameraHistory(model, env.unwrapped.world.config.num_history)
-    history.start_episode(env, info)
+    clip = history.start_episode(env, info)
     state = history.encode(env)
     acts = fan()
     L = env.unwrapped.lidar_to_ego
@@ -78,6 +84,14 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     logits = out["logits"].flatten(0, 1)  # [K * T, Z, H, W]
     box = box_occupancy(logits, torch.as_tensor(box_points(L)), grid)
     rules["box read"] = box.view(acts.shape[:2]).max(1).values.numpy()
+    seen = ObservedStatic(grid, L, frames=clip.num_history)
+    for k in range(clip.num_history):
+        seen.add(clip.history_points[k], clip.history_valid[k], clip.ego_poses[k], float(k))
+    seen_maps = seen.maps(acts)  # [K, T, H, W]
+    hit = seen.hits(acts).any(1).numpy().astype(np.float64)  # a return inside the ego box: 0 or 1 a branch
+    rules["env flag or returns"] = np.maximum(rules["env flag"], hit)
+    rules["calibrated (max) or returns"] = OccupancyCost(grid, L, cal.cost_config()).crash_probability(
+        torch.maximum(p, seen_maps), acts).numpy()
     pose, t = _env_now(env)
     truth = synthtown_rollout(env.unwrapped.world, pose, t, grid, L)(acts)["collision"].any(1).numpy()
     return {"rules": rules, "true": truth}
@@ -182,7 +196,7 @@ def main(argv=None) -> int:
     for name in per[0]["rules"]:
         prob = probs[name] = np.concatenate([e["rules"][name] for e in per])
         score = name in SCORES  # a score with its own threshold, not a probability
-        rule_th = flag_threshold if name == "env flag" else prob_threshold
+        rule_th = flag_threshold if name in FLAG_RULES else prob_threshold
         sweep = sweep_of(prob, true)
         if name == "box read":  # no shipped threshold: its best on these starts (optimistic; the sweep shows all)
             rule_th = balanced_threshold(sweep)

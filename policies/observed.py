@@ -15,7 +15,9 @@ seen, so moving traffic drops out; what stays is buildings, poles, trunks and pa
 and, where they were in view, their points only (a single sweep says nothing behind a surface).
 
 Shapes: a sweep is `points [N, 3]` (own LiDAR frame), `valid [N]`; `maps(actions [K, T, 3])`
--> `[K, T, H, W]` float in {0, 1}, each step's LiDAR frame, the cost's convention (costs.py).
+-> `[K, T, H, W]` float in {0, 1}, each step's LiDAR frame, the cost's convention (costs.py);
+`hits(actions)` -> bool `[K, T]`: a standing-still return inside the ego box during step t, tested on
+the points themselves (no 1.6 m cells: a pole beside the path is not a hit).
 """
 from __future__ import annotations
 
@@ -24,7 +26,8 @@ import torch
 
 from vidar_world.geometry import OBSTACLE_BAND, ForecastGrid
 
-from .rollouts import chain_poses
+from .costs import Footprint
+from .rollouts import chain_poses, substep_poses
 
 
 class ObservedStatic:
@@ -104,6 +107,31 @@ class ObservedStatic:
         flat = np.arange(K * T)[:, None] * C * C + idx[..., 0] * C + idx[..., 1]
         out[torch.from_numpy(np.unique(flat[inside]))] = 1.0
         return out.view(K, T, C, C)
+
+    def hits(self, actions, footprint: Footprint | None = None, substeps: int = 4) -> torch.Tensor:
+        """`actions [K, T, 3]` -> bool `[K, T]`: some standing-still return lies inside the ego box (`footprint`)
+        at one of `substeps` poses along step t (the end pose and the fractions before it)."""
+        a = np.asarray(torch.as_tensor(actions).detach().cpu(), dtype=np.float64)
+        if a.ndim != 3 or a.shape[-1] != 3:
+            raise ValueError(f"ObservedStatic.hits: actions must be [K, T, 3], got {a.shape}")
+        if self.pose is None:
+            raise RuntimeError("ObservedStatic.hits: no sweep added yet (call add() first)")
+        f = footprint or Footprint()
+        K, T, _ = a.shape
+        out = np.zeros((K, T), bool)
+        pts = self.static_points()
+        if len(pts) == 0:
+            return torch.from_numpy(out)
+        ends = chain_poses(self.pose, a)
+        for k in range(K):
+            for t in range(T):
+                prev = ends[k, t - 1] if t else self.pose
+                for q in substep_poses(prev, a[k, t], substeps):
+                    local = (pts - q[:2, 3]) @ q[:2, :2]  # world -> ego frame: R^T (p - t)
+                    if ((np.abs(local[:, 0] - f.center_x) <= f.length / 2) & (np.abs(local[:, 1]) <= f.width / 2)).any():
+                        out[k, t] = True
+                        break
+        return torch.from_numpy(out)
 
 
 __all__ = ["ObservedStatic"]

@@ -85,6 +85,27 @@ def test_maps_bin_each_point_in_each_steps_lidar_frame():
     assert torch.equal(got, ref)
 
 
+def test_hits_match_the_box_worlds_collision_check():
+    rng = np.random.default_rng(2)
+    pose = se2_matrix(1.0, 2.0, -0.3)
+    pts = rng.uniform([-2, -6], [22, 6], (25, 2))
+    pts = (pts @ pose[:2, :2].T) + pose[:2, 3]  # world points around the ego's path
+    obs = ObservedStatic(GRID, LIDAR, frames=2)
+    for k in range(2):
+        obs.add(*sweep(pts, pose), pose, 0.5 * k)
+    actions = torch.tensor(rng.uniform([0, -1, -0.4], [7, 1, 0.4], (6, 3, 3)), dtype=torch.float32)
+    got = obs.hits(actions, substeps=4)
+    world = BoxWorld([Box(x=x, y=y, length=0.01, width=0.01) for x, y in pts], GRID)  # a point: a 1 cm box
+    ref = np.zeros((6, 3), bool)
+    for k in range(6):
+        p = pose
+        for t in range(3):
+            ref[k, t] = world.collides_on_step(p, actions[k, t].double().numpy(), 0.0, substeps=4)
+            p = apply_action(p, actions[k, t].double().numpy())
+    assert 0 < ref.sum() < ref.size  # the draw tests both outcomes
+    assert np.array_equal(got.numpy(), ref)
+
+
 def test_planner_stops_for_a_pole_the_model_does_not_show():
     # a "model" whose map is empty, and sweeps that saw a pole 12 m ahead: the union stops the ego short of it
     obs = ObservedStatic(GRID, np.eye(4), frames=2)
@@ -112,10 +133,12 @@ def test_bad_input():
     with pytest.raises(ValueError, match="lidar_to_ego"):
         ObservedStatic(GRID, np.eye(3))
     obs = ObservedStatic(GRID, LIDAR)
-    with pytest.raises(RuntimeError, match="no sweep"):
-        obs.maps(torch.zeros(1, 2, 3))
+    for call in (obs.maps, obs.hits):
+        with pytest.raises(RuntimeError, match="no sweep"):
+            call(torch.zeros(1, 2, 3))
     with pytest.raises(ValueError, match=r"points \[N, 3\]"):
         obs.add(np.zeros((5, 2)), np.ones(5, bool), np.eye(4), 0.0)
     obs.add(np.zeros((1, 3)), np.ones(1, bool), np.eye(4), 0.0)
-    with pytest.raises(ValueError, match=r"\[K, T, 3\]"):
-        obs.maps(torch.zeros(2, 3))
+    for call in (obs.maps, obs.hits):
+        with pytest.raises(ValueError, match=r"\[K, T, 3\]"):
+            call(torch.zeros(2, 3))

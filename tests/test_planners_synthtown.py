@@ -189,7 +189,11 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     assert rc == 0
     assert "towns [3])" in (tmp_path / "agree" / "collision_agreement.md").read_text()  # the starts' towns are named
     res = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["results"]
-    assert set(res) == {"calibrated (max)", "calibrated (union)", "env flag", "box read"}
+    assert set(res) == {"calibrated (max)", "calibrated (union)", "env flag", "box read", "env flag or returns",
+                        "calibrated (max) or returns"}
+    # the ego's own standing-still returns can only add predicted collisions
+    assert res["env flag or returns"]["predicted"] >= res["env flag"]["predicted"]
+    assert res["calibrated (max) or returns"]["predicted"] >= res["calibrated (max)"]["predicted"]
     assert all(r["true"] == res["env flag"]["true"] for r in res.values())  # one truth for every rule
     assert all(0 <= r["precision"] <= 1 and 0 <= r["recall"] <= 1 for r in res.values())
     # the threshold sweep restates the stored per-branch probabilities: recount it from them
@@ -211,7 +215,8 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     agree_json = str(tmp_path / "agree" / "collision_agreement.json")
     assert _example("collision_agreement").main(["--pool", agree_json, agree_json, "--out", str(tmp_path / "pool")]) == 0
     pooled = json.loads((tmp_path / "pool" / "pooled.json").read_text())
-    assert pooled["balanced_thresholds"] == {"env flag": best, "box read": res["box read"]["threshold"]}
+    assert pooled["balanced_thresholds"]["env flag"] == best
+    assert pooled["balanced_thresholds"]["box read"] == res["box read"]["threshold"]
     assert all(pooled["sweep"][n][th]["tp"] == 2 * res[n]["sweep"][th]["tp"] for n in res for th in res[n]["sweep"])
 
 
