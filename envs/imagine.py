@@ -10,6 +10,10 @@ env's rig: that frame is observed, not imagined (the model's occupancy head is
 trained on futures only). Every `step(action)` runs one decoder step (0.5 s),
 the occupancy head and the argmax ray read-out along the rig's rays, and
 returns the imagined cloud in the new frame's LiDAR coordinates.
+
+With `observed_collisions=True` the predicted collision is also raised where a return that stood
+still over the history's sweeps (`vidar_world.policies.observed`) lies inside the ego box along
+the step: the ego's own LiDAR showed something there, and the model's 1.6 m grid may have lost it.
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ import numpy as np
 import torch
 
 from vidar_world.clip import Clip, collate
-from vidar_world.geometry import EGO_MOTION_HIGH, ForecastGrid, apply_action
+from vidar_world.geometry import EGO_MOTION_HIGH, KEYFRAME_DT, ForecastGrid, apply_action
 
 from .readout import model_readout, occupancy_offset
 from .core import (DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingEnv, Frame, as_world_config,
@@ -151,7 +155,7 @@ class ImagineSimulator:
     imagined = True
 
     def __init__(self, model, rig, num_envs: int, lidar_to_ego: np.ndarray, collision_threshold: float | None = None,
-                 footprint: EgoFootprint = EgoFootprint()):
+                 footprint: EgoFootprint = EgoFootprint(), observed_collisions: bool = False):
         self.model = model
         self.cfg = model_config(model)
         self.grid: ForecastGrid = self.cfg.grid
@@ -167,7 +171,9 @@ class ImagineSimulator:
         # the same rays every step: precomputed trilinear weights (envs.readout), same rule as model.read_out
         self.readout = model_readout(model, rig.directions())
         self.footprint = torch.as_tensor(footprint_indices(self.grid, self.lidar_to_ego, footprint), device=self.device)
-        self.collision_threshold = resolve_collision_threshold(model, collision_threshold)
+        self.collision_threshold = resolve_collision_threshold(model, collision_threshold, observed_collisions)
+        self.observed_collisions = bool(observed_collisions)
+        self.observed: list = [None] * self.num_envs  # per row: (ObservedStatic of its history, its imagined pose)
         self.state = None  # BEVState [B, ...]
 
     def prepare_history(self, clip: Clip) -> Clip:
@@ -215,6 +221,9 @@ class ImagineSimulator:
     def start(self, rows, clips, worlds) -> Frame:
         rows = np.asarray(rows, dtype=np.int64)
         self._splice(rows, self._encode([history_only(c) for c in clips]))
+        if self.observed_collisions:
+            for r, c in zip(rows, clips):
+                self.observed[r] = (observed_of(c, self.grid), np.asarray(c.ego_poses[c.num_history - 1], np.float64))
         pts, val = zip(*[resample_to_rig(c.history_points[-1], c.history_valid[-1], self.rig) for c in clips])
         b = len(rows)
         return Frame(np.stack(pts), np.stack(val), np.zeros(b, bool), np.zeros(b), None)
@@ -241,22 +250,42 @@ class ImagineSimulator:
         logits = self.model.occupancy(state)
         points, _, valid = self.readout(logits, steps)
         logits = logits - occupancy_offset(self.model)  # as branch_rollout: 0 = as likely as no return
-        prob = footprint_occupancy(logits, self.footprint)
+        prob = footprint_occupancy(logits, self.footprint).cpu().numpy().astype(np.float64)
+        if self.observed_collisions:  # a standing-still return inside the ego box: certain (1.0)
+            for k, r in enumerate(rows):
+                seen, pose = self.observed[r]
+                hit = seen.hits(torch.as_tensor(motions[k], dtype=torch.float32).view(1, 1, 3), start_pose=pose)
+                self.observed[r] = (seen, apply_action(pose, np.asarray(motions[k], np.float64)))
+                prob[k] = 1.0 if bool(hit[0, 0]) else prob[k]
         return Frame(points.cpu().numpy().astype(np.float32), valid.cpu().numpy().astype(bool),
-                     (prob > self.collision_threshold).cpu().numpy(), prob.cpu().numpy().astype(np.float64), logits)
+                     prob > self.collision_threshold, prob, logits)
 
 
-def resolve_collision_threshold(model, collision_threshold: float | None) -> float:
+def observed_of(clip: Clip, grid: ForecastGrid):
+    """`ObservedStatic` of a clip's history sweeps (up to its last 3; a 1-frame history sees nothing standing still)."""
+    from vidar_world.policies.observed import ObservedStatic  # the planners' module; imported only when asked for
+
+    seen = ObservedStatic(grid, clip.lidar_to_ego, frames=max(2, min(clip.num_history, 3)))
+    for k in range(clip.num_history):
+        seen.add(clip.history_points[k], clip.history_valid[k], clip.ego_poses[k], KEYFRAME_DT * k)
+    return seen
+
+
+def resolve_collision_threshold(model, collision_threshold: float | None, observed_collisions: bool = False) -> float:
     """The predicted-collision threshold: the caller's, else the one tuned for the checkpoint
-    (`ModelConfig.collision_threshold`, 0.5 for checkpoints that have none)."""
+    (`ModelConfig.collision_threshold`, 0.5 for checkpoints that have none; with `observed_collisions`, its
+    `observed_collision_threshold` where it has one)."""
     if collision_threshold is None:
-        return float(model_config(model).collision_threshold)
+        cfg = model_config(model)
+        if observed_collisions and getattr(cfg, "observed_collision_threshold", None) is not None:
+            return float(cfg.observed_collision_threshold)
+        return float(cfg.collision_threshold)
     if not 0.0 < collision_threshold < 1.0:
         raise ValueError(f"collision_threshold must lie in (0, 1), got {collision_threshold}")
     return float(collision_threshold)
 
 
-def build_imagine(model, world_config, num_envs: int, collision_threshold: float | None):
+def build_imagine(model, world_config, num_envs: int, collision_threshold: float | None, observed_collisions: bool = False):
     """-> (ImagineSimulator, world config). The world config's cameras follow the model's image size
     when no config is given; its LiDAR rig is the env's rig."""
     from vidar_world.world.sensors import LidarRig
@@ -271,7 +300,8 @@ def build_imagine(model, world_config, num_envs: int, collision_threshold: float
         world_config = dataclasses.replace(world_config, camera=dataclasses.replace(
             world_config.camera, height=int(cfg.image_size[0]), width=int(cfg.image_size[1])))
     rig = LidarRig(world_config.lidar)
-    sim = ImagineSimulator(model, rig, num_envs, rig.lidar_to_ego, collision_threshold)
+    sim = ImagineSimulator(model, rig, num_envs, rig.lidar_to_ego, collision_threshold,
+                           observed_collisions=observed_collisions)
     return sim, world_config
 
 
@@ -289,14 +319,17 @@ class ImagineEnv(SharesModelInSpec, DrivingEnv, gym.Env):
     flat: 1-D "points" [N*3] and "range_image" [beams*azimuths] (for stable-baselines3).
     collision_threshold: predicted collision when max sigmoid(logit) in the footprint exceeds it (default:
         the checkpoint's, tuned on validation starts: `ModelConfig.collision_threshold`).
+    observed_collisions: also predict a collision where a return that stood still over the history's sweeps
+        lies inside the ego box (module docstring); the default threshold is then the checkpoint's
+        `observed_collision_threshold` (tuned the same way) where it has one.
     render_mode: "rgb_array" | "rerun" | None; rerun: `RerunLogger.open` keywords.
     """
 
     def __init__(self, model=None, world_config=None, *, town_seeds=DEFAULT_TOWN_SEEDS,
                  num_scenes: int = DEFAULT_NUM_SCENES, horizon: int = DEFAULT_HORIZON, action_mode: str = "normalized",
                  reward_fn=None, termination_fn=None, bev: bool = False, flat: bool = False, collision_threshold: float | None = None,
-                 render_mode: str | None = None, rerun: dict | None = None):
-        sim, world_config = build_imagine(model, world_config, 1, collision_threshold)
+                 observed_collisions: bool = False, render_mode: str | None = None, rerun: dict | None = None):
+        sim, world_config = build_imagine(model, world_config, 1, collision_threshold, observed_collisions)
         self.model = sim.model
         self._setup(sim, world_config=world_config, town_seeds=town_seeds, num_scenes=num_scenes,
                     action_mode=action_mode, horizon=horizon, reward_fn=reward_fn, termination_fn=termination_fn,

@@ -171,13 +171,13 @@ def _split(kwargs):
 
 
 def imagine_vector_entry_point(num_envs: int = 1, *, model=None, world_config=None, collision_threshold: float | None = None,
-                               rerun=None, **kwargs) -> DrivingVectorEnv:
+                               observed_collisions: bool = False, rerun=None, **kwargs) -> DrivingVectorEnv:
     """`gym.make_vec("ViDAR-Imagine-v0", num_envs=N, **kwargs)`: the `ImagineEnv` keywords, plus `autoreset_mode`."""
     from .imagine import build_imagine
 
     if rerun is not None:
         raise ValueError("the vector env does not render to Rerun; use a single env with render_mode='rerun'")
-    sim, world_config = build_imagine(model, world_config, num_envs, collision_threshold)
+    sim, world_config = build_imagine(model, world_config, num_envs, collision_threshold, observed_collisions)
     vec, rest = _split(kwargs)
     return DrivingVectorEnv(sim, world_config=world_config, **vec, **rest)
 

@@ -108,9 +108,10 @@ class ObservedStatic:
         out[torch.from_numpy(np.unique(flat[inside]))] = 1.0
         return out.view(K, T, C, C)
 
-    def hits(self, actions, footprint: Footprint | None = None, substeps: int = 4) -> torch.Tensor:
+    def hits(self, actions, footprint: Footprint | None = None, substeps: int = 4, start_pose=None) -> torch.Tensor:
         """`actions [K, T, 3]` -> bool `[K, T]`: some standing-still return lies inside the ego box (`footprint`)
-        at one of `substeps` poses along step t (the end pose and the fractions before it)."""
+        at one of `substeps` poses along step t (the end pose and the fractions before it). The actions start
+        at `start_pose` (world-from-ego `[4, 4]`; default the newest sweep's pose)."""
         a = np.asarray(torch.as_tensor(actions).detach().cpu(), dtype=np.float64)
         if a.ndim != 3 or a.shape[-1] != 3:
             raise ValueError(f"ObservedStatic.hits: actions must be [K, T, 3], got {a.shape}")
@@ -122,10 +123,11 @@ class ObservedStatic:
         pts = self.static_points()
         if len(pts) == 0:
             return torch.from_numpy(out)
-        ends = chain_poses(self.pose, a)
+        start = self.pose if start_pose is None else np.asarray(start_pose, dtype=np.float64)
+        ends = chain_poses(start, a)
         for k in range(K):
             for t in range(T):
-                prev = ends[k, t - 1] if t else self.pose
+                prev = ends[k, t - 1] if t else start
                 for q in substep_poses(prev, a[k, t], substeps):
                     local = (pts - q[:2, 3]) @ q[:2, :2]  # world -> ego frame: R^T (p - t)
                     if ((np.abs(local[:, 0] - f.center_x) <= f.length / 2) & (np.abs(local[:, 1]) <= f.width / 2)).any():

@@ -192,7 +192,8 @@ def test_default_checkpoint_is_v7_fine_tuned_with_the_column_bce():
     v7's file, and its weights moved."""
     v7, v8 = ck.load_model(ck.V7_CHECKPOINT), ck.load_model(ck.DEFAULT_CHECKPOINT)
     assert v7.config.occupancy_weight == 0.0 and v8.config.occupancy_weight == 1.0
-    assert dataclasses.replace(v8.config, occupancy_weight=0.0, collision_threshold=v7.config.collision_threshold) == v7.config
+    assert dataclasses.replace(v8.config, occupancy_weight=0.0, collision_threshold=v7.config.collision_threshold,
+                               observed_collision_threshold=None) == v7.config
     tc = ck.load_checkpoint(ck.DEFAULT_CHECKPOINT)["train_config"]
     assert tc["counterfactual_futures"] == 0.5 and tc["init_from"] == "vidar_world/assets/vidar_v7.pt"
     name = "head.proj.weight"
@@ -220,10 +221,15 @@ def test_make_targets_train_the_recipe_the_shipped_checkpoints_record(checkpoint
     differ = {k for k, v in to_dict(preset).items() if recorded.get(k) != v}
     assert differ == free, differ
     threshold = ckpt["model_config"].collision_threshold
-    assert dataclasses.replace(model_config(preset), collision_threshold=threshold) == ckpt["model_config"]
+    observed = ckpt["model_config"].observed_collision_threshold
+    assert dataclasses.replace(model_config(preset), collision_threshold=threshold,
+                               observed_collision_threshold=observed) == ckpt["model_config"]
     makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text().replace("\\\n", " ")  # join continued lines
     exports = re.findall(r"checkpoints export \S+ vidar_world/assets/" + path.name + r"(.*)", makefile)
     assert len(exports) == 1 and f"collision_threshold={threshold:g}" in exports[0].split(), exports
+    assert (observed is None) == ("observed_collision_threshold" not in exports[0])
+    if observed is not None:
+        assert f"observed_collision_threshold={observed:g}" in exports[0].split(), exports
 
 
 def test_export_sets_read_out_keys_only(tmp_path, capsys):

@@ -526,3 +526,37 @@ def test_per_step_readout_offset_follows_each_envs_own_step():
     assert env.unwrapped.steps_done == 1
     out = branch_rollout(m, env.unwrapped.state, acts, directions=np.eye(3), steps_done=env.unwrapped.steps_done)
     assert not out["valid"].any()  # its first step is the episode's second
+
+
+def test_observed_collisions_flag_a_pole_the_history_sweeps_saw(model, monkeypatch):
+    """With `observed_collisions` a return that stood still over the history's sweeps, inside the ego box along a
+    step, is a predicted collision (probability 1) whatever the model says; a drive past it is not; without the
+    option the same drive is not flagged. The default threshold is the checkpoint's observed one where it has one."""
+    from vidar_world.envs.imagine import resolve_collision_threshold
+
+    env0 = make_imagine(model)
+    _, info = env0.reset(seed=4)
+    world = vidar_world.envs.core.get_world(info["town_seed"], env0.unwrapped.core.world_config)
+    clip = world.clip(info["scene_index"], num_history=3, num_future=0)
+    now = clip.ego_poses[-1]
+    pole = now @ np.array([9.0, 0.0, 0.0, 1.0])  # 9 m ahead of the ego at its last history frame, in the world
+    pts, val = clip.history_points.copy(), clip.history_valid.copy()
+    for k in range(3):  # every history sweep sees the pole at 1 m above the ground (ego frame)
+        local = np.linalg.inv(clip.ego_poses[k] @ clip.lidar_to_ego) @ (pole + [0, 0, 1.0, 0])
+        pts[k, :4], val[k, :4] = local[:3] + np.array([[0, 0, 0], [0.05, 0, 0], [0, 0.05, 0], [0, 0, 0.3]]), True
+    clip = dataclasses.replace(clip, history_points=pts, history_valid=val)
+    never = 1 - 1e-6  # the model alone never flags
+    for observed, straight, expect in ((True, True, [False, True]), (True, False, [False, False]), (False, True, [False, False])):
+        env = make_imagine(model, action_mode="ego_motion", collision_threshold=never, observed_collisions=observed,
+                           horizon=3)
+        env.reset(options={"history": clip})
+        a = np.array([4.0, 0.0, 0.0]) if straight else np.array([4.0, 2.0, 0.0])  # 2 m left a step: past it
+        flags = [env.step(a)[4] for _ in range(2)]  # the box front reaches 1.3 + 2.25 + 4 = 7.55 m, then 11.55 m
+        assert [f["predicted_collision"] for f in flags] == expect
+        assert all((f["collision_prob"] == 1.0) == e for f, e in zip(flags, expect))
+    cfg = model.config
+    monkeypatch.setattr(model, "config", dataclasses.replace(cfg, collision_threshold=0.3, observed_collision_threshold=0.4))
+    assert resolve_collision_threshold(model, None) == 0.3 and resolve_collision_threshold(model, None, True) == 0.4
+    assert resolve_collision_threshold(model, 0.2, True) == 0.2
+    with pytest.raises(ValueError, match="observed_collision_threshold must lie in"):
+        dataclasses.replace(cfg, observed_collision_threshold=1.5)
