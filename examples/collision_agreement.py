@@ -48,8 +48,8 @@ SPEEDS = (2.5, 5.0, 7.5)  # m per 0.5 s
 SWEEP = tuple(round(0.05 * i, 2) for i in range(2, 20))  # 0.1 ... 0.95
 YAWS = (0.0, 0.12, -0.12)  # rad per 0.5 s
 STEPS = 6
-SCORES = ("env flag", "box read", "env flag or returns")  # scores with a threshold of their own (the rest: probabilities)
-FLAG_RULES = ("env flag", "env flag or returns")  # read at the checkpoint's collision_threshold
+OBSERVED_FLAG = "env flag or returns"  # ViDAR-Imagine-v0(observed_collisions=True)'s flag: its own threshold
+SCORES = ("env flag", "box read", OBSERVED_FLAG)  # scores with a threshold of their own (the rest: probabilities)
 
 
 def fan() -> torch.Tensor:
@@ -89,7 +89,7 @@ def episode_branches(model, cal, env, seed: int) -> dict:
         seen.add(clip.history_points[k], clip.history_valid[k], clip.ego_poses[k], float(k))
     seen_maps = seen.maps(acts)  # [K, T, H, W]
     hit = seen.hits(acts).any(1).numpy().astype(np.float64)  # a return inside the ego box: 0 or 1 a branch
-    rules["env flag or returns"] = np.maximum(rules["env flag"], hit)
+    rules[OBSERVED_FLAG] = np.maximum(rules["env flag"], hit)
     rules["calibrated (max) or returns"] = OccupancyCost(grid, L, cal.cost_config()).crash_probability(
         torch.maximum(p, seen_maps), acts).numpy()
     pose, t = _env_now(env)
@@ -177,6 +177,7 @@ def main(argv=None) -> int:
     model = load_model(args.checkpoint)
     # the calibrated rules are probabilities (0.5); the env flag is a score with the checkpoint's own threshold
     flag_threshold = resolve_collision_threshold(model, args.threshold)
+    observed_threshold = resolve_collision_threshold(model, args.threshold, observed_collisions=True)
     prob_threshold = 0.5 if args.threshold is None else args.threshold
     cal = load_calibration(args)
     env = SynthTownEnv(world_config=world_config_for(args.checkpoint, model), action_mode="ego_motion", horizon=STEPS,
@@ -189,6 +190,8 @@ def main(argv=None) -> int:
              f"checkpoint `{args.checkpoint}`, a branch predicted to collide when its crash probability > {prob_threshold:g} "
              f"(calibrated rules) or its env score > {flag_threshold:g} (env flag: "
              f"{'the checkpoint' + chr(39) + 's collision_threshold' if args.threshold is None else '--threshold'}; "
+             f"{OBSERVED_FLAG}: > {observed_threshold:g}, "
+             f"{'the checkpoint' + chr(39) + 's observed_collision_threshold' if args.threshold is None else '--threshold'}; "
              "the box read at its best threshold on these starts, which flatters it).", "",
              "| rule | threshold | precision | recall | predicted | ECE of the crash probability |",
              "|---|---:|---:|---:|---:|---:|"]
@@ -196,7 +199,7 @@ def main(argv=None) -> int:
     for name in per[0]["rules"]:
         prob = probs[name] = np.concatenate([e["rules"][name] for e in per])
         score = name in SCORES  # a score with its own threshold, not a probability
-        rule_th = flag_threshold if name in FLAG_RULES else prob_threshold
+        rule_th = {"env flag": flag_threshold, OBSERVED_FLAG: observed_threshold}.get(name, prob_threshold)
         sweep = sweep_of(prob, true)
         if name == "box read":  # no shipped threshold: its best on these starts (optimistic; the sweep shows all)
             rule_th = balanced_threshold(sweep)

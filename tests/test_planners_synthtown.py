@@ -206,6 +206,7 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
             assert cell["tp"] == int((pred & true).sum()) and cell["predicted"] == int(pred.sum())
         assert r["sweep"][f"{r['threshold']:g}"]["tp"] == r["tp"]  # the main table's threshold is one of the sweep's
     assert res["env flag"]["threshold"] == 0.5 and res["calibrated (max)"]["threshold"] == 0.5  # random-tiny's, the default
+    assert res["env flag or returns"]["threshold"] == 0.5  # random-tiny has no observed_collision_threshold: the flag's
     best = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["balanced_threshold"]
     score = lambda c: min(c["precision"], c["recall"])
     assert all(score(res["env flag"]["sweep"][f"{best:g}"]) >= score(c) for c in res["env flag"]["sweep"].values())
