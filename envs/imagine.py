@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from vidar_world.clip import Clip, collate
-from vidar_world.geometry import EGO_MOTION_HIGH, KEYFRAME_DT, ForecastGrid, apply_action
+from vidar_world.geometry import EGO_MOTION_HIGH, ForecastGrid, apply_action
 
 from .readout import model_readout, occupancy_offset
 from .core import (DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingEnv, Frame, as_world_config,
@@ -265,10 +265,7 @@ def observed_of(clip: Clip, grid: ForecastGrid):
     """`ObservedStatic` of a clip's history sweeps (up to its last 3; a 1-frame history sees nothing standing still)."""
     from vidar_world.policies.observed import ObservedStatic  # the planners' module; imported only when asked for
 
-    seen = ObservedStatic(grid, clip.lidar_to_ego, frames=max(2, min(clip.num_history, 3)))
-    for k in range(clip.num_history):
-        seen.add(clip.history_points[k], clip.history_valid[k], clip.ego_poses[k], KEYFRAME_DT * k)
-    return seen
+    return ObservedStatic.of_clip(clip, grid)
 
 
 def resolve_collision_threshold(model, collision_threshold: float | None, observed_collisions: bool = False) -> float:

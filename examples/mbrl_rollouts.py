@@ -12,6 +12,7 @@ scenes) with ego-motion actions:
   validation, not free) with the risk-aware cost (footprint union, CVaR of the crash);
 - `cem_risk_obs` / `mppi_risk_obs`: the risk planners on the union of that map with the
   returns of the ego's own last true sweeps that stood still (policies/observed.py);
+  `cem_observed`: CEM on those returns alone, no model (what the imagined map adds);
 - `cem_truth`: the same planner and cost with the true simulator as its model
   (SynthTown's obstacle boxes and collision check): the upper bound;
 - `ppo_imagined`: stable-baselines3 PPO trained only in `ViDAR-Imagine-v0`
@@ -42,8 +43,8 @@ import numpy as np
 import torch
 
 ALL = ("straight", "left", "right", "lane_keeping", "cem_imagined", "mppi_imagined", "cem_risk", "mppi_risk",
-       "cem_risk_obs", "mppi_risk_obs", "cem_truth", "ppo_imagined", "ppo_residual")
-DEFAULT = tuple(n for n in ALL if not n.endswith("_obs"))
+       "cem_risk_obs", "mppi_risk_obs", "cem_observed", "cem_truth", "ppo_imagined", "ppo_residual")
+DEFAULT = tuple(n for n in ALL if not n.endswith(("_obs", "_observed")))
 PPO_POLICIES = ("ppo_imagined", "ppo_residual")
 
 
@@ -212,7 +213,7 @@ def _trained_world_config(spec: str, model):
 
 def make_policies(names, model, args, world_config):
     from vidar_world import policies as P
-    from vidar_world.policies.imagination import ImaginationObjective, TruthObjective
+    from vidar_world.policies.imagination import ImaginationObjective, ObservedObjective, TruthObjective
 
     grid = model.config.grid
     cost_cfg = P.CostConfig() if args.logit_threshold is None else P.CostConfig(logit_threshold=float(args.logit_threshold))
@@ -241,6 +242,12 @@ def make_policies(names, model, args, world_config):
             seen = dict(observed_frames=args.observed_frames, observed_radius=args.observed_radius) if n.endswith("_obs") else {}
             out[n] = P.RecedingHorizon(planner, ImaginationObjective(model, risk_cfg, source="calibrated", calibration=cal,
                                                                      **seen), n, args.replan_every)
+        elif n == "cem_observed":
+            cal = load_calibration(args)  # the risk planners' cost, on a map of 0 / 1
+            risk_cfg = cal.cost_config(footprint_union=args.footprint_union, risk="cvar", cvar_alpha=args.cvar_alpha,
+                                       risk_steps=args.risk_steps)
+            out[n] = P.RecedingHorizon(P.CEMPlanner(pc), ObservedObjective(grid, risk_cfg, frames=args.observed_frames,
+                                                                           radius=args.observed_radius), n, args.replan_every)
         elif n == "cem_truth":
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), TruthObjective(grid), n, args.replan_every)
         elif n in PPO_POLICIES:
@@ -362,7 +369,8 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
                 f" > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}")
              + f"; risk planners: calibrated occupancy, CVaR at alpha {args.cvar_alpha}"
              + (f"; *_obs: or the returns that stood still over the last {args.observed_frames} true sweeps "
-                f"(within {args.observed_radius:g} m)" if any(n.endswith("_obs") for n in rows_by_policy) else "") + ".")
+                f"(within {args.observed_radius:g} m; cem_observed: those alone)"
+                if any(n.endswith(("_obs", "_observed")) for n in rows_by_policy) else "") + ".")
     for name in PPO_POLICIES:
         if f"{name}_seconds" in extra:
             notes += f" {name}: {args.ppo_steps} imagined PPO steps ({args.ppo_envs} envs) in {extra[f'{name}_seconds']:.0f} s."

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from vidar_world.geometry import KEYFRAME_DT, ego_motion
+from vidar_world.geometry import ego_motion
 
 from .costs import CostConfig, Footprint, OccupancyCost
 from .observed import ObservedStatic
@@ -98,18 +98,13 @@ class ImaginationObjective:
         clip = self.history.start_episode(env, info)
         self.cost = OccupancyCost(self.grid, env.unwrapped.lidar_to_ego, self.cost_cfg, self.footprint)
         if self.observed_frames is not None:
-            self.observed = ObservedStatic(self.grid, env.unwrapped.lidar_to_ego, self.observed_frames,
-                                           self.observed_radius, self.cost_cfg.obstacle_z)
-            for k in range(clip.num_history):
-                self.observed.add(clip.history_points[k], clip.history_valid[k], clip.ego_poses[k],
-                                  clip.now - KEYFRAME_DT * (clip.num_history - 1 - k))
+            self.observed = ObservedStatic.of_clip(clip, self.grid, self.observed_frames, radius=self.observed_radius,
+                                                   obstacle_z=self.cost_cfg.obstacle_z)
 
     def observe(self, env) -> None:
         self.history.observe(env)
         if self.observed is not None:
-            pose, t = _env_now(env)
-            if abs(self.observed.sweeps[-1][1] - t) > 1e-6:  # a new frame: the ego's own sweep of it
-                self.observed.add(*env.unwrapped.world.render_lidar(pose, t), pose, t)
+            self.observed.add_env_frame(env)
 
     def __call__(self, obs, env):
         self.observe(env)
@@ -132,6 +127,32 @@ def _with_observed(rollout, observed: ObservedStatic):
     return wrapped
 
 
+class ObservedObjective:
+    """`make_objective(obs, env)` for `RecedingHorizon`: plan on the ego's own standing-still returns alone, no
+    model (`ObservedStatic`): the baseline that says what the imagined map adds. Unseen cells read as free."""
+
+    def __init__(self, grid, cost_cfg: CostConfig | None = None, footprint: Footprint | None = None, frames: int = 3,
+                 radius: float = 0.5):
+        self.grid, self.cost_cfg, self.footprint = grid, cost_cfg or CostConfig(), footprint or Footprint()
+        self.frames, self.radius = int(frames), float(radius)
+        self.observed: ObservedStatic | None = None
+        self.cost = None
+
+    def start_episode(self, env, info: dict) -> None:
+        world = env.unwrapped.world
+        clip = world.clip(int(info["scene_index"]), num_history=world.config.num_history, num_future=0)
+        self.observed = ObservedStatic.of_clip(clip, self.grid, self.frames, radius=self.radius,
+                                               obstacle_z=self.cost_cfg.obstacle_z)
+        self.cost = OccupancyCost(self.grid, env.unwrapped.lidar_to_ego, self.cost_cfg, self.footprint)
+
+    def observe(self, env) -> None:
+        self.observed.add_env_frame(env)
+
+    def __call__(self, obs, env):
+        self.observe(env)
+        return make_objective(lambda actions: {"occupancy": self.observed.maps(actions)}, self.cost)
+
+
 class TruthObjective:
     """`make_objective(obs, env)` for `RecedingHorizon`: plan with the true SynthTown world (the upper bound)."""
 
@@ -147,4 +168,4 @@ class TruthObjective:
         return make_objective(synthtown_rollout(env.unwrapped.world, pose, t, self.grid, env.unwrapped.lidar_to_ego, **self.kw), self.cost)
 
 
-__all__ = ["CameraHistory", "ImaginationObjective", "TruthObjective"]
+__all__ = ["CameraHistory", "ImaginationObjective", "ObservedObjective", "TruthObjective"]

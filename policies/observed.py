@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from vidar_world.geometry import OBSTACLE_BAND, ForecastGrid
+from vidar_world.geometry import KEYFRAME_DT, OBSTACLE_BAND, ForecastGrid
 
 from .costs import Footprint
 from .rollouts import chain_poses, substep_poses
@@ -52,8 +52,22 @@ class ObservedStatic:
         self.sweeps: list[tuple[np.ndarray, float]] = []  # (world xy of obstacle-band returns [n, 2], time)
         self.pose: np.ndarray | None = None  # world-from-ego of the newest sweep
 
-    def reset(self) -> None:
-        self.sweeps, self.pose = [], None
+    @classmethod
+    def of_clip(cls, clip, grid: ForecastGrid, frames: int | None = None, **kw) -> "ObservedStatic":
+        """The history sweeps of a `Clip` added in order, at their world times (`clip.now` and the frames before);
+        `frames` default: up to the clip's last 3 (a 1-frame history sees nothing standing still)."""
+        H = clip.num_history
+        seen = cls(grid, clip.lidar_to_ego, frames=max(2, min(H, 3)) if frames is None else frames, **kw)
+        for k in range(H):
+            seen.add(clip.history_points[k], clip.history_valid[k], clip.ego_poses[k], clip.now - KEYFRAME_DT * (H - 1 - k))
+        return seen
+
+    def add_env_frame(self, env) -> None:
+        """Add a `SynthTown-v0` env's current sweep (its own ray cast at the ego's pose and time) if it is new."""
+        u = env.unwrapped
+        pose, t = np.asarray(u.ego_pose, dtype=np.float64), float(u.core.times[0])
+        if not self.sweeps or abs(self.sweeps[-1][1] - t) > 1e-6:
+            self.add(*u.world.render_lidar(pose, t), pose, t)
 
     def add(self, points: np.ndarray, valid: np.ndarray, ego_pose: np.ndarray, time: float) -> None:
         """Add a sweep (`points [N, 3]` in its own LiDAR frame, `valid [N]`) taken at `ego_pose` (world-from-ego

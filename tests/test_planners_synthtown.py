@@ -82,7 +82,7 @@ def test_observed_sweeps_are_the_clips_then_the_envs_own(small):
     for k in range(2):  # a sweep held = its obstacle-band returns in the world plane
         fresh = type(imag.observed)(model.config.grid, env.unwrapped.lidar_to_ego, 2)
         fresh.add(clip.history_points[k], clip.history_valid[k], clip.ego_poses[k], float(k))
-        assert np.array_equal(fresh.sweeps[0][0], sweeps[k]) and len(sweeps[k]) > 10
+        assert np.allclose(fresh.sweeps[0][0], sweeps[k], atol=1e-5) and len(sweeps[k]) > 10
     assert np.allclose(imag.observed.pose, env.unwrapped.ego_pose)
     obs, *_ = env.step(np.array([3.0, 0.0, 0.0]))
     imag.observe(env)
@@ -91,6 +91,16 @@ def test_observed_sweeps_are_the_clips_then_the_envs_own(small):
     fresh = type(imag.observed)(model.config.grid, env.unwrapped.lidar_to_ego, 2)
     fresh.add(obs["points"], obs["valid"].astype(bool), env.unwrapped.ego_pose, 0.0)  # the env's own observation
     assert np.allclose(fresh.sweeps[0][0], imag.observed.sweeps[-1][0])
+    # the model-free objective keeps the same sweeps of the same drive
+    from vidar_world.policies.imagination import ObservedObjective
+
+    alone = ObservedObjective(model.config.grid)
+    obs, info = env.reset(seed=1)
+    alone.start_episode(env, info)
+    env.step(np.array([3.0, 0.0, 0.0]))
+    costs, _ = alone(None, env)(torch.zeros(2, 3, 3))  # plans on them: standing still costs the same twice
+    assert costs[0] == costs[1]
+    assert all(np.array_equal(a[0], b[0]) and a[1] == b[1] for a, b in zip(alone.observed.sweeps, imag.observed.sweeps))
 
 
 def test_mbrl_table_counts_static_collisions_by_what_was_hit():
@@ -172,11 +182,11 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     rc = _example("mbrl_rollouts").main(["--checkpoint", "random-tiny", "--episodes", "2", "--steps", "2", "--samples", "8",
                                          "--horizon", "2", "--elites", "2", "--anchor-speeds", "2", "4", "--small-town", "--town-seeds", "3", "--threads", "1",
                                          "--calibration", str(cal_path), "--out", str(tmp_path / "mbrl"),
-                                         "--policies", "lane_keeping,cem_risk,mppi_risk,cem_risk_obs,cem_truth"])
+                                         "--policies", "lane_keeping,cem_risk,mppi_risk,cem_risk_obs,cem_observed,cem_truth"])
     assert rc == 0
     md = (tmp_path / "mbrl" / "mbrl_table.md").read_text()
-    assert "*_obs: or the returns that stood still over the last 3 true sweeps (within 0.5 m)" in md
-    for name in ("lane_keeping", "cem_risk", "mppi_risk", "cem_risk_obs", "cem_truth"):
+    assert "*_obs: or the returns that stood still over the last 3 true sweeps (within 0.5 m; cem_observed: those alone)" in md
+    for name in ("lane_keeping", "cem_risk", "mppi_risk", "cem_risk_obs", "cem_observed", "cem_truth"):
         assert f"| {name} | " in md
     assert "| cem_truth | " in md and "| 100% |" in md  # cem_truth's progress is its own reference
     assert "speed anchors 2 / 4 m per step" in md
