@@ -90,6 +90,9 @@ def parse_args(argv=None):
                    help="*_risk_obs planners: true sweeps kept; a return counts as standing still when all of them saw it")
     p.add_argument("--observed-radius", type=float, default=0.5,
                    help="*_risk_obs planners: metres within which an older sweep must have a return")
+    p.add_argument("--observed-moving", action="store_true",
+                   help="*_risk_obs / cem_observed: also the objects that moved between the last two sweeps, carried on "
+                        "at their velocity (policies/observed.py)")
     p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     p.add_argument("--out", default="out/mbrl")
     return p.parse_args(argv)
@@ -239,7 +242,8 @@ def make_policies(names, model, args, world_config):
             risk_cfg = cal.cost_config(footprint_union=args.footprint_union, risk="cvar", cvar_alpha=args.cvar_alpha,
                                        risk_steps=args.risk_steps)
             planner = P.CEMPlanner(pc) if n.startswith("cem") else P.MPPIPlanner(pc)
-            seen = dict(observed_frames=args.observed_frames, observed_radius=args.observed_radius) if n.endswith("_obs") else {}
+            seen = dict(observed_frames=args.observed_frames, observed_radius=args.observed_radius,
+                        observed_moving=args.observed_moving) if n.endswith("_obs") else {}
             out[n] = P.RecedingHorizon(planner, ImaginationObjective(model, risk_cfg, source="calibrated", calibration=cal,
                                                                      **seen), n, args.replan_every)
         elif n == "cem_observed":
@@ -247,7 +251,8 @@ def make_policies(names, model, args, world_config):
             risk_cfg = cal.cost_config(footprint_union=args.footprint_union, risk="cvar", cvar_alpha=args.cvar_alpha,
                                        risk_steps=args.risk_steps)
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), ObservedObjective(grid, risk_cfg, frames=args.observed_frames,
-                                                                           radius=args.observed_radius), n, args.replan_every)
+                                                                           radius=args.observed_radius,
+                                                                           moving=args.observed_moving), n, args.replan_every)
         elif n == "cem_truth":
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), TruthObjective(grid), n, args.replan_every)
         elif n in PPO_POLICIES:
@@ -369,7 +374,8 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
                 f" > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}")
              + f"; risk planners: calibrated occupancy, CVaR at alpha {args.cvar_alpha}"
              + (f"; *_obs: or the returns that stood still over the last {args.observed_frames} true sweeps "
-                f"(within {args.observed_radius:g} m; cem_observed: those alone)"
+                f"(within {args.observed_radius:g} m{'; and the objects that moved, carried on' if args.observed_moving else ''}; "
+                "cem_observed: those alone)"
                 if any(n.endswith(("_obs", "_observed")) for n in rows_by_policy) else "") + ".")
     for name in PPO_POLICIES:
         if f"{name}_seconds" in extra:

@@ -80,17 +80,19 @@ class ImaginationObjective:
     """`make_objective(obs, env)` for `RecedingHorizon`: plan in the ViDAR model's imagination.
 
     `observed_frames` (None: off): also keep that many of the ego's true sweeps and plan on the union of the
-    imagined map with the returns that stood still over them (`ObservedStatic`, within `observed_radius` m).
+    imagined map with the returns that stood still over them (`ObservedStatic`, within `observed_radius` m);
+    with `observed_moving`, also with the objects that moved between the last two, carried on at their velocity.
     """
 
     def __init__(self, model, cost_cfg: CostConfig | None = None, footprint: Footprint | None = None, num_history: int = 2,
                  source: str = "points", calibration=None, observed_frames: int | None = None,
-                 observed_radius: float = 0.5):
+                 observed_radius: float = 0.5, observed_moving: bool = False):
         cfg = getattr(model, "config", None) or getattr(model, "cfg")
         self.model, self.grid, self.source, self.calibration = model, cfg.grid, source, calibration
         self.cost_cfg, self.footprint = cost_cfg or CostConfig(), footprint or Footprint()
         self.history = CameraHistory(model, num_history)
         self.observed_frames, self.observed_radius = observed_frames, float(observed_radius)
+        self.observed_moving = bool(observed_moving)
         self.observed: ObservedStatic | None = None
         self.cost = None
 
@@ -99,7 +101,7 @@ class ImaginationObjective:
         self.cost = OccupancyCost(self.grid, env.unwrapped.lidar_to_ego, self.cost_cfg, self.footprint)
         if self.observed_frames is not None:
             self.observed = ObservedStatic.of_clip(clip, self.grid, self.observed_frames, radius=self.observed_radius,
-                                                   obstacle_z=self.cost_cfg.obstacle_z)
+                                                   obstacle_z=self.cost_cfg.obstacle_z, moving=self.observed_moving)
 
     def observe(self, env) -> None:
         self.history.observe(env)
@@ -132,9 +134,9 @@ class ObservedObjective:
     model (`ObservedStatic`): the baseline that says what the imagined map adds. Unseen cells read as free."""
 
     def __init__(self, grid, cost_cfg: CostConfig | None = None, footprint: Footprint | None = None, frames: int = 3,
-                 radius: float = 0.5):
+                 radius: float = 0.5, moving: bool = False):
         self.grid, self.cost_cfg, self.footprint = grid, cost_cfg or CostConfig(), footprint or Footprint()
-        self.frames, self.radius = int(frames), float(radius)
+        self.frames, self.radius, self.moving = int(frames), float(radius), bool(moving)
         self.observed: ObservedStatic | None = None
         self.cost = None
 
@@ -142,7 +144,7 @@ class ObservedObjective:
         world = env.unwrapped.world
         clip = world.clip(int(info["scene_index"]), num_history=world.config.num_history, num_future=0)
         self.observed = ObservedStatic.of_clip(clip, self.grid, self.frames, radius=self.radius,
-                                               obstacle_z=self.cost_cfg.obstacle_z)
+                                               obstacle_z=self.cost_cfg.obstacle_z, moving=self.moving)
         self.cost = OccupancyCost(self.grid, env.unwrapped.lidar_to_ego, self.cost_cfg, self.footprint)
 
     def observe(self, env) -> None:

@@ -39,7 +39,7 @@ class ObservedStatic:
     """
 
     def __init__(self, grid: ForecastGrid, lidar_to_ego, frames: int = 3, radius: float = 0.5,
-                 obstacle_z: tuple[float, float] = OBSTACLE_BAND):
+                 obstacle_z: tuple[float, float] = OBSTACLE_BAND, moving: bool = False):
         if int(frames) < 2:
             raise ValueError(f"ObservedStatic: frames must be >= 2 (standing still needs two sweeps), got {frames}")
         if not radius > 0:
@@ -49,7 +49,9 @@ class ObservedStatic:
         if self.lidar_to_ego.shape != (4, 4):
             raise ValueError(f"ObservedStatic: lidar_to_ego must be [4, 4], got {self.lidar_to_ego.shape}")
         self.obstacle_z = tuple(float(z) for z in obstacle_z)
+        self.moving = bool(moving)  # also carry the returns that moved on at their measured velocity
         self.sweeps: list[tuple[np.ndarray, float]] = []  # (world xy of obstacle-band returns [n, 2], time)
+        self._found: dict = {}  # _masks() of these sweeps
         self.pose: np.ndarray | None = None  # world-from-ego of the newest sweep
 
     @classmethod
@@ -83,20 +85,78 @@ class ObservedStatic:
         world = ego[keep] @ pose[:3, :3].T + pose[:3, 3]
         self.sweeps = (self.sweeps + [(world[:, :2], float(time))])[-self.frames:]
         self.pose = pose
+        self._found = {}  # new sweeps: _masks() again
 
     def static_points(self) -> np.ndarray:
         """World xy `[n, 2]` of the newest sweep's obstacle returns that every older kept sweep also saw within
         `radius`; with a single sweep held, none (nothing has been seen standing still yet)."""
-        if len(self.sweeps) < 2:
+        return self.sweeps[-1][0][self._masks()["static"]] if self.sweeps else np.zeros((0, 2))
+
+    def moving_tracks(self) -> tuple[np.ndarray, np.ndarray]:
+        """`(points [m, 2], velocity [m, 2])`, world xy and m/s: the newest sweep's returns on objects that moved.
+
+        The newest sweep's returns that the sweep before it did not see within `radius` are grouped into clusters
+        (returns within `LINK` m of each other, at least `MIN_POINTS`); so are the earlier sweep's returns that the
+        newest did not see. A new cluster is matched to the nearest earlier one within `MAX_SPEED` m/s with 1/3-3x
+        its returns, comparing the centroids of the whole objects they belong to (each grown along links shorter
+        than `LINK` m in its sweep: a moving car's side overlaps itself between sweeps, so its new and vacated
+        returns alone are its two ends, whose centroids differ by more than the car moved). The whole newest
+        object then moves at that velocity. An unmatched cluster (a surface the ego has only now come to see) is
+        not moving."""
+        m = self._masks()
+        new = self.sweeps[-1][0] if self.sweeps else np.zeros((0, 2))
+        return new[m["moving"]], m["velocity"][m["moving"]]
+
+    def points_at(self, ahead: float) -> np.ndarray:
+        """World xy `[n, 2]` of what the sweeps show `ahead` s after the newest: the standing-still returns and,
+        with `moving`, also the newly seen surfaces and the moving objects carried on at their velocity (whose
+        returns then no longer count as standing still: a slow car's side overlaps itself)."""
+        if not self.sweeps:
             return np.zeros((0, 2))
-        now = torch.from_numpy(self.sweeps[-1][0])
-        keep = torch.ones(len(now), dtype=torch.bool)
-        for older, _ in self.sweeps[:-1]:
-            if len(older) == 0 or not keep.any():
-                return np.zeros((0, 2))
-            d = torch.cdist(now[keep], torch.from_numpy(older)).amin(1)
-            keep[keep.clone()] = d <= self.radius
-        return now[keep].numpy()
+        m, new = self._masks(), self.sweeps[-1][0]
+        if not self.moving:
+            return new[m["static"]]
+        stay = (m["static"] | m["fresh"]) & ~m["moving"]
+        return np.concatenate([new[stay], new[m["moving"]] + m["velocity"][m["moving"]] * float(ahead)])
+
+    def _masks(self) -> dict:
+        """Per return of the newest sweep: `static`, `fresh` (unseen by the sweep before), `moving` (on a matched
+        moving object) `[n]` bool and `velocity` `[n, 2]` m/s; computed once per set of sweeps."""
+        if self._found:
+            return self._found
+        new = self.sweeps[-1][0] if self.sweeps else np.zeros((0, 2))
+        n = len(new)
+        m = {"static": np.zeros(n, bool), "fresh": np.zeros(n, bool), "moving": np.zeros(n, bool),
+             "velocity": np.zeros((n, 2))}
+        if len(self.sweeps) >= 2 and n:
+            keep = np.ones(n, bool)
+            for older, _ in self.sweeps[:-1]:
+                keep &= _nearest(new, older) <= self.radius
+            m["static"] = keep
+            (old, t0), t1 = self.sweeps[-2], self.sweeps[-1][1]
+            m["fresh"] = _nearest(new, old) > self.radius
+            if self.moving and len(old):
+                self._match_objects(new, old, max(t1 - t0, 1e-6), m)
+        self._found = m
+        return m
+
+    def _match_objects(self, new: np.ndarray, old: np.ndarray, dt: float, m: dict) -> None:
+        fresh = np.flatnonzero(m["fresh"])
+        gone = np.flatnonzero(_nearest(old, new) > self.radius)
+        before = [grown(old, gone[c]) for c in clusters(old[gone]) if len(c) >= MIN_POINTS]
+        if not before:
+            return
+        centres = np.array([old[o].mean(0) for o in before])
+        sizes = np.array([len(o) for o in before])
+        for c in clusters(new[fresh]):
+            if len(c) < MIN_POINTS:
+                continue
+            obj = grown(new, fresh[c])
+            dist = np.linalg.norm(centres - new[obj].mean(0), axis=1)
+            j = int(np.argmin(dist))
+            if dist[j] <= MAX_SPEED * dt and 1 / 3 <= len(obj) / sizes[j] <= 3:
+                m["moving"][obj] = True
+                m["velocity"][obj] = (new[obj].mean(0) - centres[j]) / dt
 
     def maps(self, actions) -> torch.Tensor:
         """`actions [K, T, 3]` (ego-motion from the newest sweep's pose) -> `[K, T, H, W]` {0, 1}: cells of each
@@ -108,18 +168,19 @@ class ObservedStatic:
             raise RuntimeError("ObservedStatic.maps: no sweep added yet (call add() first)")
         K, T, _ = a.shape
         C, g = self.grid.bev_size, self.grid
-        out = torch.zeros(K * T * C * C)
-        pts = self.static_points()
-        if len(pts) == 0:
-            return out.view(K, T, C, C)
+        out = torch.zeros(K, T, C * C)
         # world -> each step's LiDAR frame: inv(pose_now @ P_kt @ L); only the planar part matters here
-        lidar_world = np.asarray(self.pose) @ chain_poses(np.eye(4), a).reshape(K * T, 4, 4) @ self.lidar_to_ego
-        R, t = lidar_world[:, :2, :2], lidar_world[:, :2, 3]  # [KT, 2, 2], [KT, 2]
-        local = np.einsum("kji,knj->kni", R, pts[None] - t[:, None])  # R^T (p - t): [KT, n, 2]
-        idx = np.floor((local + g.xy_range) / g.cell_xy).astype(np.int64)
-        inside = ((idx >= 0) & (idx < C)).all(-1)
-        flat = np.arange(K * T)[:, None] * C * C + idx[..., 0] * C + idx[..., 1]
-        out[torch.from_numpy(np.unique(flat[inside]))] = 1.0
+        lidar_world = (np.asarray(self.pose) @ chain_poses(np.eye(4), a).reshape(K * T, 4, 4) @ self.lidar_to_ego).reshape(K, T, 4, 4)
+        for t in range(T):
+            pts = self.points_at(KEYFRAME_DT * (t + 1))
+            if len(pts) == 0:
+                continue
+            R, tr = lidar_world[:, t, :2, :2], lidar_world[:, t, :2, 3]  # [K, 2, 2], [K, 2]
+            local = np.einsum("kji,knj->kni", R, pts[None] - tr[:, None])  # R^T (p - t): [K, n, 2]
+            idx = np.floor((local + g.xy_range) / g.cell_xy).astype(np.int64)
+            inside = ((idx >= 0) & (idx < C)).all(-1)
+            k = np.broadcast_to(np.arange(K)[:, None], inside.shape)
+            out[torch.from_numpy(k[inside]), t, torch.from_numpy((idx[..., 0] * C + idx[..., 1])[inside])] = 1.0
         return out.view(K, T, C, C)
 
     def hits(self, actions, footprint: Footprint | None = None, substeps: int = 4, start_pose=None) -> torch.Tensor:
@@ -134,15 +195,14 @@ class ObservedStatic:
         f = footprint or Footprint()
         K, T, _ = a.shape
         out = np.zeros((K, T), bool)
-        pts = self.static_points()
-        if len(pts) == 0:
-            return torch.from_numpy(out)
         start = self.pose if start_pose is None else np.asarray(start_pose, dtype=np.float64)
         ends = chain_poses(start, a)
+        at = {(t, s): self.points_at(KEYFRAME_DT * (t + (s + 1) / substeps)) for t in range(T) for s in range(substeps)}
         for k in range(K):
             for t in range(T):
                 prev = ends[k, t - 1] if t else start
-                for q in substep_poses(prev, a[k, t], substeps):
+                for s, q in enumerate(substep_poses(prev, a[k, t], substeps)):
+                    pts = at[t, s]
                     local = (pts - q[:2, 3]) @ q[:2, :2]  # world -> ego frame: R^T (p - t)
                     if ((np.abs(local[:, 0] - f.center_x) <= f.length / 2) & (np.abs(local[:, 1]) <= f.width / 2)).any():
                         out[k, t] = True
@@ -150,4 +210,45 @@ class ObservedStatic:
         return torch.from_numpy(out)
 
 
-__all__ = ["ObservedStatic"]
+LINK, MIN_POINTS, MAX_SPEED = 1.0, 3, 15.0  # moving_tracks: cluster linkage (m), smallest cluster, top speed (m/s)
+
+
+def _nearest(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from each point of `a [n, 2]` to its nearest point of `b [m, 2]` (inf where `b` is empty)."""
+    if len(b) == 0 or len(a) == 0:
+        return np.full(len(a), np.inf)
+    return torch.cdist(torch.from_numpy(a), torch.from_numpy(b)).amin(1).numpy()
+
+
+def grown(xy: np.ndarray, seed: np.ndarray, link: float = LINK, reach: float = 6.0) -> np.ndarray:
+    """Indices into `xy [n, 2]` of the object holding the points `seed` (indices): every point joined to them by
+    links shorter than `link` m, within `reach` m of their centroid (an object's outline in its sweep, from a part)."""
+    local = np.flatnonzero(np.linalg.norm(xy - xy[seed].mean(0), axis=1) <= reach)
+    pts = torch.from_numpy(xy[local])
+    near = (torch.cdist(pts, pts) <= link).numpy()
+    member = np.isin(local, seed)
+    while True:
+        more = member | near[member].any(0)
+        if (more == member).all():
+            return np.union1d(local[member], seed)
+        member = more
+
+
+def clusters(xy: np.ndarray, link: float = LINK) -> list[np.ndarray]:
+    """Index arrays of the groups of `xy [n, 2]` joined by links shorter than `link` m (single linkage)."""
+    if len(xy) == 0:
+        return []
+    near = (torch.cdist(torch.from_numpy(xy), torch.from_numpy(xy)) <= link).numpy()
+    label = -np.ones(len(xy), np.int64)
+    for i in range(len(xy)):
+        if label[i] >= 0:
+            continue
+        label[i], todo = i, [i]
+        while todo:
+            nb = np.flatnonzero(near[todo.pop()] & (label < 0))
+            label[nb] = i
+            todo.extend(nb.tolist())
+    return [np.flatnonzero(label == v) for v in np.unique(label)]
+
+
+__all__ = ["ObservedStatic", "clusters"]

@@ -125,6 +125,48 @@ def test_planner_stops_for_a_pole_the_model_does_not_show():
     assert not hits(seen_plan) and seen_plan[:, 0].sum() > 3.0  # seen: gets by or stops short, and still moves
 
 
+def test_moving_returns_are_carried_on_at_their_velocity():
+    rng = np.random.default_rng(3)
+    car = lambda x0: np.c_[x0 + np.linspace(0, 4, 9), np.full(9, 5.0)]  # a car's side, 4 m long, y = 5 m
+    wall = np.c_[np.linspace(-10, 20, 60), np.full(60, -6.0)]
+    obs = ObservedStatic(GRID, LIDAR, frames=2, moving=True)
+    poses = drive(2)
+    for k, pose in enumerate(poses):  # the car drives at 6 m/s: 3 m between the sweeps
+        seen = np.r_[wall, car(10.0 + 3.0 * k)] + rng.normal(0, 0.03, (69, 2))
+        if k == 1:
+            seen = np.r_[seen, [[30.0, 0.0], [30.2, 0.1], [30.1, -0.2]]]  # a surface only now in view
+        obs.add(*sweep(seen, pose), pose, 0.5 * k)
+    moving, vel = obs.moving_tracks()
+    assert len(moving) == 9 and np.all(np.abs(moving[:, 1] - 5.0) < 0.2)  # the whole car, not the wall or the new surface
+    np.testing.assert_allclose(vel, np.tile([6.0, 0.0], (9, 1)), atol=0.3)
+    # 1 s ahead the car's 9 returns lie 6 m further on; the wall and the newly seen surface stay where they are
+    pts = obs.points_at(1.0)
+    car_then = pts[np.abs(pts[:, 1] - 5.0) < 0.5]
+    assert len(car_then) == 9 and abs(car_then[:, 0].mean() - (moving[:, 0].mean() + 6.0)) < 0.3
+    assert (np.abs(pts[:, 0] - 30.0) < 0.5).sum() == 3 and (np.abs(pts[:, 1] + 6.0) < 0.5).sum() >= 55
+    still = torch.zeros(1, 2, 3)
+    m = obs.maps(still)[0]
+    for t in range(2):  # each step's map holds the points of its time (the ego stands: one frame for all)
+        ref = torch.zeros(64, 64)
+        for x, y in obs.points_at(0.5 * (t + 1)):
+            lx, ly = (np.linalg.inv(obs.pose @ LIDAR) @ [x, y, 1.0, 1.0])[:2]
+            i, j = int(np.floor((lx + 25.6) / 0.8)), int(np.floor((ly + 25.6) / 0.8))
+            if 0 <= i < 64 and 0 <= j < 64:
+                ref[i, j] = 1.0
+        assert torch.equal(m[t], ref)
+    assert not torch.equal(m[0], m[1])
+    static_only = ObservedStatic(GRID, LIDAR, frames=2)
+    static_only.sweeps, static_only.pose = obs.sweeps, obs.pose
+    car_left = np.abs(static_only.points_at(1.0)[:, 1] - 5.0) < 0.5
+    assert car_left.sum() <= 3  # without `moving` only the part of the car's side seen twice stays, where it was
+
+
+def test_clusters_join_chains_and_split_gaps():
+    xy = np.array([[0, 0], [0.8, 0], [1.6, 0], [5, 5], [5.5, 5], [20, 0]], float)
+    got = sorted(tuple(c.tolist()) for c in __import__("vidar_world.policies.observed", fromlist=["clusters"]).clusters(xy))
+    assert got == [(0, 1, 2), (3, 4), (5,)]
+
+
 def test_bad_input():
     with pytest.raises(ValueError, match="frames must be >= 2"):
         ObservedStatic(GRID, LIDAR, frames=1)
