@@ -9,8 +9,11 @@ cells within 12 m, per horizon: precision / recall / F1 against the true map (po
   later plan has; the third sweep here is rendered from the first history frame's pose 0.5 s before it,
   since a clip starts at its first frame);
 - the union of the imagined map and the 3-sweep returns (what `cem_risk_obs` plans on);
+- the same two with the objects that moved between the last two sweeps carried on at their velocity
+  (`ObservedStatic(moving=True)`, what `--observed-moving` adds);
 
-and the recall on trunk and pole cells of each, and the share of the returns' cells on moving cars.
+and the recall on trunk and pole cells and on moving-car cells of each, and the share of the 3-sweep
+standing-still returns' cells on moving cars.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/observed_map_check.py --json docs/results/observed_map_v8_testtowns.json
 """
@@ -32,13 +35,13 @@ from map_errors_by_kind import KINDS, cell_kind, kind_maps  # noqa: E402
 from mbrl_rollouts import load_model, parse_town_seeds, world_config_for  # noqa: E402
 
 
-def observed_maps(world, clip, acts, grid, frames: int, radius: float) -> torch.Tensor:
+def observed_maps(world, clip, acts, grid, frames: int, radius: float, moving: bool = False) -> torch.Tensor:
     """`[B, T, H, W]` standing-still returns of the clip's history sweeps (and, with `frames` = H + 1, one more
     rendered from the first history pose 0.5 s earlier) in the frames of `acts [B, T, 3]`."""
     from vidar_world.geometry import KEYFRAME_DT
     from vidar_world.policies.observed import ObservedStatic
 
-    obs = ObservedStatic(grid, world.lidar_to_ego, frames=frames, radius=radius)
+    obs = ObservedStatic(grid, world.lidar_to_ego, frames=frames, radius=radius, moving=moving)
     H, t_first = clip.num_history, clip.now - KEYFRAME_DT * (clip.num_history - 1)
     if frames > H:
         obs.add(*world.render_lidar(clip.ego_poses[0], t_first - KEYFRAME_DT), clip.ego_poses[0], t_first - KEYFRAME_DT)
@@ -68,24 +71,27 @@ def main(argv=None) -> int:
     cal = fit_calibration(fit[0], fit[1], grid, 12.0)
     m = near_mask(grid, 12.0)
     thr = best_threshold(cal.probability(fit[0], grid)[:, :, m].numpy().ravel(), fit[1][:, :, m].numpy().ravel())
-    kinds, seen2, seen3 = [], [], []
+    kinds, seen2, seen3, moved = [], [], [], []
 
     def on_clip(world, clip, now, acts):
         kinds.append(kind_maps(world, clip.ego_poses[clip.num_history - 1], now, grid, acts))
         seen2.append(observed_maps(world, clip, acts, grid, 2, args.radius))
         seen3.append(observed_maps(world, clip, acts, grid, 3, args.radius))
+        moved.append(observed_maps(world, clip, acts, grid, 3, args.radius, moving=True))
 
     S, Y = collect(model, wc, parse_town_seeds(args.towns), args.clips, 1, "clips", on_clip=on_clip)[:2]
-    kind, seen2, seen3 = cell_kind(torch.cat(kinds)), torch.cat(seen2), torch.cat(seen3)  # [N, T, H, W] each
+    kind, seen2, seen3, moved = (cell_kind(torch.cat(kinds)), torch.cat(seen2), torch.cat(seen3),
+                                 torch.cat(moved))  # [N, T, H, W] each
     imagined = cal.probability(S, grid) > thr
-    maps = {"imagined": imagined, "returns, 2 sweeps": seen2, "returns, 3 sweeps": seen3, "union": imagined | seen3}
+    maps = {"imagined": imagined, "returns, 2 sweeps": seen2, "returns, 3 sweeps": seen3, "union": imagined | seen3,
+            "returns + moving, 3 sweeps": moved, "union + moving": imagined | moved}
     thin, moving = KINDS.index("trunk or pole"), KINDS.index("moving car")
     rows = []
     print(f"\nMaps within 12 m, {args.clips} clips x 3 branches of towns {args.towns}; imagined at p > {thr:.2f} "
           f"(the fit clips' best), returns within {args.radius:g} m\n")
     print("| horizon | " + " | ".join(f"{n}: P / R / F1" for n in maps) + " | trunk and pole recall: "
-          + " / ".join(maps) + " | returns (3 sweeps) on moving cars |")
-    print("|---|" + "---|" * (len(maps) + 2))
+          + " / ".join(maps) + " | moving-car recall: " + " / ".join(maps) + " | returns (3 sweeps) on moving cars |")
+    print("|---|" + "---|" * (len(maps) + 3))
     for t in range(S.shape[1]):
         y, f = Y[:, t][:, m], kind[:, t][:, m]
         row = {"horizon_s": 0.5 * (t + 1)}
@@ -93,12 +99,14 @@ def main(argv=None) -> int:
             p = mp[:, t][:, m]
             row[name] = dict(zip(("precision", "recall", "f1"), map_f1(p.numpy(), y.numpy())))
             row[name]["thin_recall"] = float(p[f == thin].float().mean()) if (f == thin).any() else None
+            row[name]["moving_recall"] = float(p[f == moving].float().mean()) if (f == moving).any() else None
         s3 = seen3[:, t][:, m]
         row["returns_on_moving_cars"] = float((s3 & (f == moving)).sum() / max(int(s3.sum()), 1))
         rows.append(row)
         cells = [" / ".join(f"{row[n][c]:.2f}" for c in ("precision", "recall", "f1")) for n in maps]
-        thin_cells = " / ".join("-" if row[n]["thin_recall"] is None else f"{row[n]['thin_recall']:.2f}" for n in maps)
-        print(f"| {row['horizon_s']:.1f} s | " + " | ".join(cells) + f" | {thin_cells} | {row['returns_on_moving_cars']:.3f} |")
+        recall = lambda key: " / ".join("-" if row[n][key] is None else f"{row[n][key]:.2f}" for n in maps)
+        print(f"| {row['horizon_s']:.1f} s | " + " | ".join(cells)
+              + f" | {recall('thin_recall')} | {recall('moving_recall')} | {row['returns_on_moving_cars']:.3f} |")
     seconds = time.perf_counter() - t0
     print(f"\n{seconds:.0f} s, 1 torch thread.")
     if args.json:
