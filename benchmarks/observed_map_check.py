@@ -10,7 +10,7 @@ cells within 12 m, per horizon: precision / recall / F1 against the true map (po
   since a clip starts at its first frame);
 - the union of the imagined map and the 3-sweep returns (what `cem_risk_obs` plans on);
 - the same two with the objects that moved between the last two sweeps carried on at their velocity
-  (`ObservedStatic(moving=True)`, what `--observed-moving` adds);
+  (`OwnSweeps(moving=True)`, what `--observed-moving` adds);
 
 and the recall on trunk and pole cells and on moving-car cells of each, and the share of the 3-sweep
 standing-still returns' cells on moving cars.
@@ -39,9 +39,9 @@ def observed_maps(world, clip, acts, grid, frames: int, radius: float, moving: b
     """`[B, T, H, W]` standing-still returns of the clip's history sweeps (and, with `frames` = H + 1, one more
     rendered from the first history pose 0.5 s earlier) in the frames of `acts [B, T, 3]`."""
     from vidar_world.geometry import KEYFRAME_DT
-    from vidar_world.policies.observed import ObservedStatic
+    from vidar_world.policies.observed import OwnSweeps
 
-    obs = ObservedStatic(grid, world.lidar_to_ego, frames=frames, radius=radius, moving=moving)
+    obs = OwnSweeps(grid, world.lidar_to_ego, frames=frames, radius=radius, moving=moving)
     H, t_first = clip.num_history, clip.now - KEYFRAME_DT * (clip.num_history - 1)
     if frames > H:
         obs.add(*world.render_lidar(clip.ego_poses[0], t_first - KEYFRAME_DT), clip.ego_poses[0], t_first - KEYFRAME_DT)
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     ap.add_argument("--towns", default="2000000,2000001,2000002,2000003")
     ap.add_argument("--fit-clips", type=int, default=32)
     ap.add_argument("--clips", type=int, default=16)
-    ap.add_argument("--radius", type=float, default=0.5, help="ObservedStatic.radius (m)")
+    ap.add_argument("--radius", type=float, default=0.5, help="OwnSweeps.radius (m)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     torch.set_num_threads(1)

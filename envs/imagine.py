@@ -173,7 +173,7 @@ class ImagineSimulator:
         self.footprint = torch.as_tensor(footprint_indices(self.grid, self.lidar_to_ego, footprint), device=self.device)
         self.collision_threshold = resolve_collision_threshold(model, collision_threshold, observed_collisions)
         self.observed_collisions = bool(observed_collisions)
-        self.observed: list = [None] * self.num_envs  # per row: (ObservedStatic of its history, its imagined pose)
+        self.observed: list = [None] * self.num_envs  # per row: (OwnSweeps of its history, its imagined pose)
         self.state = None  # BEVState [B, ...]
 
     def prepare_history(self, clip: Clip) -> Clip:
@@ -262,10 +262,10 @@ class ImagineSimulator:
 
 
 def observed_of(clip: Clip, grid: ForecastGrid):
-    """`ObservedStatic` of a clip's history sweeps (up to its last 3; a 1-frame history sees nothing standing still)."""
-    from vidar_world.policies.observed import ObservedStatic  # the planners' module; imported only when asked for
+    """`OwnSweeps` of a clip's history sweeps (up to its last 3; a 1-frame history sees nothing standing still)."""
+    from vidar_world.policies.observed import OwnSweeps  # the planners' module; imported only when asked for
 
-    return ObservedStatic.of_clip(clip, grid)
+    return OwnSweeps.of_clip(clip, grid)
 
 
 def resolve_collision_threshold(model, collision_threshold: float | None, observed_collisions: bool = False) -> float:

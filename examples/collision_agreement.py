@@ -65,7 +65,7 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     from vidar_world.policies.calibration import column_scores
     from vidar_world.policies.costs import OccupancyCost
     from vidar_world.policies.imagination import CameraHistory, _env_now
-    from vidar_world.policies.observed import ObservedStatic
+    from vidar_world.policies.observed import OwnSweeps
     from vidar_world.policies.truth import synthtown_rollout
 
     grid = model.config.grid
@@ -84,7 +84,7 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     logits = out["logits"].flatten(0, 1)  # [K * T, Z, H, W]
     box = box_occupancy(logits, torch.as_tensor(box_points(L)), grid)
     rules["box read"] = box.view(acts.shape[:2]).max(1).values.numpy()
-    seen = ObservedStatic(grid, L, frames=clip.num_history)
+    seen = OwnSweeps(grid, L, frames=clip.num_history)
     for k in range(clip.num_history):
         seen.add(clip.history_points[k], clip.history_valid[k], clip.ego_poses[k], float(k))
     seen_maps = seen.maps(acts)  # [K, T, H, W]

@@ -93,6 +93,8 @@ def parse_args(argv=None):
     p.add_argument("--observed-moving", action="store_true",
                    help="*_risk_obs / cem_observed: also the objects that moved between the last two sweeps, carried on "
                         "at their velocity (policies/observed.py)")
+    p.add_argument("--observed-free", action="store_true",
+                   help="*_risk_obs: the imagined map counts only in cells the newest true sweep did not see empty")
     p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))
     p.add_argument("--out", default="out/mbrl")
     return p.parse_args(argv)
@@ -243,7 +245,7 @@ def make_policies(names, model, args, world_config):
                                        risk_steps=args.risk_steps)
             planner = P.CEMPlanner(pc) if n.startswith("cem") else P.MPPIPlanner(pc)
             seen = dict(observed_frames=args.observed_frames, observed_radius=args.observed_radius,
-                        observed_moving=args.observed_moving) if n.endswith("_obs") else {}
+                        observed_moving=args.observed_moving, observed_free=args.observed_free) if n.endswith("_obs") else {}
             out[n] = P.RecedingHorizon(planner, ImaginationObjective(model, risk_cfg, source="calibrated", calibration=cal,
                                                                      **seen), n, args.replan_every)
         elif n == "cem_observed":
@@ -374,7 +376,8 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
                 f" > {0.0 if args.logit_threshold is None else float(args.logit_threshold):+.1f}")
              + f"; risk planners: calibrated occupancy, CVaR at alpha {args.cvar_alpha}"
              + (f"; *_obs: or the returns that stood still over the last {args.observed_frames} true sweeps "
-                f"(within {args.observed_radius:g} m{'; and the objects that moved, carried on' if args.observed_moving else ''}; "
+                f"(within {args.observed_radius:g} m{'; and the objects that moved, carried on' if args.observed_moving else ''}"
+                f"{'; the imagined map only where the sweep saw no empty cell' if args.observed_free else ''}; "
                 "cem_observed: those alone)"
                 if any(n.endswith(("_obs", "_observed")) for n in rows_by_policy) else "") + ".")
     for name in PPO_POLICIES:

@@ -8,7 +8,7 @@ turns that state into the planner's objective through the env's branching call
 what the model imagines from the cameras, never the true future.
 
 With `observed_frames`, the objective also keeps the ego's own last true LiDAR sweeps
-(`observed.ObservedStatic`) and plans on the union of the imagined map and the returns that
+(`observed.OwnSweeps`) and plans on the union of the imagined map and the returns that
 stood still over them: the sweeps catch the poles the model's 1.6 m grid loses.
 
 `TruthObjective` is the same interface over the true simulator (`truth.py`):
@@ -22,7 +22,7 @@ import torch
 from vidar_world.geometry import ego_motion
 
 from .costs import CostConfig, Footprint, OccupancyCost
-from .observed import ObservedStatic
+from .observed import OwnSweeps
 from .rollouts import imagination_rollout, make_objective
 from .truth import synthtown_rollout
 
@@ -80,27 +80,28 @@ class ImaginationObjective:
     """`make_objective(obs, env)` for `RecedingHorizon`: plan in the ViDAR model's imagination.
 
     `observed_frames` (None: off): also keep that many of the ego's true sweeps and plan on the union of the
-    imagined map with the returns that stood still over them (`ObservedStatic`, within `observed_radius` m);
-    with `observed_moving`, also with the objects that moved between the last two, carried on at their velocity.
+    imagined map with the returns that stood still over them (`OwnSweeps`, within `observed_radius` m);
+    with `observed_moving`, also with the objects that moved between the last two, carried on at their velocity;
+    with `observed_free`, the imagined map counts only where the newest sweep did not see the cell empty.
     """
 
     def __init__(self, model, cost_cfg: CostConfig | None = None, footprint: Footprint | None = None, num_history: int = 2,
                  source: str = "points", calibration=None, observed_frames: int | None = None,
-                 observed_radius: float = 0.5, observed_moving: bool = False):
+                 observed_radius: float = 0.5, observed_moving: bool = False, observed_free: bool = False):
         cfg = getattr(model, "config", None) or getattr(model, "cfg")
         self.model, self.grid, self.source, self.calibration = model, cfg.grid, source, calibration
         self.cost_cfg, self.footprint = cost_cfg or CostConfig(), footprint or Footprint()
         self.history = CameraHistory(model, num_history)
         self.observed_frames, self.observed_radius = observed_frames, float(observed_radius)
-        self.observed_moving = bool(observed_moving)
-        self.observed: ObservedStatic | None = None
+        self.observed_moving, self.observed_free = bool(observed_moving), bool(observed_free)
+        self.observed: OwnSweeps | None = None
         self.cost = None
 
     def start_episode(self, env, info: dict) -> None:
         clip = self.history.start_episode(env, info)
         self.cost = OccupancyCost(self.grid, env.unwrapped.lidar_to_ego, self.cost_cfg, self.footprint)
         if self.observed_frames is not None:
-            self.observed = ObservedStatic.of_clip(clip, self.grid, self.observed_frames, radius=self.observed_radius,
+            self.observed = OwnSweeps.of_clip(clip, self.grid, self.observed_frames, radius=self.observed_radius,
                                                    obstacle_z=self.cost_cfg.obstacle_z, moving=self.observed_moving)
 
     def observe(self, env) -> None:
@@ -113,17 +114,24 @@ class ImaginationObjective:
         state = self.history.encode(env)
         rollout = imagination_rollout(self.model, state, self.source, calibration=self.calibration)
         if self.observed is not None:
-            rollout = _with_observed(rollout, self.observed)
+            rollout = _with_observed(rollout, self.observed, self.observed_free)
         return make_objective(rollout, self.cost)
 
 
-def _with_observed(rollout, observed: ObservedStatic):
-    """The rollout with the standing-still returns or-ed into its map (`occupancy`: cell-wise max)."""
+def _with_observed(rollout, observed: OwnSweeps, free: bool = False):
+    """The rollout with the sweeps' returns or-ed into its map (`occupancy`: cell-wise max); with `free`, the
+    rollout's map is first cleared where the newest sweep saw the cell empty."""
 
     def wrapped(actions):
         out = dict(rollout(actions))
         seen = observed.maps(actions)
-        out["occupancy"] = seen if out.get("occupancy") is None else torch.maximum(out["occupancy"].float(), seen)
+        if out.get("occupancy") is None:
+            out["occupancy"] = seen
+            return out
+        occ = out["occupancy"].float()
+        if free:
+            occ = occ * (1.0 - observed.free_maps(actions))
+        out["occupancy"] = torch.maximum(occ, seen)
         return out
 
     return wrapped
@@ -131,19 +139,19 @@ def _with_observed(rollout, observed: ObservedStatic):
 
 class ObservedObjective:
     """`make_objective(obs, env)` for `RecedingHorizon`: plan on the ego's own standing-still returns alone, no
-    model (`ObservedStatic`): the baseline that says what the imagined map adds. Unseen cells read as free."""
+    model (`OwnSweeps`): the baseline that says what the imagined map adds. Unseen cells read as free."""
 
     def __init__(self, grid, cost_cfg: CostConfig | None = None, footprint: Footprint | None = None, frames: int = 3,
                  radius: float = 0.5, moving: bool = False):
         self.grid, self.cost_cfg, self.footprint = grid, cost_cfg or CostConfig(), footprint or Footprint()
         self.frames, self.radius, self.moving = int(frames), float(radius), bool(moving)
-        self.observed: ObservedStatic | None = None
+        self.observed: OwnSweeps | None = None
         self.cost = None
 
     def start_episode(self, env, info: dict) -> None:
         world = env.unwrapped.world
         clip = world.clip(int(info["scene_index"]), num_history=world.config.num_history, num_future=0)
-        self.observed = ObservedStatic.of_clip(clip, self.grid, self.frames, radius=self.radius,
+        self.observed = OwnSweeps.of_clip(clip, self.grid, self.frames, radius=self.radius,
                                                obstacle_z=self.cost_cfg.obstacle_z, moving=self.moving)
         self.cost = OccupancyCost(self.grid, env.unwrapped.lidar_to_ego, self.cost_cfg, self.footprint)
 

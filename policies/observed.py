@@ -2,7 +2,7 @@
 
 The imagined map misses thin obstacles (poles and trunks: a 0.3 m pole in a 1.6 m cell) and
 fades what it does see (docs/fidelity.md). The ego does not plan blind, though: it has the
-sweeps it measured itself. `ObservedStatic` keeps the last few true sweeps (the clip's
+sweeps it measured itself. `OwnSweeps` keeps the last few true sweeps (the clip's
 history at reset, then one per driven step), finds the returns in the obstacle band that
 stood still over them, and bins those world-fixed points into each planned step's LiDAR frame.
 A planner takes the union with the model's map: the model says where things will be, the
@@ -30,7 +30,7 @@ from .costs import Footprint
 from .rollouts import chain_poses, substep_poses
 
 
-class ObservedStatic:
+class OwnSweeps:
     """The last `frames` true sweeps and the obstacle points among them that stood still.
 
     `radius`: metres in the world plane within which an older sweep must have a return for a
@@ -41,21 +41,22 @@ class ObservedStatic:
     def __init__(self, grid: ForecastGrid, lidar_to_ego, frames: int = 3, radius: float = 0.5,
                  obstacle_z: tuple[float, float] = OBSTACLE_BAND, moving: bool = False):
         if int(frames) < 2:
-            raise ValueError(f"ObservedStatic: frames must be >= 2 (standing still needs two sweeps), got {frames}")
+            raise ValueError(f"OwnSweeps: frames must be >= 2 (standing still needs two sweeps), got {frames}")
         if not radius > 0:
-            raise ValueError(f"ObservedStatic: radius must be > 0 m, got {radius}")
+            raise ValueError(f"OwnSweeps: radius must be > 0 m, got {radius}")
         self.grid, self.frames, self.radius = grid, int(frames), float(radius)
         self.lidar_to_ego = np.asarray(lidar_to_ego, dtype=np.float64)
         if self.lidar_to_ego.shape != (4, 4):
-            raise ValueError(f"ObservedStatic: lidar_to_ego must be [4, 4], got {self.lidar_to_ego.shape}")
+            raise ValueError(f"OwnSweeps: lidar_to_ego must be [4, 4], got {self.lidar_to_ego.shape}")
         self.obstacle_z = tuple(float(z) for z in obstacle_z)
         self.moving = bool(moving)  # also carry the returns that moved on at their measured velocity
         self.sweeps: list[tuple[np.ndarray, float]] = []  # (world xy of obstacle-band returns [n, 2], time)
         self._found: dict = {}  # _masks() of these sweeps
         self.pose: np.ndarray | None = None  # world-from-ego of the newest sweep
+        self.free: np.ndarray | None = None  # [H, W] bool: what the newest sweep saw empty (its LiDAR frame)
 
     @classmethod
-    def of_clip(cls, clip, grid: ForecastGrid, frames: int | None = None, **kw) -> "ObservedStatic":
+    def of_clip(cls, clip, grid: ForecastGrid, frames: int | None = None, **kw) -> "OwnSweeps":
         """The history sweeps of a `Clip` added in order, at their world times (`clip.now` and the frames before);
         `frames` default: up to the clip's last 3 (a 1-frame history sees nothing standing still)."""
         H = clip.num_history
@@ -76,7 +77,7 @@ class ObservedStatic:
         `[4, 4]`) and `time` (s); a sweep of a time already held replaces nothing (the env's frame seen twice)."""
         points, valid = np.asarray(points, dtype=np.float64), np.asarray(valid, dtype=bool)
         if points.ndim != 2 or points.shape[1] != 3 or valid.shape != points.shape[:1]:
-            raise ValueError(f"ObservedStatic.add: expected points [N, 3] and valid [N], got {points.shape}, {valid.shape}")
+            raise ValueError(f"OwnSweeps.add: expected points [N, 3] and valid [N], got {points.shape}, {valid.shape}")
         if self.sweeps and abs(self.sweeps[-1][1] - float(time)) < 1e-6:
             return
         ego = points @ self.lidar_to_ego[:3, :3].T + self.lidar_to_ego[:3, 3]
@@ -85,12 +86,56 @@ class ObservedStatic:
         world = ego[keep] @ pose[:3, :3].T + pose[:3, 3]
         self.sweeps = (self.sweeps + [(world[:, :2], float(time))])[-self.frames:]
         self.pose = pose
+        self.free = self._seen_free(points[valid & np.isfinite(points).all(1)])
         self._found = {}  # new sweeps: _masks() again
 
     def static_points(self) -> np.ndarray:
         """World xy `[n, 2]` of the newest sweep's obstacle returns that every older kept sweep also saw within
         `radius`; with a single sweep held, none (nothing has been seen standing still yet)."""
         return self.sweeps[-1][0][self._masks()["static"]] if self.sweeps else np.zeros((0, 2))
+
+    def _seen_free(self, returns: np.ndarray, samples: int = 64, margin: float = 0.5) -> np.ndarray:
+        """Bool `[H, W]` in the sweep's LiDAR frame: cells a ray crossed inside the obstacle band, more than
+        `margin` m before its return, and holding no obstacle-band return: seen empty at the sweep's time."""
+        g, C = self.grid, self.grid.bev_size
+        free = np.zeros((C, C), bool)
+        if len(returns) == 0:
+            return free
+        dist = np.linalg.norm(returns, axis=1, keepdims=True)
+        s = (np.arange(samples) + 0.5) / samples  # fractions of each ray
+        along = returns[:, None, :] * s[None, :, None]  # [n, samples, 3]
+        ego_z = along[..., 2] + self.lidar_to_ego[2, 3]
+        ok = (s[None, :] * dist < dist - margin) & (ego_z >= self.obstacle_z[0]) & (ego_z <= self.obstacle_z[1])
+        ij = np.floor((along[ok][:, :2] + g.xy_range) / g.cell_xy).astype(np.int64)
+        ij = ij[((ij >= 0) & (ij < C)).all(1)]
+        free[ij[:, 0], ij[:, 1]] = True
+        hit_z = returns[:, 2] + self.lidar_to_ego[2, 3]
+        hit = returns[(hit_z >= self.obstacle_z[0]) & (hit_z <= self.obstacle_z[1])]
+        hj = np.floor((hit[:, :2] + g.xy_range) / g.cell_xy).astype(np.int64)
+        hj = hj[((hj >= 0) & (hj < C)).all(1)]
+        free[hj[:, 0], hj[:, 1]] = False
+        return free
+
+    def free_maps(self, actions) -> torch.Tensor:
+        """`actions [K, T, 3]` -> `[K, T, H, W]` {0, 1}: cells of each step's LiDAR frame whose centre fell in a cell
+        the newest sweep saw empty (`_seen_free`; nearest cell)."""
+        a = np.asarray(torch.as_tensor(actions).detach().cpu(), dtype=np.float64)
+        if a.ndim != 3 or a.shape[-1] != 3:
+            raise ValueError(f"OwnSweeps.free_maps: actions must be [K, T, 3], got {a.shape}")
+        if self.pose is None:
+            raise RuntimeError("OwnSweeps.free_maps: no sweep added yet (call add() first)")
+        K, T, _ = a.shape
+        g, C = self.grid, self.grid.bev_size
+        c = -g.xy_range + (np.arange(C) + 0.5) * g.cell_xy
+        cells = np.stack(np.meshgrid(c, c, indexing="ij"), -1).reshape(-1, 2)  # [HW, 2] (x rows, y columns)
+        L = self.lidar_to_ego
+        rel = np.linalg.inv(L) @ chain_poses(np.eye(4), a).reshape(K * T, 4, 4) @ L  # step t's LiDAR -> newest's
+        xy = np.einsum("kij,nj->kni", rel[:, :2, :2], cells) + rel[:, None, :2, 3]
+        ij = np.floor((xy + g.xy_range) / g.cell_xy).astype(np.int64)
+        inside = ((ij >= 0) & (ij < C)).all(-1)
+        out = np.zeros(inside.shape, bool)
+        out[inside] = self.free[ij[..., 0][inside], ij[..., 1][inside]]
+        return torch.from_numpy(out.reshape(K, T, C, C).astype(np.float32))
 
     def moving_tracks(self) -> tuple[np.ndarray, np.ndarray]:
         """`(points [m, 2], velocity [m, 2])`, world xy and m/s: the newest sweep's returns on objects that moved.
@@ -163,9 +208,9 @@ class ObservedStatic:
         step's LiDAR frame holding a standing-still return."""
         a = np.asarray(torch.as_tensor(actions).detach().cpu(), dtype=np.float64)
         if a.ndim != 3 or a.shape[-1] != 3:
-            raise ValueError(f"ObservedStatic.maps: actions must be [K, T, 3], got {a.shape}")
+            raise ValueError(f"OwnSweeps.maps: actions must be [K, T, 3], got {a.shape}")
         if self.pose is None:
-            raise RuntimeError("ObservedStatic.maps: no sweep added yet (call add() first)")
+            raise RuntimeError("OwnSweeps.maps: no sweep added yet (call add() first)")
         K, T, _ = a.shape
         C, g = self.grid.bev_size, self.grid
         out = torch.zeros(K, T, C * C)
@@ -189,9 +234,9 @@ class ObservedStatic:
         at `start_pose` (world-from-ego `[4, 4]`; default the newest sweep's pose)."""
         a = np.asarray(torch.as_tensor(actions).detach().cpu(), dtype=np.float64)
         if a.ndim != 3 or a.shape[-1] != 3:
-            raise ValueError(f"ObservedStatic.hits: actions must be [K, T, 3], got {a.shape}")
+            raise ValueError(f"OwnSweeps.hits: actions must be [K, T, 3], got {a.shape}")
         if self.pose is None:
-            raise RuntimeError("ObservedStatic.hits: no sweep added yet (call add() first)")
+            raise RuntimeError("OwnSweeps.hits: no sweep added yet (call add() first)")
         f = footprint or Footprint()
         K, T, _ = a.shape
         out = np.zeros((K, T), bool)
@@ -251,4 +296,4 @@ def clusters(xy: np.ndarray, link: float = LINK) -> list[np.ndarray]:
     return [np.flatnonzero(label == v) for v in np.unique(label)]
 
 
-__all__ = ["ObservedStatic", "clusters"]
+__all__ = ["OwnSweeps", "clusters"]

@@ -1,11 +1,11 @@
-"""`ObservedStatic`: which returns stood still, and where they land in each planned step's frame."""
+"""`OwnSweeps`: which returns stood still, and where they land in each planned step's frame."""
 import numpy as np
 import pytest
 import torch
 
 from vidar_world.geometry import ForecastGrid, apply_action, se2_matrix
 from vidar_world.policies import Box, BoxWorld, CEMPlanner, CostConfig, OccupancyCost, PlannerConfig, make_objective
-from vidar_world.policies.observed import ObservedStatic
+from vidar_world.policies.observed import OwnSweeps
 from vidar_world.policies.imagination import _with_observed
 
 GRID = ForecastGrid(bev_size=64, z_bins=4, xy_range=25.6)
@@ -29,7 +29,7 @@ def drive(n, dx=3.0):
 
 def test_poles_stand_still_cars_that_moved_do_not():
     pole, wall = [[20.0, 3.0]], [[15.0, -4.0 + 0.3 * i] for i in range(10)]
-    obs = ObservedStatic(GRID, LIDAR, frames=3, radius=0.5)
+    obs = OwnSweeps(GRID, LIDAR, frames=3, radius=0.5)
     for k, pose in enumerate(drive(3)):
         car = [[10.0 + 2.0 * k, 6.0], [11.0 + 2.0 * k, 6.0]]  # 4 m/s: moves 2 m a frame
         jitter = np.random.default_rng(k).normal(0, 0.05, (11, 2))  # returns land on a surface at random spots
@@ -43,7 +43,7 @@ def test_poles_stand_still_cars_that_moved_do_not():
 
 def test_standing_still_matches_a_loop_reference():
     rng = np.random.default_rng(0)
-    obs = ObservedStatic(GRID, LIDAR, frames=3, radius=0.7)
+    obs = OwnSweeps(GRID, LIDAR, frames=3, radius=0.7)
     for k, pose in enumerate(drive(4)):  # 4 sweeps, 3 kept
         obs.add(*sweep(rng.uniform(0, 1, (40, 2)) * [8, 4] + [10, 0], pose), pose, 0.5 * k)
     ref = [p for p in obs.sweeps[-1][0]
@@ -54,7 +54,7 @@ def test_standing_still_matches_a_loop_reference():
 
 
 def test_one_sweep_and_the_height_band():
-    obs = ObservedStatic(GRID, LIDAR, frames=2)
+    obs = OwnSweeps(GRID, LIDAR, frames=2)
     pose = np.eye(4)
     obs.add(*sweep([[8.0, 0.0]], pose), pose, 0.0)
     assert len(obs.static_points()) == 0  # nothing seen standing still yet
@@ -64,7 +64,7 @@ def test_one_sweep_and_the_height_band():
 
 def test_maps_bin_each_point_in_each_steps_lidar_frame():
     rng = np.random.default_rng(1)
-    obs = ObservedStatic(GRID, LIDAR, frames=2)
+    obs = OwnSweeps(GRID, LIDAR, frames=2)
     pose = se2_matrix(3.0, -2.0, 0.4)
     pts = rng.uniform(-24, 24, (40, 2))
     for k in range(2):
@@ -90,7 +90,7 @@ def test_hits_match_the_box_worlds_collision_check():
     pose = se2_matrix(1.0, 2.0, -0.3)
     pts = rng.uniform([-2, -6], [22, 6], (25, 2))
     pts = (pts @ pose[:2, :2].T) + pose[:2, 3]  # world points around the ego's path
-    obs = ObservedStatic(GRID, LIDAR, frames=2)
+    obs = OwnSweeps(GRID, LIDAR, frames=2)
     for k in range(2):
         obs.add(*sweep(pts, pose), pose, 0.5 * k)
     actions = torch.tensor(rng.uniform([0, -1, -0.4], [7, 1, 0.4], (6, 3, 3)), dtype=torch.float32)
@@ -108,7 +108,7 @@ def test_hits_match_the_box_worlds_collision_check():
 
 def test_planner_stops_for_a_pole_the_model_does_not_show():
     # a "model" whose map is empty, and sweeps that saw a pole 12 m ahead: the union stops the ego short of it
-    obs = ObservedStatic(GRID, np.eye(4), frames=2)
+    obs = OwnSweeps(GRID, np.eye(4), frames=2)
     for k in range(2):
         obs.add(np.array([[12.0, 0.0, 1.0]], np.float32), np.ones(1, bool), np.eye(4), 0.5 * k)
     blind = lambda a: {"occupancy": torch.zeros(a.shape[0], a.shape[1], 64, 64)}
@@ -129,7 +129,7 @@ def test_moving_returns_are_carried_on_at_their_velocity():
     rng = np.random.default_rng(3)
     car = lambda x0: np.c_[x0 + np.linspace(0, 4, 9), np.full(9, 5.0)]  # a car's side, 4 m long, y = 5 m
     wall = np.c_[np.linspace(-10, 20, 60), np.full(60, -6.0)]
-    obs = ObservedStatic(GRID, LIDAR, frames=2, moving=True)
+    obs = OwnSweeps(GRID, LIDAR, frames=2, moving=True)
     poses = drive(2)
     for k, pose in enumerate(poses):  # the car drives at 6 m/s: 3 m between the sweeps
         seen = np.r_[wall, car(10.0 + 3.0 * k)] + rng.normal(0, 0.03, (69, 2))
@@ -155,10 +155,45 @@ def test_moving_returns_are_carried_on_at_their_velocity():
                 ref[i, j] = 1.0
         assert torch.equal(m[t], ref)
     assert not torch.equal(m[0], m[1])
-    static_only = ObservedStatic(GRID, LIDAR, frames=2)
+    static_only = OwnSweeps(GRID, LIDAR, frames=2)
     static_only.sweeps, static_only.pose = obs.sweeps, obs.pose
     car_left = np.abs(static_only.points_at(1.0)[:, 1] - 5.0) < 0.5
     assert car_left.sum() <= 3  # without `moving` only the part of the car's side seen twice stays, where it was
+
+
+def test_seen_free_cells_lie_before_the_returns_and_follow_the_plan():
+    obs = OwnSweeps(GRID, LIDAR, frames=2)
+    wall = np.c_[np.full(41, 10.0), np.linspace(-4, 4, 41)]  # a wall 10 m ahead of the ego, seen at 1 m height
+    ground = np.array([[20.0, -8.0, -1.8]])  # a ray down to the ground, beside the wall
+    pts, val = sweep(wall, np.eye(4))
+    obs.add(np.r_[pts, ground], np.r_[val, True], np.eye(4), 0.0)
+    free = obs.free
+    row = lambda x: int(np.floor((x - 0.5 + 25.6) / 0.8))  # the grid row of ego-frame x (LiDAR 0.5 m ahead)
+    col = int(np.floor(25.6 / 0.8))  # y = 0
+    assert free[row(3.0), col] and free[row(8.0), col]  # between the ego and the wall
+    assert not free[row(10.0), col] and not free[row(12.0), col]  # the wall, and behind it
+    assert not free[row(3.0), col + 10]  # no ray went there (y = 8 m)
+    # the ground ray is in the band only while it is above 0.4 m: its first 1.4 / 1.8 of the way
+    on_ray = lambda f: (row(0.5 + 20 * f), int(np.floor((-8.0 * f + 25.6) / 0.8)))
+    assert free[on_ray(0.55)] and not free[on_ray(0.9)]
+    zero = obs.free_maps(torch.zeros(1, 1, 3))[0, 0].bool().numpy()
+    assert np.array_equal(zero, free)
+    ahead = obs.free_maps(torch.tensor([[[1.6, 0.0, 0.0]]]))[0, 0].bool().numpy()  # two cells forward
+    assert np.array_equal(ahead[:-2], free[2:]) and not ahead[-2:].any()
+
+
+def test_the_imagined_map_counts_only_where_the_sweep_saw_no_empty_cell():
+    obs = OwnSweeps(GRID, LIDAR, frames=2)
+    wall = np.c_[np.full(41, 10.0), np.linspace(-4, 4, 41)]
+    for k in range(2):
+        obs.add(*sweep(wall, np.eye(4)), np.eye(4), 0.5 * k)
+    sure = lambda a: {"occupancy": torch.ones(a.shape[0], a.shape[1], 64, 64)}  # a model that sees walls everywhere
+    a = torch.zeros(1, 2, 3)
+    occ = _with_observed(sure, obs, free=True)(a)["occupancy"]
+    free, seen = obs.free_maps(a).bool(), obs.maps(a).bool()
+    assert free.sum() > 20 and not (free & seen).any()
+    assert torch.equal(occ.bool(), ~free)  # cleared where seen empty; the wall (seen) and the unseen keep 1
+    assert torch.equal(_with_observed(sure, obs)(a)["occupancy"], torch.ones(1, 2, 64, 64))  # without `free`: as is
 
 
 def test_clusters_join_chains_and_split_gaps():
@@ -169,12 +204,12 @@ def test_clusters_join_chains_and_split_gaps():
 
 def test_bad_input():
     with pytest.raises(ValueError, match="frames must be >= 2"):
-        ObservedStatic(GRID, LIDAR, frames=1)
+        OwnSweeps(GRID, LIDAR, frames=1)
     with pytest.raises(ValueError, match="radius"):
-        ObservedStatic(GRID, LIDAR, radius=0.0)
+        OwnSweeps(GRID, LIDAR, radius=0.0)
     with pytest.raises(ValueError, match="lidar_to_ego"):
-        ObservedStatic(GRID, np.eye(3))
-    obs = ObservedStatic(GRID, LIDAR)
+        OwnSweeps(GRID, np.eye(3))
+    obs = OwnSweeps(GRID, LIDAR)
     for call in (obs.maps, obs.hits):
         with pytest.raises(RuntimeError, match="no sweep"):
             call(torch.zeros(1, 2, 3))
