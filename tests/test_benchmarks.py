@@ -359,3 +359,25 @@ def test_tsa_memory_share_reads_the_softmax_mass_on_the_memory_map():
         t.weights.bias.data.copy_(b.reshape(-1))
     share = memory_shares(model, batch)
     assert torch.allclose(share, torch.full_like(share, math.e / (math.e + 1)), atol=1e-5)
+
+
+def test_planning_merge_names_rows_and_refuses_other_episodes(tmp_path):
+    import json
+
+    merge = load_script("benchmarks/planning_merge.py").merge
+    row = lambda seed, m: {"seed": seed, "town": 7, "progress_m": m, "collision": False}
+    run = lambda rows, towns="7": {"args": {"town_seeds": towns}, "results": rows}
+    a, b, c = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "c.json"
+    a.write_text(json.dumps(run({"cem_truth": [row(0, 60.0), row(1, 61.0)], "cem_risk_obs": [row(0, 40.0), row(1, 41.0)]})))
+    b.write_text(json.dumps(run({"cem_risk_obs": [row(0, 50.0), row(1, 51.0)]})))
+    c.write_text(json.dumps(run({"cem_risk_obs": [row(0, 50.0), row(1, 51.0)]}, towns="8")))
+    out = merge([f"cem_truth={a}:cem_truth", f"static={a}:cem_risk_obs", f"moving={b}:cem_risk_obs"])
+    assert list(out["results"]) == ["cem_truth", "static", "moving"]
+    assert [r["progress_m"] for r in out["results"]["moving"]] == [50.0, 51.0]
+    assert out["sources"]["static"] == {"file": str(a), "policy": "cem_risk_obs", "args": {"town_seeds": "7"}}
+    with pytest.raises(ValueError, match="other episodes"):
+        merge([f"cem_truth={a}:cem_truth", f"moving={c}:cem_risk_obs"])
+    with pytest.raises(ValueError, match="has no policy"):
+        merge([f"x={b}:cem_truth"])
+    with pytest.raises(ValueError, match="NAME=RESULTS.json:POLICY"):
+        merge([f"{b}"])

@@ -1,0 +1,52 @@
+"""One planning result file from rows of several `examples/mbrl_rollouts.py` runs on the same episodes.
+
+A run's policy names do not say its flags (`cem_risk_obs` with or without `--observed-moving`), so each row
+is named here: `NAME=RESULTS.json:POLICY`. The runs must have driven the same episodes (env seeds and towns);
+the output keeps each row's source and its run's arguments, for `benchmarks/planning_table.py`.
+
+    .venv/bin/python benchmarks/planning_merge.py docs/results/planning_observed_v8_testtowns.json \
+        cem_truth=docs/results/planning_safety_v8_testtowns.json:cem_truth \
+        "cem_risk_obs + moving=out/obs_moving_test/mbrl_results.json:cem_risk_obs"
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def merge(rows: list[str]) -> dict:
+    out = {"results": {}, "sources": {}}
+    episodes = None
+    for spec in rows:
+        name, sep, src = spec.partition("=")
+        path, sep2, policy = src.rpartition(":")
+        if not (sep and sep2 and name and policy):
+            raise ValueError(f"row {spec!r}: expected NAME=RESULTS.json:POLICY")
+        run = json.loads(Path(path).read_text())
+        if policy not in run["results"]:
+            raise ValueError(f"row {spec!r}: {path} has no policy {policy!r} (it has {sorted(run['results'])})")
+        rows_ = run["results"][policy]
+        seen = [(r["seed"], r.get("town")) for r in rows_]
+        drive = [s for s, _ in seen], run["args"].get("town_seeds")
+        if episodes is None:
+            episodes = drive
+        elif drive != episodes:
+            raise ValueError(f"row {spec!r}: other episodes ({drive}) than the first row's ({episodes})")
+        out["results"][name] = rows_
+        out["sources"][name] = {"file": path, "policy": policy, "args": run["args"]}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out")
+    ap.add_argument("rows", nargs="+", metavar="NAME=RESULTS.json:POLICY")
+    args = ap.parse_args(argv)
+    Path(args.out).write_text(json.dumps(merge(args.rows), indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
