@@ -12,8 +12,7 @@ cells within 12 m, per horizon: precision / recall / F1 against the true map (po
 - the same two with the objects that moved between the last two sweeps carried on at their velocity
   (`OwnSweeps(moving=True)`, what `--observed-moving` adds);
 
-and the recall on trunk and pole cells and on moving-car cells of each, and the share of the 3-sweep
-standing-still returns' cells on moving cars.
+and the recall on trunk and pole cells and on moving-car cells of each.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/observed_map_check.py --json docs/results/observed_map_v8_testtowns.json
 """
@@ -90,8 +89,8 @@ def main(argv=None) -> int:
     print(f"\nMaps within 12 m, {args.clips} clips x 3 branches of towns {args.towns}; imagined at p > {thr:.2f} "
           f"(the fit clips' best), returns within {args.radius:g} m\n")
     print("| horizon | " + " | ".join(f"{n}: P / R / F1" for n in maps) + " | trunk and pole recall: "
-          + " / ".join(maps) + " | moving-car recall: " + " / ".join(maps) + " | returns (3 sweeps) on moving cars |")
-    print("|---|" + "---|" * (len(maps) + 3))
+          + " / ".join(maps) + " | moving-car recall: " + " / ".join(maps) + " |")
+    print("|---|" + "---|" * (len(maps) + 2))
     for t in range(S.shape[1]):
         y, f = Y[:, t][:, m], kind[:, t][:, m]
         row = {"horizon_s": 0.5 * (t + 1)}
@@ -100,13 +99,11 @@ def main(argv=None) -> int:
             row[name] = dict(zip(("precision", "recall", "f1"), map_f1(p.numpy(), y.numpy())))
             row[name]["thin_recall"] = float(p[f == thin].float().mean()) if (f == thin).any() else None
             row[name]["moving_recall"] = float(p[f == moving].float().mean()) if (f == moving).any() else None
-        s3 = seen3[:, t][:, m]
-        row["returns_on_moving_cars"] = float((s3 & (f == moving)).sum() / max(int(s3.sum()), 1))
         rows.append(row)
         cells = [" / ".join(f"{row[n][c]:.2f}" for c in ("precision", "recall", "f1")) for n in maps]
         recall = lambda key: " / ".join("-" if row[n][key] is None else f"{row[n][key]:.2f}" for n in maps)
         print(f"| {row['horizon_s']:.1f} s | " + " | ".join(cells)
-              + f" | {recall('thin_recall')} | {recall('moving_recall')} | {row['returns_on_moving_cars']:.3f} |")
+              + f" | {recall('thin_recall')} | {recall('moving_recall')} |")
     seconds = time.perf_counter() - t0
     print(f"\n{seconds:.0f} s, 1 torch thread.")
     if args.json:

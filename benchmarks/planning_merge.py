@@ -27,12 +27,15 @@ def merge(rows: list[str]) -> dict:
         if policy not in run["results"]:
             raise ValueError(f"row {spec!r}: {path} has no policy {policy!r} (it has {sorted(run['results'])})")
         rows_ = run["results"][policy]
-        seen = [(r["seed"], r.get("town")) for r in rows_]
-        drive = [s for s, _ in seen], run["args"].get("town_seeds")
+        a = run["args"]
+        drive = [r["seed"] for r in rows_], a.get("town_seeds"), a.get("steps"), a.get("horizon")
+        towns = [r.get("town") for r in rows_]  # older files do not record each episode's town
         if episodes is None:
-            episodes = drive
-        elif drive != episodes:
-            raise ValueError(f"row {spec!r}: other episodes ({drive}) than the first row's ({episodes})")
+            episodes, first_towns = drive, towns
+        elif drive != episodes or (None not in towns + first_towns and towns != first_towns):
+            raise ValueError(f"row {spec!r}: other episodes ({drive}, towns {towns}) than the first row's "
+                             f"({episodes}, towns {first_towns})")
+        first_towns = first_towns if None not in first_towns else towns
         out["results"][name] = rows_
         out["sources"][name] = {"file": path, "policy": policy, "args": run["args"]}
     return out

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from vidar_world.clip import Clip, collate
-from vidar_world.geometry import EGO_MOTION_HIGH, ForecastGrid, apply_action
+from vidar_world.geometry import EGO_MOTION_HIGH, KEYFRAME_DT, ForecastGrid, apply_action
 
 from .readout import model_readout, occupancy_offset
 from .core import (DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingEnv, Frame, as_world_config,
@@ -173,6 +173,7 @@ class ImagineSimulator:
         self.footprint = torch.as_tensor(footprint_indices(self.grid, self.lidar_to_ego, footprint), device=self.device)
         self.collision_threshold = resolve_collision_threshold(model, collision_threshold, observed_collisions)
         self.observed_collisions = bool(observed_collisions)
+        self.ego_box = footprint
         self.observed: list = [None] * self.num_envs  # per row: (OwnSweeps of its history, its imagined pose)
         self.state = None  # BEVState [B, ...]
 
@@ -252,9 +253,11 @@ class ImagineSimulator:
         logits = logits - occupancy_offset(self.model)  # as branch_rollout: 0 = as likely as no return
         prob = footprint_occupancy(logits, self.footprint).cpu().numpy().astype(np.float64)
         if self.observed_collisions:  # a standing-still return inside the ego box: certain (1.0)
+            box, done = box_of(self.ego_box), np.broadcast_to(np.asarray(steps), (b,)) - 1  # steps before this one
             for k, r in enumerate(rows):
                 seen, pose = self.observed[r]
-                hit = seen.hits(torch.as_tensor(motions[k], dtype=torch.float32).view(1, 1, 3), start_pose=pose)
+                hit = seen.hits(np.asarray(motions[k], np.float64).reshape(1, 1, 3), footprint=box, start_pose=pose,
+                                start_ahead=KEYFRAME_DT * float(done[k]))
                 self.observed[r] = (seen, apply_action(pose, np.asarray(motions[k], np.float64)))
                 prob[k] = 1.0 if bool(hit[0, 0]) else prob[k]
         return Frame(points.cpu().numpy().astype(np.float32), valid.cpu().numpy().astype(bool),
@@ -266,6 +269,14 @@ def observed_of(clip: Clip, grid: ForecastGrid):
     from vidar_world.policies.observed import OwnSweeps  # the planners' module; imported only when asked for
 
     return OwnSweeps.of_clip(clip, grid)
+
+
+def box_of(footprint: EgoFootprint):
+    """The planners' `Footprint` (length, width, centre ahead of the rear axle) of the env's ego box."""
+    from vidar_world.policies.costs import Footprint
+
+    return Footprint(length=footprint.x_max - footprint.x_min, width=2 * footprint.half_width,
+                     center_x=(footprint.x_max + footprint.x_min) / 2)
 
 
 def resolve_collision_threshold(model, collision_threshold: float | None, observed_collisions: bool = False) -> float:

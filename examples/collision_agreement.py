@@ -65,7 +65,8 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     from vidar_world.policies.calibration import column_scores
     from vidar_world.policies.costs import OccupancyCost
     from vidar_world.policies.imagination import CameraHistory, _env_now
-    from vidar_world.policies.observed import OwnSweeps
+    from vidar_world.envs.imagine import box_of, observed_of
+    from vidar_world.envs.rewards import EgoFootprint
     from vidar_world.policies.truth import synthtown_rollout
 
     grid = model.config.grid
@@ -84,11 +85,9 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     logits = out["logits"].flatten(0, 1)  # [K * T, Z, H, W]
     box = box_occupancy(logits, torch.as_tensor(box_points(L)), grid)
     rules["box read"] = box.view(acts.shape[:2]).max(1).values.numpy()
-    seen = OwnSweeps(grid, L, frames=clip.num_history)
-    for k in range(clip.num_history):
-        seen.add(clip.history_points[k], clip.history_valid[k], clip.ego_poses[k], float(k))
+    seen = observed_of(clip, grid)  # what ViDAR-Imagine-v0(observed_collisions=True) holds at this reset
     seen_maps = seen.maps(acts)  # [K, T, H, W]
-    hit = seen.hits(acts).any(1).numpy().astype(np.float64)  # a return inside the ego box: 0 or 1 a branch
+    hit = seen.hits(acts, footprint=box_of(EgoFootprint())).any(1).numpy().astype(np.float64)  # 0 or 1 a branch
     rules[OBSERVED_FLAG] = np.maximum(rules["env flag"], hit)
     rules["calibrated (max) or returns"] = OccupancyCost(grid, L, cal.cost_config()).crash_probability(
         torch.maximum(p, seen_maps), acts).numpy()
@@ -215,9 +214,12 @@ def main(argv=None) -> int:
     best = balanced_threshold(results["env flag"]["sweep"])
     best_box = results["box read"]["threshold"]
     at = lambda name, th: results[name]["sweep"][f"{th:g}"]
+    best_seen = balanced_threshold(results[OBSERVED_FLAG]["sweep"])
     lines += ["", "The threshold with the highest min(precision, recall) on these starts: env flag "
               f"{best:g} ({at('env flag', best)['precision']:.2f} / {at('env flag', best)['recall']:.2f}), box read "
-              f"{best_box:g} ({at('box read', best_box)['precision']:.2f} / {at('box read', best_box)['recall']:.2f})."]
+              f"{best_box:g} ({at('box read', best_box)['precision']:.2f} / {at('box read', best_box)['recall']:.2f}), "
+              f"{OBSERVED_FLAG} {best_seen:g} ({at(OBSERVED_FLAG, best_seen)['precision']:.2f} / "
+              f"{at(OBSERVED_FLAG, best_seen)['recall']:.2f})."]
     lines += ["", f"{time.perf_counter() - t0:.0f} s, {args.threads} torch thread(s). Command: "
               f"`python examples/collision_agreement.py --checkpoint {args.checkpoint} --episodes {args.episodes} --seed {args.seed}"
               f"{' --town-seeds ' + args.town_seeds if args.town_seeds else ''}`."]

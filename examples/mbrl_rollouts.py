@@ -87,9 +87,9 @@ def parse_args(argv=None):
                    help="risk planners: a step's collision probability is 1 - prod(1 - p) over the footprint cells "
                         "(cells independent) instead of their max")
     p.add_argument("--observed-frames", type=int, default=3,
-                   help="*_risk_obs planners: true sweeps kept; a return counts as standing still when all of them saw it")
+                   help="*_risk_obs and cem_observed: true sweeps kept; a return stood still when all of them saw it")
     p.add_argument("--observed-radius", type=float, default=0.5,
-                   help="*_risk_obs planners: metres within which an older sweep must have a return")
+                   help="*_risk_obs and cem_observed: metres within which an older sweep must have a return")
     p.add_argument("--observed-moving", action="store_true",
                    help="*_risk_obs / cem_observed: also the objects that moved between the last two sweeps, carried on "
                         "at their velocity (policies/observed.py)")
@@ -239,22 +239,19 @@ def make_policies(names, model, args, world_config):
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), ImaginationObjective(model, cost_cfg, source=args.imagined_source), n, args.replan_every)
         elif n == "mppi_imagined":
             out[n] = P.RecedingHorizon(P.MPPIPlanner(pc), ImaginationObjective(model, cost_cfg, source=args.imagined_source), n, args.replan_every)
-        elif n in ("cem_risk", "mppi_risk", "cem_risk_obs", "mppi_risk_obs"):
+        elif n in ("cem_risk", "mppi_risk", "cem_risk_obs", "mppi_risk_obs", "cem_observed"):
             cal = load_calibration(args)
             risk_cfg = cal.cost_config(footprint_union=args.footprint_union, risk="cvar", cvar_alpha=args.cvar_alpha,
                                        risk_steps=args.risk_steps)
             planner = P.CEMPlanner(pc) if n.startswith("cem") else P.MPPIPlanner(pc)
-            seen = dict(observed_frames=args.observed_frames, observed_radius=args.observed_radius,
-                        observed_moving=args.observed_moving, observed_free=args.observed_free) if n.endswith("_obs") else {}
-            out[n] = P.RecedingHorizon(planner, ImaginationObjective(model, risk_cfg, source="calibrated", calibration=cal,
-                                                                     **seen), n, args.replan_every)
-        elif n == "cem_observed":
-            cal = load_calibration(args)  # the risk planners' cost, on a map of 0 / 1
-            risk_cfg = cal.cost_config(footprint_union=args.footprint_union, risk="cvar", cvar_alpha=args.cvar_alpha,
-                                       risk_steps=args.risk_steps)
-            out[n] = P.RecedingHorizon(P.CEMPlanner(pc), ObservedObjective(grid, risk_cfg, frames=args.observed_frames,
-                                                                           radius=args.observed_radius,
-                                                                           moving=args.observed_moving), n, args.replan_every)
+            if n == "cem_observed":  # the risk planners' cost, on the sweeps' map of 0 / 1 alone
+                objective = ObservedObjective(grid, risk_cfg, frames=args.observed_frames, radius=args.observed_radius,
+                                              moving=args.observed_moving)
+            else:
+                seen = dict(observed_frames=args.observed_frames, observed_radius=args.observed_radius,
+                            observed_moving=args.observed_moving, observed_free=args.observed_free) if n.endswith("_obs") else {}
+                objective = ImaginationObjective(model, risk_cfg, source="calibrated", calibration=cal, **seen)
+            out[n] = P.RecedingHorizon(planner, objective, n, args.replan_every)
         elif n == "cem_truth":
             out[n] = P.RecedingHorizon(P.CEMPlanner(pc), TruthObjective(grid), n, args.replan_every)
         elif n in PPO_POLICIES:

@@ -22,7 +22,7 @@ import torch
 from vidar_world.geometry import ego_motion
 
 from .costs import CostConfig, Footprint, OccupancyCost
-from .observed import OwnSweeps
+from .observed import OwnSweeps, check_frames
 from .rollouts import imagination_rollout, make_objective
 from .truth import synthtown_rollout
 
@@ -94,6 +94,11 @@ class ImaginationObjective:
         self.history = CameraHistory(model, num_history)
         self.observed_frames, self.observed_radius = observed_frames, float(observed_radius)
         self.observed_moving, self.observed_free = bool(observed_moving), bool(observed_free)
+        if observed_frames is not None:
+            check_frames(observed_frames)
+        if observed_free and (observed_frames is None or source != "calibrated"):
+            raise ValueError("ImaginationObjective: observed_free clears the calibrated map where the sweeps saw empty "
+                             "cells; it needs observed_frames and source='calibrated'")
         self.observed: OwnSweeps | None = None
         self.cost = None
 
@@ -130,8 +135,8 @@ def _with_observed(rollout, observed: OwnSweeps, free: bool = False):
             return out
         occ = out["occupancy"].float()
         if free:
-            occ = occ * (1.0 - observed.free_maps(actions))
-        out["occupancy"] = torch.maximum(occ, seen)
+            occ = occ * (1.0 - observed.free_maps(actions).to(occ.device))
+        out["occupancy"] = torch.maximum(occ, seen.to(occ.device))
         return out
 
     return wrapped
@@ -143,6 +148,7 @@ class ObservedObjective:
 
     def __init__(self, grid, cost_cfg: CostConfig | None = None, footprint: Footprint | None = None, frames: int = 3,
                  radius: float = 0.5, moving: bool = False):
+        check_frames(frames)
         self.grid, self.cost_cfg, self.footprint = grid, cost_cfg or CostConfig(), footprint or Footprint()
         self.frames, self.radius, self.moving = int(frames), float(radius), bool(moving)
         self.observed: OwnSweeps | None = None
@@ -156,6 +162,8 @@ class ObservedObjective:
         self.cost = OccupancyCost(self.grid, env.unwrapped.lidar_to_ego, self.cost_cfg, self.footprint)
 
     def observe(self, env) -> None:
+        if self.observed is None:
+            raise RuntimeError("ObservedObjective: start_episode(env, info) first (it reads the episode's history sweeps)")
         self.observed.add_env_frame(env)
 
     def __call__(self, obs, env):

@@ -379,5 +379,12 @@ def test_planning_merge_names_rows_and_refuses_other_episodes(tmp_path):
         merge([f"cem_truth={a}:cem_truth", f"moving={c}:cem_risk_obs"])
     with pytest.raises(ValueError, match="has no policy"):
         merge([f"x={b}:cem_truth"])
+    d = tmp_path / "d.json"  # the same seeds and towns list, but episode 1 drove in another town
+    d.write_text(json.dumps(run({"cem_risk_obs": [row(0, 50.0), {**row(1, 51.0), "town": 9}]})))
+    with pytest.raises(ValueError, match="other episodes"):
+        merge([f"cem_truth={a}:cem_truth", f"moving={d}:cem_risk_obs"])
+    old = tmp_path / "old.json"  # a file from before the per-episode town: merged on its seeds
+    old.write_text(json.dumps(run({"cem_truth": [{k: v for k, v in row(s, 60.0).items() if k != "town"} for s in (0, 1)]})))
+    assert list(merge([f"cem_truth={old}:cem_truth", f"moving={b}:cem_risk_obs"])["results"]) == ["cem_truth", "moving"]
     with pytest.raises(ValueError, match="NAME=RESULTS.json:POLICY"):
         merge([f"{b}"])

@@ -32,10 +32,11 @@ def test_poles_stand_still_cars_that_moved_do_not():
     obs = OwnSweeps(GRID, LIDAR, frames=3, radius=0.5)
     for k, pose in enumerate(drive(3)):
         car = [[10.0 + 2.0 * k, 6.0], [11.0 + 2.0 * k, 6.0]]  # 4 m/s: moves 2 m a frame
-        jitter = np.random.default_rng(k).normal(0, 0.05, (11, 2))  # returns land on a surface at random spots
-        obs.add(*sweep(np.r_[pole, wall] + jitter, pose), pose, 0.5 * k)
-        obs.add(*sweep(car, pose), pose, 0.5 * k)  # same time again: ignored (the env's frame seen twice)
-    got = obs.static_points()
+        jitter = np.random.default_rng(k).normal(0, 0.05, (13, 2))  # returns land on a surface at random spots
+        obs.add(*sweep(np.r_[pole, wall, car] + jitter, pose), pose, 0.5 * k)
+        obs.add(*sweep(np.r_[pole, wall], pose), pose, 0.5 * k)  # same time again: ignored (the env's frame twice)
+    assert [len(w) for w, _ in obs.sweeps] == [13, 13, 13]  # the second add of each time changed nothing
+    got = obs.still_points()
     assert len(obs.sweeps) == 3 and got.shape == (11, 2)
     assert np.abs(got[:, 0] - 15.0).max() > 4.0  # the pole is in
     assert not (np.abs(got[:, 1] - 6.0) < 1.0).any()  # the car is not
@@ -48,7 +49,7 @@ def test_standing_still_matches_a_loop_reference():
         obs.add(*sweep(rng.uniform(0, 1, (40, 2)) * [8, 4] + [10, 0], pose), pose, 0.5 * k)
     ref = [p for p in obs.sweeps[-1][0]
            if all(min(np.hypot(*(p - q)) for q in older) <= 0.7 for older, _ in obs.sweeps[:-1])]
-    got = obs.static_points()
+    got = obs.still_points()
     assert 0 < len(got) < len(obs.sweeps[-1][0])  # the draw is a real test: some kept, some not
     np.testing.assert_allclose(got, np.array(ref))
 
@@ -57,9 +58,9 @@ def test_one_sweep_and_the_height_band():
     obs = OwnSweeps(GRID, LIDAR, frames=2)
     pose = np.eye(4)
     obs.add(*sweep([[8.0, 0.0]], pose), pose, 0.0)
-    assert len(obs.static_points()) == 0  # nothing seen standing still yet
+    assert len(obs.still_points()) == 0  # nothing seen standing still yet
     obs.add(*sweep([[8.0, 0.0]], pose, z_ego=0.1), pose, 0.5)  # the same spot on the ground: not an obstacle
-    assert len(obs.sweeps[-1][0]) == 0 and len(obs.static_points()) == 0
+    assert len(obs.sweeps[-1][0]) == 0 and len(obs.still_points()) == 0
 
 
 def test_maps_bin_each_point_in_each_steps_lidar_frame():
@@ -144,21 +145,39 @@ def test_moving_returns_are_carried_on_at_their_velocity():
     car_then = pts[np.abs(pts[:, 1] - 5.0) < 0.5]
     assert len(car_then) == 9 and abs(car_then[:, 0].mean() - (moving[:, 0].mean() + 6.0)) < 0.3
     assert (np.abs(pts[:, 0] - 30.0) < 0.5).sum() == 3 and (np.abs(pts[:, 1] + 6.0) < 0.5).sum() >= 55
-    still = torch.zeros(1, 2, 3)
-    m = obs.maps(still)[0]
-    for t in range(2):  # each step's map holds the points of its time (the ego stands: one frame for all)
-        ref = torch.zeros(64, 64)
-        for x, y in obs.points_at(0.5 * (t + 1)):
-            lx, ly = (np.linalg.inv(obs.pose @ LIDAR) @ [x, y, 1.0, 1.0])[:2]
-            i, j = int(np.floor((lx + 25.6) / 0.8)), int(np.floor((ly + 25.6) / 0.8))
-            if 0 <= i < 64 and 0 <= j < 64:
-                ref[i, j] = 1.0
-        assert torch.equal(m[t], ref)
-    assert not torch.equal(m[0], m[1])
-    static_only = OwnSweeps(GRID, LIDAR, frames=2)
-    static_only.sweeps, static_only.pose = obs.sweeps, obs.pose
-    car_left = np.abs(static_only.points_at(1.0)[:, 1] - 5.0) < 0.5
+    standing = torch.zeros(1, 2, 3)
+    m = obs.maps(standing)[0]
+    for t in range(2):  # the car's cells at each step: where the car truly is then (6 m/s), seen from the ego
+        x0 = 13.0 + 6.0 * 0.5 * (t + 1)
+        truth = np.c_[x0 + np.linspace(0, 4, 9), np.full(9, 5.0)]
+        local = (np.linalg.inv(obs.pose @ LIDAR) @ np.c_[truth, np.ones(9), np.ones(9)].T)[:2].T
+        cells = {tuple(c) for c in np.floor((local + 25.6) / 0.8).astype(int)}
+        on_row = {(i, j) for i, j in map(tuple, torch.nonzero(m[t]).tolist())
+                  if abs(j - next(iter(cells))[1]) <= 1}  # the car's band of columns
+        assert len(cells & on_row) >= len(cells) - 2  # jitter may move a return into the next cell
+        assert not any(i < min(c[0] for c in cells) - 1 for i, _ in on_row)  # nothing left behind where it was
+    still_only = OwnSweeps(GRID, LIDAR, frames=2)
+    still_only.sweeps, still_only.pose = obs.sweeps, obs.pose
+    car_left = np.abs(still_only.points_at(1.0)[:, 1] - 5.0) < 0.5
     assert car_left.sum() <= 3  # without `moving` only the part of the car's side seen twice stays, where it was
+
+
+def test_moving_keeps_what_it_cannot_match_and_the_still_things_beside_a_car():
+    """With `moving`, a surface first seen one sweep ago stays on the map (it is neither fresh nor still over 3
+    sweeps), and a pole 0.8 m beside a passing car is not carried along with it."""
+    obs = OwnSweeps(GRID, LIDAR, frames=3, moving=True)
+    pole = np.array([[14.0, 4.2], [14.1, 4.2], [14.0, 4.3]])
+    for k, pose in enumerate(drive(3, dx=0.0)):  # the ego stands; a car's side passes the pole at 6 m/s
+        car = np.c_[8.0 + 3.0 * k + np.linspace(0, 4, 9), np.full(9, 5.0)]
+        seen = np.r_[pole, car] + np.random.default_rng(k).normal(0, 0.02, (12, 2))
+        if k >= 1:
+            seen = np.r_[seen, [[-12.0, 0.0], [-12.2, 0.1], [-12.1, -0.2]]]  # a wall seen from sweep 1 on
+        obs.add(*sweep(seen, pose), pose, 0.5 * k)
+    pts = obs.points_at(1.0)
+    assert (np.linalg.norm(pts - [14.0, 4.2], axis=1) < 0.3).sum() == 3  # the pole stays
+    assert (np.abs(pts[:, 0] + 12.0) < 0.5).sum() == 3  # the wall seen twice (not still over 3 sweeps) stays
+    moving, vel = obs.moving_tracks()
+    assert len(moving) == 9 and np.allclose(vel, [6.0, 0.0], atol=0.3)
 
 
 def test_seen_free_cells_lie_before_the_returns_and_follow_the_plan():
@@ -203,19 +222,20 @@ def test_clusters_join_chains_and_split_gaps():
 
 
 def test_bad_input():
-    with pytest.raises(ValueError, match="frames must be >= 2"):
-        OwnSweeps(GRID, LIDAR, frames=1)
+    for frames in (1, 2.5, True):
+        with pytest.raises(ValueError, match="frames must be an integer >= 2"):
+            OwnSweeps(GRID, LIDAR, frames=frames)
     with pytest.raises(ValueError, match="radius"):
         OwnSweeps(GRID, LIDAR, radius=0.0)
     with pytest.raises(ValueError, match="lidar_to_ego"):
         OwnSweeps(GRID, np.eye(3))
     obs = OwnSweeps(GRID, LIDAR)
-    for call in (obs.maps, obs.hits):
+    for call in (obs.maps, obs.hits, obs.free_maps):
         with pytest.raises(RuntimeError, match="no sweep"):
             call(torch.zeros(1, 2, 3))
     with pytest.raises(ValueError, match=r"points \[N, 3\]"):
         obs.add(np.zeros((5, 2)), np.ones(5, bool), np.eye(4), 0.0)
     obs.add(np.zeros((1, 3)), np.ones(1, bool), np.eye(4), 0.0)
-    for call in (obs.maps, obs.hits):
+    for call in (obs.maps, obs.hits, obs.free_maps):
         with pytest.raises(ValueError, match=r"\[K, T, 3\]"):
             call(torch.zeros(2, 3))

@@ -98,8 +98,12 @@ def test_observed_sweeps_are_the_clips_then_the_envs_own(small):
     obs, info = env.reset(seed=1)
     alone.start_episode(env, info)
     env.step(np.array([3.0, 0.0, 0.0]))
-    costs, _ = alone(None, env)(torch.zeros(2, 3, 3))  # plans on them: standing still costs the same twice
-    assert costs[0] == costs[1]
+    standing = torch.zeros(1, 2, 3)
+    assert alone.observed.maps(standing).sum() > 5  # the town's buildings stood still in its sweeps
+    _, terms = alone(None, env)(standing)  # the objective plans on those maps
+    assert terms["collision"].item() == 0.0  # standing where it stands, the ego's box holds none of them
+    with pytest.raises(RuntimeError, match="start_episode"):
+        ObservedObjective(model.config.grid).observe(env)
     assert all(np.array_equal(a[0], b[0]) and a[1] == b[1] for a, b in zip(alone.observed.sweeps, imag.observed.sweeps))
 
 
