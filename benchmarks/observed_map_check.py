@@ -4,7 +4,7 @@ On the clips and branches of `calibrate_occupancy.py`'s test set (3 branches a c
 cells within 12 m, per horizon: precision / recall / F1 against the true map (policies/truth.py) of
 
 - the calibrated imagined map at the fit clips' best threshold (what `cem_risk` plans on);
-- the standing-still returns of the ego's own sweeps (`policies/observed.py`), carried into each branch's
+- the standing-still returns of the ego's own sweeps (`envs/observed.py`), carried into each branch's
   frames: with the clip's 2 history sweeps (what the first plan of an episode has) and with 3 (what every
   later plan has; the third sweep here is rendered from the first history frame's pose 0.5 s before it,
   since a clip starts at its first frame);
@@ -38,7 +38,7 @@ def observed_maps(world, clip, acts, grid, frames: int, radius: float, moving: b
     """`[B, T, H, W]` standing-still returns of the clip's history sweeps (and, with `frames` = H + 1, one more
     rendered from the first history pose 0.5 s earlier) in the frames of `acts [B, T, 3]`."""
     from vidar_world.geometry import KEYFRAME_DT
-    from vidar_world.policies.observed import OwnSweeps
+    from vidar_world.envs.observed import OwnSweeps
 
     obs = OwnSweeps(grid, world.lidar_to_ego, frames=frames, radius=radius, moving=moving)
     H, t_first = clip.num_history, clip.now - KEYFRAME_DT * (clip.num_history - 1)

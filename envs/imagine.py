@@ -12,7 +12,7 @@ the occupancy head and the argmax ray read-out along the rig's rays, and
 returns the imagined cloud in the new frame's LiDAR coordinates.
 
 With `observed_collisions=True` the predicted collision is also raised where a return that stood
-still over the history's sweeps (`vidar_world.policies.observed`) lies inside the ego box along
+still over the history's sweeps (`envs/observed.py`) lies inside the ego box along
 the step: the ego's own LiDAR showed something there, and the model's 1.6 m grid may have lost it.
 """
 from __future__ import annotations
@@ -29,6 +29,7 @@ from vidar_world.geometry import EGO_MOTION_HIGH, KEYFRAME_DT, ForecastGrid, app
 from .readout import model_readout, occupancy_offset
 from .core import (DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingEnv, Frame, as_world_config,
                    default_world_config)
+from .observed import OwnSweeps
 from .rewards import EgoFootprint, StepContext, footprint_indices, footprint_occupancy
 
 _PRETRAINED = None
@@ -253,10 +254,10 @@ class ImagineSimulator:
         logits = logits - occupancy_offset(self.model)  # as branch_rollout: 0 = as likely as no return
         prob = footprint_occupancy(logits, self.footprint).cpu().numpy().astype(np.float64)
         if self.observed_collisions:  # a standing-still return inside the ego box: certain (1.0)
-            box, done = box_of(self.ego_box), np.broadcast_to(np.asarray(steps), (b,)) - 1  # steps before this one
+            done = np.broadcast_to(np.asarray(steps), (b,)) - 1  # steps before this one
             for k, r in enumerate(rows):
                 seen, pose = self.observed[r]
-                hit = seen.hits(np.asarray(motions[k], np.float64).reshape(1, 1, 3), footprint=box, start_pose=pose,
+                hit = seen.hits(np.asarray(motions[k], np.float64).reshape(1, 1, 3), footprint=self.ego_box, start_pose=pose,
                                 start_ahead=KEYFRAME_DT * float(done[k]))
                 self.observed[r] = (seen, apply_action(pose, np.asarray(motions[k], np.float64)))
                 prob[k] = 1.0 if bool(hit[0, 0]) else prob[k]
@@ -264,19 +265,9 @@ class ImagineSimulator:
                      prob > self.collision_threshold, prob, logits)
 
 
-def observed_of(clip: Clip, grid: ForecastGrid):
+def observed_of(clip: Clip, grid: ForecastGrid) -> OwnSweeps:
     """`OwnSweeps` of a clip's history sweeps (up to its last 3; a 1-frame history sees nothing standing still)."""
-    from vidar_world.policies.observed import OwnSweeps  # the planners' module; imported only when asked for
-
     return OwnSweeps.of_clip(clip, grid)
-
-
-def box_of(footprint: EgoFootprint):
-    """The planners' `Footprint` (length, width, centre ahead of the rear axle) of the env's ego box."""
-    from vidar_world.policies.costs import Footprint
-
-    return Footprint(length=footprint.x_max - footprint.x_min, width=2 * footprint.half_width,
-                     center_x=(footprint.x_max + footprint.x_min) / 2)
 
 
 def resolve_collision_threshold(model, collision_threshold: float | None, observed_collisions: bool = False) -> float:

@@ -15,7 +15,7 @@ exceeds 0.5 (or `--threshold`), under four rules:
   (`envs.rewards.box_occupancy`) instead of over every cell the box touches: a diagnostic of
   whether the footprint's 1.6 m cells, not the model, make the flag's errors (read in the sweep);
 - "... or returns": a branch also collides on a return that stood still over the episode's two
-  history sweeps (policies/observed.py: what the ego's own LiDAR shows): for the env flag where
+  history sweeps (envs/observed.py: what the ego's own LiDAR shows): for the env flag where
   such a return lies inside the ego box along the branch (the points themselves), for calibrated
   (max) where the swept footprint's cells hold one (the map the `*_risk_obs` planners plan on).
 A second table sweeps the threshold (precision / recall of each rule at 0.1 ... 0.95), and the
@@ -65,8 +65,7 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     from vidar_world.policies.calibration import column_scores
     from vidar_world.policies.costs import OccupancyCost
     from vidar_world.policies.imagination import CameraHistory, _env_now
-    from vidar_world.envs.imagine import box_of, observed_of
-    from vidar_world.envs.rewards import EgoFootprint
+    from vidar_world.envs.imagine import observed_of
     from vidar_world.policies.truth import synthtown_rollout
 
     grid = model.config.grid
@@ -87,7 +86,7 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     rules["box read"] = box.view(acts.shape[:2]).max(1).values.numpy()
     seen = observed_of(clip, grid)  # what ViDAR-Imagine-v0(observed_collisions=True) holds at this reset
     seen_maps = seen.maps(acts)  # [K, T, H, W]
-    hit = seen.hits(acts, footprint=box_of(EgoFootprint())).any(1).numpy().astype(np.float64)  # 0 or 1 a branch
+    hit = seen.hits(acts).any(1).numpy().astype(np.float64)  # the env's ego box: 0 or 1 a branch
     rules[OBSERVED_FLAG] = np.maximum(rules["env flag"], hit)
     rules["calibrated (max) or returns"] = OccupancyCost(grid, L, cal.cost_config()).crash_probability(
         torch.maximum(p, seen_maps), acts).numpy()

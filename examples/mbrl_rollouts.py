@@ -11,7 +11,7 @@ scenes) with ego-motion actions:
   probability (policies/calibration.py: occluded cells read as likely as they were on
   validation, not free) with the risk-aware cost (footprint union, CVaR of the crash);
 - `cem_risk_obs` / `mppi_risk_obs`: the risk planners on the union of that map with the
-  returns of the ego's own last true sweeps that stood still (policies/observed.py);
+  returns of the ego's own last true sweeps that stood still (envs/observed.py);
   `cem_observed`: CEM on those returns alone, no model (what the imagined map adds);
 - `cem_truth`: the same planner and cost with the true simulator as its model
   (SynthTown's obstacle boxes and collision check): the upper bound;
@@ -92,7 +92,7 @@ def parse_args(argv=None):
                    help="*_risk_obs and cem_observed: metres within which an older sweep must have a return")
     p.add_argument("--observed-moving", action="store_true",
                    help="*_risk_obs / cem_observed: also the objects that moved between the last two sweeps, carried on "
-                        "at their velocity (policies/observed.py)")
+                        "at their velocity (envs/observed.py)")
     p.add_argument("--observed-free", action="store_true",
                    help="*_risk_obs: the imagined map counts only in cells the newest true sweep did not see empty")
     p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "2")))

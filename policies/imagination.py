@@ -22,7 +22,7 @@ import torch
 from vidar_world.geometry import ego_motion
 
 from .costs import CostConfig, Footprint, OccupancyCost
-from .observed import OwnSweeps, check_frames
+from vidar_world.envs.observed import OwnSweeps, check_frames
 from .rollouts import imagination_rollout, make_objective
 from .truth import synthtown_rollout
 

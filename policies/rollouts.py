@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from vidar_world.geometry import ForecastGrid, KEYFRAME_DT, apply_action, se2_matrix
+from vidar_world.geometry import ForecastGrid, KEYFRAME_DT, apply_action, chain_poses, se2_matrix, substep_poses
 
 from .costs import CostConfig, Footprint, OccupancyCost, occupancy_from_logits, occupancy_from_points
 
@@ -54,26 +54,6 @@ def make_objective(rollout: RolloutFn, cost: OccupancyCost) -> Objective:
         return cost(actions, occ, out.get("collision"))
 
     return objective
-
-
-def substep_poses(pose_prev: np.ndarray, action, substeps: int) -> list[np.ndarray]:
-    """Poses at fractions `1/substeps, ..., 1` of one action (a constant-twist arc's chord
-    approximation: the action scaled), for collision checks between keyframes."""
-    a = np.asarray(action, dtype=np.float64)
-    return [apply_action(pose_prev, a * (s / substeps)) for s in range(1, substeps + 1)]
-
-
-def chain_poses(pose: np.ndarray, actions: np.ndarray) -> np.ndarray:
-    """World-from-ego `pose [4, 4]` and `actions [K, T, 3]` -> poses after each step `[K, T, 4, 4]`."""
-    actions = np.asarray(actions, dtype=np.float64)
-    K, T, _ = actions.shape
-    out = np.empty((K, T, 4, 4))
-    for k in range(K):
-        p = np.asarray(pose, dtype=np.float64)
-        for t in range(T):
-            p = apply_action(p, actions[k, t])
-            out[k, t] = p
-    return out
 
 
 def planning_fan(elevations_deg=(0.0, -3.0, -6.0), azimuths: int = 256) -> np.ndarray:

@@ -5,7 +5,7 @@ import torch
 
 from vidar_world.geometry import ForecastGrid, apply_action, se2_matrix
 from vidar_world.policies import Box, BoxWorld, CEMPlanner, CostConfig, OccupancyCost, PlannerConfig, make_objective
-from vidar_world.policies.observed import OwnSweeps
+from vidar_world.envs.observed import OwnSweeps, clusters
 from vidar_world.policies.imagination import _with_observed
 
 GRID = ForecastGrid(bev_size=64, z_bins=4, xy_range=25.6)
@@ -217,7 +217,7 @@ def test_the_imagined_map_counts_only_where_the_sweep_saw_no_empty_cell():
 
 def test_clusters_join_chains_and_split_gaps():
     xy = np.array([[0, 0], [0.8, 0], [1.6, 0], [5, 5], [5.5, 5], [20, 0]], float)
-    got = sorted(tuple(c.tolist()) for c in __import__("vidar_world.policies.observed", fromlist=["clusters"]).clusters(xy))
+    got = sorted(tuple(c.tolist()) for c in clusters(xy))
     assert got == [(0, 1, 2), (3, 4), (5,)]
 
 

@@ -69,6 +69,26 @@ def apply_action(pose: np.ndarray, action) -> np.ndarray:
     return pose @ se2_matrix(dx, dy, dyaw)
 
 
+def substep_poses(pose_prev: np.ndarray, action, substeps: int) -> list[np.ndarray]:
+    """Poses at fractions `1/substeps, ..., 1` of one action (a constant-twist arc's chord
+    approximation: the action scaled), for collision checks between keyframes."""
+    a = np.asarray(action, dtype=np.float64)
+    return [apply_action(pose_prev, a * (s / substeps)) for s in range(1, substeps + 1)]
+
+
+def chain_poses(pose: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """World-from-ego `pose [4, 4]` and `actions [K, T, 3]` -> poses after each step `[K, T, 4, 4]`."""
+    actions = np.asarray(actions, dtype=np.float64)
+    K, T, _ = actions.shape
+    out = np.empty((K, T, 4, 4))
+    for k in range(K):
+        p = np.asarray(pose, dtype=np.float64)
+        for t in range(T):
+            p = apply_action(p, actions[k, t])
+            out[k, t] = p
+    return out
+
+
 def lidar_motion(action, lidar_to_ego: np.ndarray) -> np.ndarray:
     """Transform `[4, 4]` mapping points of frame t's LiDAR into frame t-1's LiDAR.
 

@@ -19,18 +19,18 @@ tested against the ego box itself (`hits`). `free_maps` are the cells the newest
 
 Shapes: a sweep is `points [N, 3]` (own LiDAR frame), `valid [N]`; `maps(actions [K, T, 3])` and
 `free_maps` -> `[K, T, H, W]` float in {0, 1}, each step's LiDAR frame, the cost's convention
-(costs.py); `hits(actions)` -> bool `[K, T]`, on the points themselves (no 1.6 m cells: a pole
-beside the path is not a hit).
+(policies/costs.py); `hits(actions)` -> bool `[K, T]`, on the points themselves (no 1.6 m cells: a
+pole beside the path is not a hit). The env's flag (`ViDAR-Imagine-v0(observed_collisions=True)`) and
+the planners (`vidar_world.policies`) both use it.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
 
-from vidar_world.geometry import KEYFRAME_DT, OBSTACLE_BAND, ForecastGrid
+from vidar_world.geometry import KEYFRAME_DT, OBSTACLE_BAND, ForecastGrid, chain_poses, substep_poses
 
-from .costs import Footprint
-from .rollouts import chain_poses, substep_poses
+from .rewards import EgoFootprint
 
 LINK, MIN_POINTS, MAX_SPEED = 1.0, 3, 15.0  # moving_tracks: cluster linkage (m), smallest cluster, top speed (m/s)
 
@@ -168,14 +168,15 @@ class OwnSweeps:
         out[inside] = self.free[ij[..., 0][inside], ij[..., 1][inside]]
         return torch.from_numpy(out.reshape(K, T, C, C).astype(np.float32))
 
-    def hits(self, actions, footprint: Footprint | None = None, substeps: int = 4, start_pose=None,
+    def hits(self, actions, footprint: EgoFootprint | None = None, substeps: int = 4, start_pose=None,
              start_ahead: float = 0.0) -> torch.Tensor:
-        """`actions [K, T, 3]` -> bool `[K, T]`: a point of `points_at` lies inside the ego box (`footprint`) at one
+        """`actions [K, T, 3]` -> bool `[K, T]`: a point of `points_at` lies inside the ego box (`footprint`, in the
+        plane; default SynthTown's) at one
         of `substeps` poses along step t (the end pose and the fractions before it). The actions start at
         `start_pose` (world-from-ego `[4, 4]`; default the newest sweep's pose), `start_ahead` s after the
         newest sweep (where the moving objects then are)."""
         a = self._check_actions(actions, "hits")
-        f = footprint or Footprint()
+        f = footprint or EgoFootprint()
         K, T, _ = a.shape
         out = np.zeros((K, T), bool)
         start = self.pose if start_pose is None else np.asarray(start_pose, dtype=np.float64)
@@ -187,7 +188,7 @@ class OwnSweeps:
                 prev = ends[k, t - 1] if t else start
                 for s, q in enumerate(substep_poses(prev, a[k, t], substeps)):
                     local = (at[t, s] - q[:2, 3]) @ q[:2, :2]  # world -> ego frame: R^T (p - t)
-                    if ((np.abs(local[:, 0] - f.center_x) <= f.length / 2) & (np.abs(local[:, 1]) <= f.width / 2)).any():
+                    if ((local[:, 0] >= f.x_min) & (local[:, 0] <= f.x_max) & (np.abs(local[:, 1]) <= f.half_width)).any():
                         out[k, t] = True
                         break
         return torch.from_numpy(out)
