@@ -135,6 +135,8 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v7", "planning_safety_v8"), ("v7", "v8")),
     (("planning_safety_v8", "planning_safety_v8_testtowns"), ("default towns", "test towns")),
     (("planning_val_v8_alpha025", "planning_val_v8_alpha03"), ("CVaR 0.25", "CVaR 0.3")),
+    (("planning_observed_v8_testtowns", "planning_observed_v8_default", "planning_observed_v8_val"),
+     ("test towns", "default towns", "validation")),
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
