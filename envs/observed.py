@@ -51,6 +51,8 @@ class OwnSweeps:
         self.lidar_to_ego = np.asarray(lidar_to_ego, dtype=np.float64)
         if self.lidar_to_ego.shape != (4, 4):
             raise ValueError(f"OwnSweeps: lidar_to_ego must be [4, 4], got {self.lidar_to_ego.shape}")
+        if not np.allclose(self.lidar_to_ego[:3, :3], np.eye(3), atol=1e-5):  # the heights below add only its offset
+            raise ValueError("OwnSweeps: the LiDAR axes must be the ego's (lidar_to_ego a translation, as in clip.py)")
         self.obstacle_z = tuple(float(z) for z in obstacle_z)
         self.moving = bool(moving)
         self.sweeps: list[tuple[np.ndarray, float]] = []  # (world xy of obstacle-band returns [n, 2], time)

@@ -8,7 +8,7 @@ turns that state into the planner's objective through the env's branching call
 what the model imagines from the cameras, never the true future.
 
 With `observed_frames`, the objective also keeps the ego's own last true LiDAR sweeps
-(`observed.OwnSweeps`) and plans on the union of the imagined map and the returns that
+(`vidar_world.envs.observed.OwnSweeps`) and plans on the union of the imagined map and the returns that
 stood still over them: the sweeps catch the poles the model's 1.6 m grid loses.
 
 `TruthObjective` is the same interface over the true simulator (`truth.py`):
@@ -19,10 +19,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from vidar_world.envs.observed import OwnSweeps, check_frames
 from vidar_world.geometry import ego_motion
 
 from .costs import CostConfig, Footprint, OccupancyCost
-from vidar_world.envs.observed import OwnSweeps, check_frames
 from .rollouts import imagination_rollout, make_objective
 from .truth import synthtown_rollout
 
@@ -130,8 +130,8 @@ def _with_observed(rollout, observed: OwnSweeps, free: bool = False):
     def wrapped(actions):
         out = dict(rollout(actions))
         seen = observed.maps(actions)
-        if out.get("occupancy") is None:
-            out["occupancy"] = seen
+        if out.get("occupancy") is None:  # a map of points or logits: on their device
+            out["occupancy"] = seen.to(next((v.device for v in out.values() if torch.is_tensor(v)), seen.device))
             return out
         occ = out["occupancy"].float()
         if free:

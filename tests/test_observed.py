@@ -229,6 +229,8 @@ def test_bad_input():
         OwnSweeps(GRID, LIDAR, radius=0.0)
     with pytest.raises(ValueError, match="lidar_to_ego"):
         OwnSweeps(GRID, np.eye(3))
+    with pytest.raises(ValueError, match="LiDAR axes"):
+        OwnSweeps(GRID, se2_matrix(0.5, 0.0, 0.1))
     obs = OwnSweeps(GRID, LIDAR)
     for call in (obs.maps, obs.hits, obs.free_maps):
         with pytest.raises(RuntimeError, match="no sweep"):
