@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from vidar_world.clip import Clip, collate
-from vidar_world.geometry import EGO_MOTION_HIGH, KEYFRAME_DT, ForecastGrid, apply_action
+from vidar_world.geometry import EGO_MOTION_HIGH, KEYFRAME_DT, ForecastGrid, apply_action, se2_matrix
 
 from .readout import model_readout, occupancy_offset
 from .core import (DEFAULT_HORIZON, DEFAULT_NUM_SCENES, DEFAULT_TOWN_SEEDS, DrivingEnv, Frame, as_world_config,
@@ -175,7 +175,7 @@ class ImagineSimulator:
         self.collision_threshold = resolve_collision_threshold(model, collision_threshold, observed_collisions)
         self.observed_collisions = bool(observed_collisions)
         self.ego_box = footprint
-        self.observed: list = [None] * self.num_envs  # per row: (OwnSweeps of its history, its imagined pose)
+        self.observed: list = [None] * self.num_envs  # per row: the OwnSweeps of its history
         self.state = None  # BEVState [B, ...]
 
     def prepare_history(self, clip: Clip) -> Clip:
@@ -225,7 +225,7 @@ class ImagineSimulator:
         self._splice(rows, self._encode([history_only(c) for c in clips]))
         if self.observed_collisions:
             for r, c in zip(rows, clips):
-                self.observed[r] = (observed_of(c, self.grid), np.asarray(c.ego_poses[c.num_history - 1], np.float64))
+                self.observed[r] = OwnSweeps.of_clip(c, self.grid)
         pts, val = zip(*[resample_to_rig(c.history_points[-1], c.history_valid[-1], self.rig) for c in clips])
         b = len(rows)
         return Frame(np.stack(pts), np.stack(val), np.zeros(b, bool), np.zeros(b), None)
@@ -256,18 +256,14 @@ class ImagineSimulator:
         if self.observed_collisions:  # a standing-still return inside the ego box: certain (1.0)
             done = np.broadcast_to(np.asarray(steps), (b,)) - 1  # steps before this one
             for k, r in enumerate(rows):
-                seen, pose = self.observed[r]
-                hit = seen.hits(np.asarray(motions[k], np.float64).reshape(1, 1, 3), footprint=self.ego_box, start_pose=pose,
-                                start_ahead=KEYFRAME_DT * float(done[k]))
-                self.observed[r] = (seen, apply_action(pose, np.asarray(motions[k], np.float64)))
+                motion = np.asarray(motions[k], np.float64)
+                start = np.asarray(poses[k], np.float64) @ np.linalg.inv(se2_matrix(*motion))  # the pose before the step
+                hit = self.observed[r].hits(motion.reshape(1, 1, 3), footprint=self.ego_box, start_pose=start,
+                                            start_ahead=KEYFRAME_DT * float(done[k]))
                 prob[k] = 1.0 if bool(hit[0, 0]) else prob[k]
         return Frame(points.cpu().numpy().astype(np.float32), valid.cpu().numpy().astype(bool),
                      prob > self.collision_threshold, prob, logits)
 
-
-def observed_of(clip: Clip, grid: ForecastGrid) -> OwnSweeps:
-    """`OwnSweeps` of a clip's history sweeps (up to its last 3; a 1-frame history sees nothing standing still)."""
-    return OwnSweeps.of_clip(clip, grid)
 
 
 def resolve_collision_threshold(model, collision_threshold: float | None, observed_collisions: bool = False) -> float:

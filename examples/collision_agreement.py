@@ -65,7 +65,7 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     from vidar_world.policies.calibration import column_scores
     from vidar_world.policies.costs import OccupancyCost
     from vidar_world.policies.imagination import CameraHistory, _env_now
-    from vidar_world.envs.imagine import observed_of
+    from vidar_world.envs.observed import OwnSweeps
     from vidar_world.policies.truth import synthtown_rollout
 
     grid = model.config.grid
@@ -78,18 +78,18 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     out = branch_rollout(model, state, acts, directions=np.array([[1.0, 0.0, 0.0]]))
     p = cal.probability(column_scores(out["logits"], grid, L, cal.cost_config()), grid)
     rules = {}
+    cost = {union: OccupancyCost(grid, L, cal.cost_config(footprint_union=union)) for union in (False, True)}
     for name, union in (("calibrated (max)", False), ("calibrated (union)", True)):
-        rules[name] = OccupancyCost(grid, L, cal.cost_config(footprint_union=union)).crash_probability(p, acts).numpy()
+        rules[name] = cost[union].crash_probability(p, acts).numpy()
     rules["env flag"] = out["collision_prob"].max(1).values.numpy()  # > threshold at some step <=> the env's flag
     logits = out["logits"].flatten(0, 1)  # [K * T, Z, H, W]
     box = box_occupancy(logits, torch.as_tensor(box_points(L)), grid)
     rules["box read"] = box.view(acts.shape[:2]).max(1).values.numpy()
-    seen = observed_of(clip, grid)  # what ViDAR-Imagine-v0(observed_collisions=True) holds at this reset
+    seen = OwnSweeps.of_clip(clip, grid)  # what ViDAR-Imagine-v0(observed_collisions=True) holds at this reset
     seen_maps = seen.maps(acts)  # [K, T, H, W]
     hit = seen.hits(acts).any(1).numpy().astype(np.float64)  # the env's ego box: 0 or 1 a branch
     rules[OBSERVED_FLAG] = np.maximum(rules["env flag"], hit)
-    rules["calibrated (max) or returns"] = OccupancyCost(grid, L, cal.cost_config()).crash_probability(
-        torch.maximum(p, seen_maps), acts).numpy()
+    rules["calibrated (max) or returns"] = cost[False].crash_probability(torch.maximum(p, seen_maps), acts).numpy()
     pose, t = _env_now(env)
     truth = synthtown_rollout(env.unwrapped.world, pose, t, grid, L)(acts)["collision"].any(1).numpy()
     return {"rules": rules, "true": truth}

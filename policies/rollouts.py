@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from vidar_world.geometry import ForecastGrid, KEYFRAME_DT, apply_action, chain_poses, se2_matrix, substep_poses
+from vidar_world.geometry import ForecastGrid, KEYFRAME_DT, chain_poses, se2_matrix, substep_poses
 
 from .costs import CostConfig, Footprint, OccupancyCost, occupancy_from_logits, occupancy_from_points
 
