@@ -12,8 +12,9 @@ refuse_stale = @[ ! -f $(1)/last.pt ] || [ $(1)/last.pt -nt $(2) ] || \
 
 # Each export sets the env's collision threshold chosen for that checkpoint on 48 validation starts (the highest
 # min(precision, recall): examples/collision_agreement.py --checkpoint <asset> --episodes 48 --seed 1000); v8's
-# also the threshold of the flag with observed_collisions=True ("env flag or returns"), chosen on 144 validation
-# starts (those 48 and 96 of towns 1000004-1000011, pooled with --pool; docs/planners.md).
+# also the thresholds of the flags with the ego's sweeps, observed_collisions="still" ("env flag or returns") and
+# observed_collisions=True ("env flag or returns, moving"), chosen on 144 validation starts (those 48 and 96 of
+# towns 1000004-1000011, pooled with --pool; docs/envs.md).
 
 # The occupancy calibration shipped beside a checkpoint: $(call calibrate,<asset name>,<report folder>)
 calibrate = OMP_NUM_THREADS=1 $(BIN)/python examples/calibrate_occupancy.py --checkpoint vidar_world/assets/$(1).pt \
@@ -78,7 +79,7 @@ checkpoint: $(STAMP)
 	$(call refuse_stale,runs/cpu-v8,vidar_world/assets/vidar_v7.pt,runs/cpu-v8)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v8 --out runs/cpu-v8 --resume --threads 1
 	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v8/last.pt vidar_world/assets/vidar_default.pt \
-		--readout collision_threshold=0.25 observed_collision_threshold=0.35
+		--readout collision_threshold=0.25 observed_collision_threshold=0.35 observed_moving_collision_threshold=0.7
 	$(call calibrate,vidar_default,out/calibration)
 
 # The fast simulator (vidar_world/assets/vidar_fast.pt, v5) from v4: its Future Decoder cut

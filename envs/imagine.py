@@ -11,9 +11,11 @@ trained on futures only). Every `step(action)` runs one decoder step (0.5 s),
 the occupancy head and the argmax ray read-out along the rig's rays, and
 returns the imagined cloud in the new frame's LiDAR coordinates.
 
-With `observed_collisions=True` the predicted collision is also raised where a return that stood
-still over the history's sweeps (`envs/observed.py`) lies inside the ego box along
-the step: the ego's own LiDAR showed something there, and the model's 1.6 m grid may have lost it.
+With `observed_collisions=True` (or "moving") the predicted collision is also raised where the ego box
+along the step holds a return of the history's sweeps (`envs/observed.py`) that stood still, or one of an
+object that moved between the last two sweeps, carried on at its velocity: the ego's own LiDAR showed
+something there, which the model's 1.6 m grid may have lost (a pole) or never moves (a car; the model
+keeps cars where they stood). `observed_collisions="still"` uses the standing-still returns alone.
 """
 from __future__ import annotations
 
@@ -156,7 +158,7 @@ class ImagineSimulator:
     imagined = True
 
     def __init__(self, model, rig, num_envs: int, lidar_to_ego: np.ndarray, collision_threshold: float | None = None,
-                 footprint: EgoFootprint = EgoFootprint(), observed_collisions: bool = False):
+                 footprint: EgoFootprint = EgoFootprint(), observed_collisions: bool | str = False):
         self.model = model
         self.cfg = model_config(model)
         self.grid: ForecastGrid = self.cfg.grid
@@ -172,8 +174,8 @@ class ImagineSimulator:
         # the same rays every step: precomputed trilinear weights (envs.readout), same rule as model.read_out
         self.readout = model_readout(model, rig.directions())
         self.footprint = torch.as_tensor(footprint_indices(self.grid, self.lidar_to_ego, footprint), device=self.device)
-        self.collision_threshold = resolve_collision_threshold(model, collision_threshold, observed_collisions)
-        self.observed_collisions = bool(observed_collisions)
+        self.observed_collisions = observed_mode(observed_collisions)  # None, "still" or "moving"
+        self.collision_threshold = resolve_collision_threshold(model, collision_threshold, self.observed_collisions)
         self.ego_box = footprint
         self.observed: list = [None] * self.num_envs  # per row: the OwnSweeps of its history
         self.state = None  # BEVState [B, ...]
@@ -225,7 +227,7 @@ class ImagineSimulator:
         self._splice(rows, self._encode([history_only(c) for c in clips]))
         if self.observed_collisions:
             for r, c in zip(rows, clips):
-                self.observed[r] = OwnSweeps.of_clip(c, self.grid)
+                self.observed[r] = OwnSweeps.of_clip(c, self.grid, moving=self.observed_collisions == "moving")
         pts, val = zip(*[resample_to_rig(c.history_points[-1], c.history_valid[-1], self.rig) for c in clips])
         b = len(rows)
         return Frame(np.stack(pts), np.stack(val), np.zeros(b, bool), np.zeros(b), None)
@@ -253,7 +255,7 @@ class ImagineSimulator:
         points, _, valid = self.readout(logits, steps)
         logits = logits - occupancy_offset(self.model)  # as branch_rollout: 0 = as likely as no return
         prob = footprint_occupancy(logits, self.footprint).cpu().numpy().astype(np.float64)
-        if self.observed_collisions:  # a standing-still return inside the ego box: certain (1.0)
+        if self.observed_collisions:  # a return of the sweeps inside the ego box: certain (1.0)
             done = np.broadcast_to(np.asarray(steps), (b,)) - 1  # steps before this one
             for k, r in enumerate(rows):
                 motion = np.asarray(motions[k], np.float64)
@@ -266,21 +268,38 @@ class ImagineSimulator:
 
 
 
-def resolve_collision_threshold(model, collision_threshold: float | None, observed_collisions: bool = False) -> float:
-    """The predicted-collision threshold: the caller's, else the one tuned for the checkpoint
-    (`ModelConfig.collision_threshold`, 0.5 for checkpoints that have none; with `observed_collisions`, its
-    `observed_collision_threshold` where it has one)."""
+OBSERVED_MODES = {False: None, None: None, True: "moving", "still": "still", "moving": "moving"}
+
+
+def observed_mode(observed_collisions) -> str | None:
+    """`observed_collisions` (False / True / "still" / "moving") -> None, "still" or "moving" (True: "moving")."""
+    try:
+        return OBSERVED_MODES[observed_collisions]
+    except (KeyError, TypeError):
+        raise ValueError(f"observed_collisions must be False, True, 'still' or 'moving', got {observed_collisions!r}") from None
+
+
+def resolve_collision_threshold(model, collision_threshold: float | None, observed_collisions: bool | str = False) -> float:
+    """The predicted-collision threshold: the caller's, else the one tuned for the checkpoint and the flag
+    (`ModelConfig.collision_threshold`, 0.5 for checkpoints that have none; with `observed_collisions`
+    "still", its `observed_collision_threshold`, with "moving" (or True) its `observed_moving_collision_threshold`,
+    falling back to the still one, where it has them)."""
+    mode = observed_mode(observed_collisions)
     if collision_threshold is None:
         cfg = model_config(model)
-        if observed_collisions and getattr(cfg, "observed_collision_threshold", None) is not None:
-            return float(cfg.observed_collision_threshold)
+        keys = {None: (), "still": ("observed_collision_threshold",),
+                "moving": ("observed_moving_collision_threshold", "observed_collision_threshold")}[mode]
+        for key in keys:
+            if getattr(cfg, key, None) is not None:
+                return float(getattr(cfg, key))
         return float(cfg.collision_threshold)
     if not 0.0 < collision_threshold < 1.0:
         raise ValueError(f"collision_threshold must lie in (0, 1), got {collision_threshold}")
     return float(collision_threshold)
 
 
-def build_imagine(model, world_config, num_envs: int, collision_threshold: float | None, observed_collisions: bool = False):
+def build_imagine(model, world_config, num_envs: int, collision_threshold: float | None,
+                  observed_collisions: bool | str = False):
     """-> (ImagineSimulator, world config). The world config's cameras follow the model's image size
     when no config is given; its LiDAR rig is the env's rig."""
     from vidar_world.world.sensors import LidarRig
@@ -314,16 +333,18 @@ class ImagineEnv(SharesModelInSpec, DrivingEnv, gym.Env):
     flat: 1-D "points" [N*3] and "range_image" [beams*azimuths] (for stable-baselines3).
     collision_threshold: predicted collision when max sigmoid(logit) in the footprint exceeds it (default:
         the checkpoint's, tuned on validation starts: `ModelConfig.collision_threshold`).
-    observed_collisions: also predict a collision where a return that stood still over the history's sweeps
-        lies inside the ego box (module docstring); the default threshold is then the checkpoint's
-        `observed_collision_threshold` (tuned the same way) where it has one.
+    observed_collisions: True / "moving": also predict a collision where a return of the history's sweeps that
+        stood still, or one of an object that moved (carried on at its velocity), lies inside the ego box;
+        "still": the standing-still returns alone (module docstring). The default threshold is then the
+        checkpoint's `observed_moving_collision_threshold` / `observed_collision_threshold` (tuned the same way)
+        where it has one.
     render_mode: "rgb_array" | "rerun" | None; rerun: `RerunLogger.open` keywords.
     """
 
     def __init__(self, model=None, world_config=None, *, town_seeds=DEFAULT_TOWN_SEEDS,
                  num_scenes: int = DEFAULT_NUM_SCENES, horizon: int = DEFAULT_HORIZON, action_mode: str = "normalized",
                  reward_fn=None, termination_fn=None, bev: bool = False, flat: bool = False, collision_threshold: float | None = None,
-                 observed_collisions: bool = False, render_mode: str | None = None, rerun: dict | None = None):
+                 observed_collisions: bool | str = False, render_mode: str | None = None, rerun: dict | None = None):
         sim, world_config = build_imagine(model, world_config, 1, collision_threshold, observed_collisions)
         self.model = sim.model
         self._setup(sim, world_config=world_config, town_seeds=town_seeds, num_scenes=num_scenes,

@@ -171,7 +171,7 @@ def _split(kwargs):
 
 
 def imagine_vector_entry_point(num_envs: int = 1, *, model=None, world_config=None, collision_threshold: float | None = None,
-                               observed_collisions: bool = False, rerun=None, **kwargs) -> DrivingVectorEnv:
+                               observed_collisions: bool | str = False, rerun=None, **kwargs) -> DrivingVectorEnv:
     """`gym.make_vec("ViDAR-Imagine-v0", num_envs=N, **kwargs)`: the `ImagineEnv` keywords, plus `autoreset_mode`."""
     from .imagine import build_imagine
 

@@ -16,8 +16,11 @@ exceeds 0.5 (or `--threshold`), under four rules:
   whether the footprint's 1.6 m cells, not the model, make the flag's errors (read in the sweep);
 - "... or returns": a branch also collides on a return that stood still over the episode's two
   history sweeps (envs/observed.py: what the ego's own LiDAR shows): for the env flag where
-  such a return lies inside the ego box along the branch (the points themselves), for calibrated
-  (max) where the swept footprint's cells hold one (the map the `*_risk_obs` planners plan on).
+  such a return lies inside the ego box along the branch (the points themselves:
+  `ViDAR-Imagine-v0(observed_collisions="still")`), for calibrated (max) where the swept footprint's
+  cells hold one (the map the `*_risk_obs` planners plan on);
+- "env flag or returns, moving": also on the returns of the objects that moved between the two sweeps,
+  carried on at their velocity (`observed_collisions=True`, the env's flag with the sweeps).
 A second table sweeps the threshold (precision / recall of each rule at 0.1 ... 0.95), and the
 last line names the env flag's threshold with the highest min(precision, recall) on these starts.
 Choose it on validation starts (`--seed 1000 --episodes 48`: other clips of the envs' default towns, the
@@ -48,8 +51,9 @@ SPEEDS = (2.5, 5.0, 7.5)  # m per 0.5 s
 SWEEP = tuple(round(0.05 * i, 2) for i in range(2, 20))  # 0.1 ... 0.95
 YAWS = (0.0, 0.12, -0.12)  # rad per 0.5 s
 STEPS = 6
-OBSERVED_FLAG = "env flag or returns"  # ViDAR-Imagine-v0(observed_collisions=True)'s flag: its own threshold
-SCORES = ("env flag", "box read", OBSERVED_FLAG)  # scores with a threshold of their own (the rest: probabilities)
+OBSERVED_FLAG = "env flag or returns"  # ViDAR-Imagine-v0(observed_collisions="still")'s flag: its own threshold
+OBSERVED_MOVING = "env flag or returns, moving"  # observed_collisions=True: the objects that moved, carried on, too
+SCORES = ("env flag", "box read", OBSERVED_FLAG, OBSERVED_MOVING)  # scores with a threshold of their own (the rest: probabilities)
 
 
 def fan() -> torch.Tensor:
@@ -85,11 +89,13 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     logits = out["logits"].flatten(0, 1)  # [K * T, Z, H, W]
     box = box_occupancy(logits, torch.as_tensor(box_points(L)), grid)
     rules["box read"] = box.view(acts.shape[:2]).max(1).values.numpy()
-    seen = OwnSweeps.of_clip(clip, grid)  # what ViDAR-Imagine-v0(observed_collisions=True) holds at this reset
+    seen = OwnSweeps.of_clip(clip, grid)  # what ViDAR-Imagine-v0(observed_collisions="still") holds at this reset
     seen_maps = seen.maps(acts)  # [K, T, H, W]
     hit = seen.hits(acts).any(1).numpy().astype(np.float64)  # the env's ego box: 0 or 1 a branch
     rules[OBSERVED_FLAG] = np.maximum(rules["env flag"], hit)
     rules["calibrated (max) or returns"] = cost[False].crash_probability(torch.maximum(p, seen_maps), acts).numpy()
+    moving = OwnSweeps.of_clip(clip, grid, moving=True)  # and with observed_collisions=True
+    rules[OBSERVED_MOVING] = np.maximum(rules["env flag"], moving.hits(acts).any(1).numpy().astype(np.float64))
     pose, t = _env_now(env)
     truth = synthtown_rollout(env.unwrapped.world, pose, t, grid, L)(acts)["collision"].any(1).numpy()
     return {"rules": rules, "true": truth}
@@ -175,7 +181,8 @@ def main(argv=None) -> int:
     model = load_model(args.checkpoint)
     # the calibrated rules are probabilities (0.5); the env flag is a score with the checkpoint's own threshold
     flag_threshold = resolve_collision_threshold(model, args.threshold)
-    observed_threshold = resolve_collision_threshold(model, args.threshold, observed_collisions=True)
+    observed_threshold = resolve_collision_threshold(model, args.threshold, observed_collisions="still")
+    moving_threshold = resolve_collision_threshold(model, args.threshold, observed_collisions="moving")
     prob_threshold = 0.5 if args.threshold is None else args.threshold
     cal = load_calibration(args)
     env = SynthTownEnv(world_config=world_config_for(args.checkpoint, model), action_mode="ego_motion", horizon=STEPS,
@@ -190,6 +197,8 @@ def main(argv=None) -> int:
              f"{'the checkpoint' + chr(39) + 's collision_threshold' if args.threshold is None else '--threshold'}; "
              f"{OBSERVED_FLAG}: > {observed_threshold:g}, "
              f"{'the checkpoint' + chr(39) + 's observed_collision_threshold' if args.threshold is None else '--threshold'}; "
+             f"{OBSERVED_MOVING}: > {moving_threshold:g}, "
+             f"{'its observed_moving_collision_threshold' if args.threshold is None else '--threshold'}; "
              "the box read at its best threshold on these starts, which flatters it).", "",
              "| rule | threshold | precision | recall | predicted | ECE of the crash probability |",
              "|---|---:|---:|---:|---:|---:|"]
@@ -197,7 +206,7 @@ def main(argv=None) -> int:
     for name in per[0]["rules"]:
         prob = probs[name] = np.concatenate([e["rules"][name] for e in per])
         score = name in SCORES  # a score with its own threshold, not a probability
-        rule_th = {"env flag": flag_threshold, OBSERVED_FLAG: observed_threshold}.get(name, prob_threshold)
+        rule_th = {"env flag": flag_threshold, OBSERVED_FLAG: observed_threshold, OBSERVED_MOVING: moving_threshold}.get(name, prob_threshold)
         sweep = sweep_of(prob, true)
         if name == "box read":  # no shipped threshold: its best on these starts (optimistic; the sweep shows all)
             rule_th = balanced_threshold(sweep)
@@ -214,11 +223,13 @@ def main(argv=None) -> int:
     best_box = results["box read"]["threshold"]
     at = lambda name, th: results[name]["sweep"][f"{th:g}"]
     best_seen = balanced_threshold(results[OBSERVED_FLAG]["sweep"])
+    best_moving = balanced_threshold(results[OBSERVED_MOVING]["sweep"])
     lines += ["", "The threshold with the highest min(precision, recall) on these starts: env flag "
               f"{best:g} ({at('env flag', best)['precision']:.2f} / {at('env flag', best)['recall']:.2f}), box read "
               f"{best_box:g} ({at('box read', best_box)['precision']:.2f} / {at('box read', best_box)['recall']:.2f}), "
               f"{OBSERVED_FLAG} {best_seen:g} ({at(OBSERVED_FLAG, best_seen)['precision']:.2f} / "
-              f"{at(OBSERVED_FLAG, best_seen)['recall']:.2f})."]
+              f"{at(OBSERVED_FLAG, best_seen)['recall']:.2f}), {OBSERVED_MOVING} {best_moving:g} "
+              f"({at(OBSERVED_MOVING, best_moving)['precision']:.2f} / {at(OBSERVED_MOVING, best_moving)['recall']:.2f})."]
     lines += ["", f"{time.perf_counter() - t0:.0f} s, {args.threads} torch thread(s). Command: "
               f"`python examples/collision_agreement.py --checkpoint {args.checkpoint} --episodes {args.episodes} --seed {args.seed}"
               f"{' --town-seeds ' + args.town_seeds if args.town_seeds else ''}`."]

@@ -193,7 +193,7 @@ def test_default_checkpoint_is_v7_fine_tuned_with_the_column_bce():
     v7, v8 = ck.load_model(ck.V7_CHECKPOINT), ck.load_model(ck.DEFAULT_CHECKPOINT)
     assert v7.config.occupancy_weight == 0.0 and v8.config.occupancy_weight == 1.0
     assert dataclasses.replace(v8.config, occupancy_weight=0.0, collision_threshold=v7.config.collision_threshold,
-                               observed_collision_threshold=None) == v7.config
+                               observed_collision_threshold=None, observed_moving_collision_threshold=None) == v7.config
     tc = ck.load_checkpoint(ck.DEFAULT_CHECKPOINT)["train_config"]
     assert tc["counterfactual_futures"] == 0.5 and tc["init_from"] == "vidar_world/assets/vidar_v7.pt"
     name = "head.proj.weight"
@@ -220,16 +220,15 @@ def test_make_targets_train_the_recipe_the_shipped_checkpoints_record(checkpoint
     recorded = recorded_train_config(ckpt)
     differ = {k for k, v in to_dict(preset).items() if recorded.get(k) != v}
     assert differ == free, differ
-    threshold = ckpt["model_config"].collision_threshold
-    observed = ckpt["model_config"].observed_collision_threshold
-    assert dataclasses.replace(model_config(preset), collision_threshold=threshold,
-                               observed_collision_threshold=observed) == ckpt["model_config"]
+    mc = ckpt["model_config"]
+    thresholds = {k: getattr(mc, k) for k in ("collision_threshold", "observed_collision_threshold",
+                                              "observed_moving_collision_threshold")}
+    assert dataclasses.replace(model_config(preset), **thresholds) == mc
     makefile = (Path(__file__).resolve().parents[1] / "Makefile").read_text().replace("\\\n", " ")  # join continued lines
     exports = re.findall(r"checkpoints export \S+ vidar_world/assets/" + path.name + r"(.*)", makefile)
-    assert len(exports) == 1 and f"collision_threshold={threshold:g}" in exports[0].split(), exports
-    assert (observed is None) == ("observed_collision_threshold" not in exports[0])
-    if observed is not None:
-        assert f"observed_collision_threshold={observed:g}" in exports[0].split(), exports
+    assert len(exports) == 1, exports
+    given = dict(kv.split("=", 1) for kv in exports[0].split() if "_threshold=" in kv)
+    assert given == {k: f"{v:g}" for k, v in thresholds.items() if v is not None}, (given, thresholds)
 
 
 def test_export_sets_read_out_keys_only(tmp_path, capsys):

@@ -556,7 +556,39 @@ def test_observed_collisions_flag_a_pole_the_history_sweeps_saw(model, monkeypat
         assert all((f["collision_prob"] == 1.0) == e for f, e in zip(flags, expect))
     cfg = model.config
     monkeypatch.setattr(model, "config", dataclasses.replace(cfg, collision_threshold=0.3, observed_collision_threshold=0.4))
-    assert resolve_collision_threshold(model, None) == 0.3 and resolve_collision_threshold(model, None, True) == 0.4
+    assert resolve_collision_threshold(model, None) == 0.3 and resolve_collision_threshold(model, None, "still") == 0.4
+    assert resolve_collision_threshold(model, None, True) == 0.4  # no moving threshold: the still one
+    monkeypatch.setattr(model, "config", dataclasses.replace(model.config, observed_moving_collision_threshold=0.6))
+    assert resolve_collision_threshold(model, None, True) == resolve_collision_threshold(model, None, "moving") == 0.6
+    assert resolve_collision_threshold(model, None, "still") == 0.4
     assert resolve_collision_threshold(model, 0.2, True) == 0.2
-    with pytest.raises(ValueError, match="observed_collision_threshold must lie in"):
-        dataclasses.replace(cfg, observed_collision_threshold=1.5)
+    for key in ("observed_collision_threshold", "observed_moving_collision_threshold"):
+        with pytest.raises(ValueError, match=f"{key} must lie in"):
+            dataclasses.replace(cfg, **{key: 1.5})
+    with pytest.raises(ValueError, match="observed_collisions must be False, True, 'still' or 'moving', got 'sideways'"):
+        make_imagine(model, observed_collisions="sideways")
+
+
+def test_observed_collisions_flag_a_car_the_history_sweeps_saw_coming(model):
+    """With `observed_collisions=True` (= "moving") an object that moved between the two history sweeps is carried
+    on at its velocity: an oncoming car 16 m ahead at 8 m/s reaches the box of a standing ego during the fourth step
+    (its front at 3.55 m: 1.56 s) and raises the flag then, not before; with "still" it never does (it did not stand
+    still). The history sweeps hold the car alone, so nothing else can raise the flag."""
+    env0 = make_imagine(model)
+    _, info = env0.reset(seed=4)
+    world = vidar_world.envs.core.get_world(info["town_seed"], env0.unwrapped.core.world_config)
+    clip = world.clip(info["scene_index"], num_history=2, num_future=0)
+    now = clip.ego_poses[-1]
+    side = [[0.0, y, 1.0] for y in np.linspace(-0.8, 0.8, 5)] + [[0.0, y, 1.5] for y in np.linspace(-0.8, 0.8, 5)]
+    pts, val = clip.history_points.copy(), np.zeros_like(clip.history_valid)
+    for k, x in enumerate((20.0, 16.0)):  # 0.5 s apart: -8 m/s along the ego's x
+        world_pts = now @ np.c_[np.asarray(side) + [x, 0.0, 0.0], np.ones(len(side))].T  # [4, n]
+        local = (np.linalg.inv(clip.ego_poses[k] @ clip.lidar_to_ego) @ world_pts).T[:, :3]
+        pts[k, :len(side)], val[k, :len(side)] = local, True
+    clip = dataclasses.replace(clip, history_points=pts, history_valid=val)
+    for observed, expect in ((True, [False, False, False, True]), ("still", [False] * 4)):
+        env = make_imagine(model, action_mode="ego_motion", collision_threshold=1 - 1e-6, observed_collisions=observed,
+                           horizon=4)
+        env.reset(options={"history": clip})
+        flags = [env.step(np.zeros(3, np.float32))[4] for _ in range(4)]
+        assert [f["predicted_collision"] for f in flags] == expect, observed

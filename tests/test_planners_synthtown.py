@@ -204,7 +204,7 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     assert "towns [3])" in (tmp_path / "agree" / "collision_agreement.md").read_text()  # the starts' towns are named
     res = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["results"]
     assert set(res) == {"calibrated (max)", "calibrated (union)", "env flag", "box read", "env flag or returns",
-                        "calibrated (max) or returns"}
+                        "calibrated (max) or returns", "env flag or returns, moving"}
     # the ego's own standing-still returns can only add predicted collisions
     assert res["env flag or returns"]["predicted"] >= res["env flag"]["predicted"]
     assert res["calibrated (max) or returns"]["predicted"] >= res["calibrated (max)"]["predicted"]
@@ -220,7 +220,8 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
             assert cell["tp"] == int((pred & true).sum()) and cell["predicted"] == int(pred.sum())
         assert r["sweep"][f"{r['threshold']:g}"]["tp"] == r["tp"]  # the main table's threshold is one of the sweep's
     assert res["env flag"]["threshold"] == 0.5 and res["calibrated (max)"]["threshold"] == 0.5  # random-tiny's, the default
-    assert res["env flag or returns"]["threshold"] == 0.5  # random-tiny has no observed_collision_threshold: the flag's
+    # random-tiny has no observed_(moving_)collision_threshold: the flag's
+    assert res["env flag or returns"]["threshold"] == res["env flag or returns, moving"]["threshold"] == 0.5
     best = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["balanced_threshold"]
     score = lambda c: min(c["precision"], c["recall"])
     assert all(score(res["env flag"]["sweep"][f"{best:g}"]) >= score(c) for c in res["env flag"]["sweep"].values())

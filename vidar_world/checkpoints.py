@@ -52,7 +52,8 @@ _REQUIRED = ("format", "version", "step", "model_config", "model")
 POST_V1_MODEL_KEYS = frozenset({"null_logit", "ray_sampling", "ray_voxel", "current_frame_weight", "decoder_residual",
                                 "readout_window", "supervise_all_futures", "readout_null_offset",
                                 "collision_threshold", "occupancy_weight", "occupancy_range", "moving_weight",
-                                "motion_features", "observed_collision_threshold"})
+                                "motion_features", "observed_collision_threshold",
+                                "observed_moving_collision_threshold"})
 
 
 def rng_state() -> dict[str, Any]:
@@ -260,7 +261,7 @@ def _same_file(a: Path, b: Path) -> bool:
 # ModelConfig fields that only choose how the occupancy is read out (no weight depends on them), which an
 # export may set: the read-out of a trained model is tuned on validation clips after training.
 READOUT_KEYS = ("readout_window", "readout_min_logit", "readout_null_offset", "collision_threshold",
-                "observed_collision_threshold")
+                "observed_collision_threshold", "observed_moving_collision_threshold")
 
 
 def export_weights(src, dst, half: bool = True, readout: dict | None = None) -> Path:

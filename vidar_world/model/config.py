@@ -48,8 +48,10 @@ class ModelConfig:
     #   1 s, ...; the last one holds beyond). A choice of the read-out, tuned on validation clips (docs/fidelity.md)
     collision_threshold: float = 0.5  # the envs' predicted collision: footprint probability above this. A choice of
     #   the read-out, tuned per checkpoint on validation starts (examples/collision_agreement.py --seed 1000)
-    observed_collision_threshold: float | None = None  # the same, for envs made with observed_collisions=True (the
+    observed_collision_threshold: float | None = None  # the same, for envs made with observed_collisions="still" (the
     #   flag is also raised by the ego's own standing-still returns, so its best threshold differs; None: as above)
+    observed_moving_collision_threshold: float | None = None  # the same for observed_collisions=True / "moving" (also
+    #   the objects that moved between the history's sweeps, carried on; None: observed_collision_threshold's rule)
     # v2 recipe (defaults reproduce v1; see docs/fidelity.md for the matched comparisons):
     null_logit: bool = False  # a learned "no return inside the volume" logit: rays whose true point lies outside
     #                           the volume are trained towards it, and a ray returns iff its peak beats it
@@ -123,9 +125,10 @@ class ModelConfig:
         th = self.collision_threshold
         if isinstance(th, bool) or not isinstance(th, (int, float)) or not 0.0 < th < 1.0:  # NaN fails too
             raise ValueError(f"ModelConfig.collision_threshold must lie in (0, 1), got {self.collision_threshold}")
-        oth = self.observed_collision_threshold
-        if oth is not None and (isinstance(oth, bool) or not isinstance(oth, (int, float)) or not 0.0 < oth < 1.0):
-            raise ValueError(f"ModelConfig.observed_collision_threshold must lie in (0, 1) or be None, got {oth}")
+        for name in ("observed_collision_threshold", "observed_moving_collision_threshold"):
+            oth = getattr(self, name)
+            if oth is not None and (isinstance(oth, bool) or not isinstance(oth, (int, float)) or not 0.0 < oth < 1.0):
+                raise ValueError(f"ModelConfig.{name} must lie in (0, 1) or be None, got {oth}")
         off = self.readout_null_offset
         try:
             values = [float(v) for v in (off if isinstance(off, (list, tuple)) else (off,))]
