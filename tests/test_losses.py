@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from vidar_world.geometry import ForecastGrid
-from vidar_world.model.losses import dvr_expected_depth, dvr_loss, ray_ce_loss, sample_gt_rays
+from vidar_world.model.losses import cube_ids, dvr_expected_depth, dvr_loss, ray_ce_loss, sample_gt_rays
 from vidar_world.raycast import ray_waypoints, trilinear
 
 GRID = ForecastGrid(bev_size=8, z_bins=4, xy_range=6.4, z_min=-2.0, z_max=2.0)
@@ -107,6 +107,17 @@ def test_voxel_sampling_keeps_one_point_per_cube():
     assert ((kept[:, None] - obj[None]).abs().sum(-1) < 1e-6).any(1).sum() == 5
     uni, m2, _ = sample_gt_rays(pts, torch.ones(1, 205, dtype=torch.bool), GRID, 6, g)
     assert int(m2.sum()) == 6  # uniform draws: mostly ground
+
+
+def test_cube_ids_are_unique_rows_inverse():
+    """`cube_ids` packs the rows into one integer: the same inverse as `torch.unique(dim=0)` (the slow reference),
+    negative coordinates, far points and repeated rows included."""
+    g = torch.Generator().manual_seed(1)
+    for n, span in ((1, 3), (50, 2), (2000, 40), (500, 300)):
+        key = torch.randint(-span, span, (n, 3), generator=g)
+        key = torch.cat([key, key[: n // 3]])  # repeats
+        assert torch.equal(cube_ids(key), torch.unique(key, dim=0, return_inverse=True)[1])
+    assert cube_ids(torch.zeros(0, 3, dtype=torch.long)).numel() == 0
 
 
 def test_mixed_sampling_raw_half_then_unheld_cubes_without_repeats():

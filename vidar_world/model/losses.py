@@ -39,8 +39,7 @@ def sample_gt_rays(points: torch.Tensor, valid: torch.Tensor, grid: ForecastGrid
         idx = torch.nonzero(usable[b], as_tuple=False)[:, 0]
         idx = idx[torch.randperm(idx.numel(), generator=generator)]
         if sampling in ("voxel", "mixed") and idx.numel():
-            key = torch.floor(points[b, idx] / voxel).long()
-            _, inv = torch.unique(key, dim=0, return_inverse=True)
+            inv = cube_ids(torch.floor(points[b, idx] / voxel).long())
             first = torch.full((int(inv.max()) + 1,), idx.numel(), dtype=torch.long)
             first.scatter_reduce_(0, inv, torch.arange(idx.numel()), reduce="amin")  # first point (in random order) per cube
             keep = first.sort().values  # positions in idx, one per cube
@@ -60,6 +59,19 @@ def sample_gt_rays(points: torch.Tensor, valid: torch.Tensor, grid: ForecastGrid
         mask[b, : p.numel()] = True
         inside[b, : p.numel()] = in_vol[b, p]
     return rays.to(device), mask.to(device), inside.to(device)
+
+
+def cube_ids(key: torch.Tensor) -> torch.Tensor:
+    """`key [N, 3]` integer cube coordinates -> `[N]` the index of each row's cube among the distinct rows, in
+    lexicographic order: `torch.unique(key, dim=0, return_inverse=True)[1]`. The rows are first packed into one
+    int64 each (offsets from the minimum, row-major), since `unique(dim=0)` on the CPU compares rows one pair at a
+    time (a sixth of a training step of the voxel recipe, by torch.profiler)."""
+    if key.numel() == 0:
+        return torch.zeros(0, dtype=torch.long)
+    rel = key - key.min(0).values
+    size = rel.max(0).values + 1  # [3]
+    packed = (rel[:, 0] * size[1] + rel[:, 1]) * size[2] + rel[:, 2]
+    return torch.unique(packed, return_inverse=True)[1]
 
 
 def _ray_reads(logits: torch.Tensor, rays: torch.Tensor, grid: ForecastGrid, step: float):
