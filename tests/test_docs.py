@@ -165,6 +165,8 @@ def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels
     ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_amd_pinned"),
     ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_decoder_depth_amd_pinned"),
     ("bench_env", lambda m, d: m.table(d["rows"]), "bench_env_amd_best5"),
+    ("bench_train_vs_commit", lambda m, d: m.table(d["times"], d["rounds"] * d["steps"]), "bench_train_cpu_v8_amd"),
+    ("bench_train_vs_commit", lambda m, d: m.table(d["times"], d["rounds"] * d["steps"]), "bench_train_cpu_v2_amd"),
 ])
 def test_performance_page_tables_are_generated_from_the_benchmark_files(bench, render, result):
     """docs/performance.md's timing tables are the benchmarks' own tables over docs/results/bench_*.json."""
