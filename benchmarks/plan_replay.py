@@ -37,7 +37,7 @@ def planner_map(objective, env, plan: torch.Tensor) -> torch.Tensor:
     from vidar_world.policies.imagination import _with_observed
     from vidar_world.policies.rollouts import imagination_rollout
 
-    rollout = imagination_rollout(objective.model, objective.history.encode(env), "calibrated",
+    rollout = imagination_rollout(objective.model, objective.history.encode(env), objective.source,
                                   calibration=objective.calibration)
     if objective.observed is not None:
         rollout = _with_observed(rollout, objective.observed, objective.observed_free)
@@ -108,6 +108,8 @@ def main(argv=None) -> int:
     wc = mbrl.world_config_for(args.checkpoint, model)
     env = SynthTownEnv(world_config=wc, action_mode="ego_motion", horizon=args.steps, **mbrl.town_kwargs(args))
     policy = mbrl.make_policies([known.policy], model, args, wc)[known.policy]
+    if args.replan_every != 1:
+        ap.error("--replan-every: the replay reads each step's own plan; it needs 1")
     res = replay(env, policy, known.seed, args.steps)
     print(report(res, known.policy))
     if known.json:

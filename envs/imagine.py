@@ -12,10 +12,11 @@ the occupancy head and the argmax ray read-out along the rig's rays, and
 returns the imagined cloud in the new frame's LiDAR coordinates.
 
 With `observed_collisions=True` (or "moving") the predicted collision is also raised where the ego box
-along the step holds a return of the history's sweeps (`envs/observed.py`) that stood still, or one of an
-object that moved between the last two sweeps, carried on at its velocity: the ego's own LiDAR showed
+along the step holds a return of the newest history sweep (`envs/observed.py`): where it is, or, on an
+object that moved between the last two sweeps, carried on at its velocity. The ego's own LiDAR showed
 something there, which the model's 1.6 m grid may have lost (a pole) or never moves (a car; the model
-keeps cars where they stood). `observed_collisions="still"` uses the standing-still returns alone.
+keeps cars where they stood). `observed_collisions="still"` uses only the returns that stood still over
+the history's sweeps (up to 3).
 """
 from __future__ import annotations
 
@@ -174,8 +175,8 @@ class ImagineSimulator:
         # the same rays every step: precomputed trilinear weights (envs.readout), same rule as model.read_out
         self.readout = model_readout(model, rig.directions())
         self.footprint = torch.as_tensor(footprint_indices(self.grid, self.lidar_to_ego, footprint), device=self.device)
+        self.collision_threshold = resolve_collision_threshold(model, collision_threshold, observed_collisions)
         self.observed_collisions = observed_mode(observed_collisions)  # None, "still" or "moving"
-        self.collision_threshold = resolve_collision_threshold(model, collision_threshold, self.observed_collisions)
         self.ego_box = footprint
         self.observed: list = [None] * self.num_envs  # per row: the OwnSweeps of its history
         self.state = None  # BEVState [B, ...]
@@ -268,15 +269,13 @@ class ImagineSimulator:
 
 
 
-OBSERVED_MODES = {False: None, None: None, True: "moving", "still": "still", "moving": "moving"}
-
-
 def observed_mode(observed_collisions) -> str | None:
     """`observed_collisions` (False / True / "still" / "moving") -> None, "still" or "moving" (True: "moving")."""
-    try:
-        return OBSERVED_MODES[observed_collisions]
-    except (KeyError, TypeError):
-        raise ValueError(f"observed_collisions must be False, True, 'still' or 'moving', got {observed_collisions!r}") from None
+    if isinstance(observed_collisions, (bool, np.bool_)):
+        return "moving" if observed_collisions else None
+    if isinstance(observed_collisions, str) and observed_collisions in ("still", "moving"):
+        return observed_collisions
+    raise ValueError(f"observed_collisions must be False, True, 'still' or 'moving', got {observed_collisions!r}")
 
 
 def resolve_collision_threshold(model, collision_threshold: float | None, observed_collisions: bool | str = False) -> float:
@@ -333,9 +332,9 @@ class ImagineEnv(SharesModelInSpec, DrivingEnv, gym.Env):
     flat: 1-D "points" [N*3] and "range_image" [beams*azimuths] (for stable-baselines3).
     collision_threshold: predicted collision when max sigmoid(logit) in the footprint exceeds it (default:
         the checkpoint's, tuned on validation starts: `ModelConfig.collision_threshold`).
-    observed_collisions: True / "moving": also predict a collision where a return of the history's sweeps that
-        stood still, or one of an object that moved (carried on at its velocity), lies inside the ego box;
-        "still": the standing-still returns alone (module docstring). The default threshold is then the
+    observed_collisions: True / "moving": also predict a collision where a return of the newest history sweep
+        lies inside the ego box (those of objects that moved carried on at their velocity); "still": only the
+        returns that stood still over the history's sweeps (module docstring). The default threshold is then the
         checkpoint's `observed_moving_collision_threshold` / `observed_collision_threshold` (tuned the same way)
         where it has one.
     render_mode: "rgb_array" | "rerun" | None; rerun: `RerunLogger.open` keywords.

@@ -4,7 +4,7 @@ From the start of each `SynthTown-v0` episode of `examples/mbrl_rollouts.py` (sa
 seeds, so the same scenes), a fan of constant ego-motions (3 speeds x straight / left /
 right, 3 s) is rolled out in the model's imagination from the episode's camera history
 and in the true world. A branch is predicted to collide when its crash probability
-exceeds 0.5 (or `--threshold`), under four rules:
+exceeds 0.5 (or `--threshold`), under these rules:
 - calibrated (max): `P_crash = 1 - prod_t (1 - max over the swept footprint of p)`, p the
   calibrated occupancy (policies/calibration.py): what the risk planners use;
 - calibrated (union): the same with `1 - prod(1 - p)` over the footprint cells;
@@ -19,8 +19,9 @@ exceeds 0.5 (or `--threshold`), under four rules:
   such a return lies inside the ego box along the branch (the points themselves:
   `ViDAR-Imagine-v0(observed_collisions="still")`), for calibrated (max) where the swept footprint's
   cells hold one (the map the `*_risk_obs` planners plan on);
-- "env flag or returns, moving": also on the returns of the objects that moved between the two sweeps,
-  carried on at their velocity (`observed_collisions=True`, the env's flag with the sweeps).
+- "env flag or returns, moving": on any return of the newest history sweep inside the ego box, those of
+  objects that moved between the two sweeps carried on at their velocity (`observed_collisions=True`);
+- "returns alone, moving": the same returns without the model (0 or 1 a branch): what the model adds to them.
 A second table sweeps the threshold (precision / recall of each rule at 0.1 ... 0.95), and the
 last line names the env flag's threshold with the highest min(precision, recall) on these starts.
 Choose it on validation starts (`--seed 1000 --episodes 48`: other clips of the envs' default towns, the
@@ -53,7 +54,8 @@ YAWS = (0.0, 0.12, -0.12)  # rad per 0.5 s
 STEPS = 6
 OBSERVED_FLAG = "env flag or returns"  # ViDAR-Imagine-v0(observed_collisions="still")'s flag: its own threshold
 OBSERVED_MOVING = "env flag or returns, moving"  # observed_collisions=True: the objects that moved, carried on, too
-SCORES = ("env flag", "box read", OBSERVED_FLAG, OBSERVED_MOVING)  # scores with a threshold of their own (the rest: probabilities)
+SWEEPS_ALONE = "returns alone, moving"  # no model: 0 / 1 a branch, the same at every threshold
+SCORES = ("env flag", "box read", OBSERVED_FLAG, OBSERVED_MOVING, SWEEPS_ALONE)  # scores with a threshold of their own (the rest: probabilities)
 
 
 def fan() -> torch.Tensor:
@@ -95,7 +97,8 @@ def episode_branches(model, cal, env, seed: int) -> dict:
     rules[OBSERVED_FLAG] = np.maximum(rules["env flag"], hit)
     rules["calibrated (max) or returns"] = cost[False].crash_probability(torch.maximum(p, seen_maps), acts).numpy()
     moving = OwnSweeps.of_clip(clip, grid, moving=True)  # and with observed_collisions=True
-    rules[OBSERVED_MOVING] = np.maximum(rules["env flag"], moving.hits(acts).any(1).numpy().astype(np.float64))
+    rules[SWEEPS_ALONE] = moving.hits(acts).any(1).numpy().astype(np.float64)
+    rules[OBSERVED_MOVING] = np.maximum(rules["env flag"], rules[SWEEPS_ALONE])
     pose, t = _env_now(env)
     truth = synthtown_rollout(env.unwrapped.world, pose, t, grid, L)(acts)["collision"].any(1).numpy()
     return {"rules": rules, "true": truth}

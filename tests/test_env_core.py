@@ -546,7 +546,8 @@ def test_observed_collisions_flag_a_pole_the_history_sweeps_saw(model, monkeypat
         pts[k, :4], val[k, :4] = local[:3] + np.array([[0, 0, 0], [0.05, 0, 0], [0, 0.05, 0], [0, 0, 0.3]]), True
     clip = dataclasses.replace(clip, history_points=pts, history_valid=val)
     never = 1 - 1e-6  # the model alone never flags
-    for observed, straight, expect in ((True, True, [False, True]), (True, False, [False, False]), (False, True, [False, False])):
+    cases = [(mode, straight, [False, straight]) for mode in (True, "still") for straight in (True, False)]
+    for observed, straight, expect in cases + [(False, True, [False, False])]:
         env = make_imagine(model, action_mode="ego_motion", collision_threshold=never, observed_collisions=observed,
                            horizon=3)
         env.reset(options={"history": clip})
@@ -565,8 +566,9 @@ def test_observed_collisions_flag_a_pole_the_history_sweeps_saw(model, monkeypat
     for key in ("observed_collision_threshold", "observed_moving_collision_threshold"):
         with pytest.raises(ValueError, match=f"{key} must lie in"):
             dataclasses.replace(cfg, **{key: 1.5})
-    with pytest.raises(ValueError, match="observed_collisions must be False, True, 'still' or 'moving', got 'sideways'"):
-        make_imagine(model, observed_collisions="sideways")
+    for bad in ("sideways", 1, 0.0, None):
+        with pytest.raises(ValueError, match=f"observed_collisions must be False, True, 'still' or 'moving', got {bad!r}"):
+            make_imagine(model, observed_collisions=bad)
 
 
 def test_observed_collisions_flag_a_car_the_history_sweeps_saw_coming(model):

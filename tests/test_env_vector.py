@@ -180,13 +180,15 @@ def test_vector_reset_with_mixed_history_clips(model):
 
 
 def test_batched_observed_collisions_equal_n_single_envs(model):
-    """`observed_collisions=True` in the vector env, with autoresets inside the run: each row's flag (here only the
-    sweeps can raise it: the model's threshold is never reached) is the single env's of the same seed."""
+    """`observed_collisions` ("moving" = True, and "still") in the vector env, with autoresets inside the run: each
+    row's flag (here only the sweeps can raise it: the model's threshold is never reached) is the single env's of
+    the same seed."""
     n, acts = 4, np.tile(np.array([[0.7, 0.0, -1.0]], np.float32), (6, 4, 1))  # 8.2 m a step, turning hard right
-    k = kw(observed_collisions=True, collision_threshold=1 - 1e-6, world_config={**WC, "lidar": {"beams": 16, "azimuths": 128}})
-    singles = run_singles("ViDAR-Imagine-v0", n, 3, acts, model=model, **k)  # seed 4 turns into a facade
-    batched = run_vector("ViDAR-Imagine-v0", n, 3, acts, model=model, **k)
-    penalties = sum(int((r < 0).sum()) for _, r in singles)
-    assert penalties >= 1  # some drive runs into what its history's sweeps saw standing still
-    for (_, r1), (_, r2) in zip(singles, batched):
-        np.testing.assert_allclose(r1, r2, atol=1e-5)
+    for mode in (True, "still"):
+        k = kw(observed_collisions=mode, collision_threshold=1 - 1e-6, world_config={**WC, "lidar": {"beams": 16, "azimuths": 128}})
+        singles = run_singles("ViDAR-Imagine-v0", n, 3, acts, model=model, **k)  # seed 4 turns into a facade
+        batched = run_vector("ViDAR-Imagine-v0", n, 3, acts, model=model, **k)
+        penalties = sum(int((r < 0).sum()) for _, r in singles)
+        assert penalties >= 1, mode  # some drive runs into what its history's sweeps saw
+        for (_, r1), (_, r2) in zip(singles, batched):
+            np.testing.assert_allclose(r1, r2, atol=1e-5)

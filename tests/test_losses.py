@@ -111,9 +111,9 @@ def test_voxel_sampling_keeps_one_point_per_cube():
 
 def test_cube_ids_are_unique_rows_inverse():
     """`cube_ids` packs the rows into one integer: the same inverse as `torch.unique(dim=0)` (the slow reference),
-    negative coordinates, far points and repeated rows included."""
+    negative coordinates, repeated rows and spans too wide to pack into one int64 included."""
     g = torch.Generator().manual_seed(1)
-    for n, span in ((1, 3), (50, 2), (2000, 40), (500, 300)):
+    for n, span in ((1, 3), (50, 2), (2000, 40), (500, 300), (300, 2**19), (300, 2**40)):  # 2**19: near the packing limit; 2**40: beyond it
         key = torch.randint(-span, span, (n, 3), generator=g)
         key = torch.cat([key, key[: n // 3]])  # repeats
         assert torch.equal(cube_ids(key), torch.unique(key, dim=0, return_inverse=True)[1])

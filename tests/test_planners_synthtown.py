@@ -204,10 +204,14 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     assert "towns [3])" in (tmp_path / "agree" / "collision_agreement.md").read_text()  # the starts' towns are named
     res = json.loads((tmp_path / "agree" / "collision_agreement.json").read_text())["results"]
     assert set(res) == {"calibrated (max)", "calibrated (union)", "env flag", "box read", "env flag or returns",
-                        "calibrated (max) or returns", "env flag or returns, moving"}
+                        "calibrated (max) or returns", "env flag or returns, moving", "returns alone, moving"}
     # the ego's own standing-still returns can only add predicted collisions
     assert res["env flag or returns"]["predicted"] >= res["env flag"]["predicted"]
     assert res["calibrated (max) or returns"]["predicted"] >= res["calibrated (max)"]["predicted"]
+    # at one threshold (random-tiny's 0.5, below) the flag with the sweeps fires wherever the sweeps alone or the
+    # model's flag do
+    moving, alone = res["env flag or returns, moving"], res["returns alone, moving"]
+    assert moving["predicted"] >= max(alone["predicted"], res["env flag"]["predicted"])
     assert all(r["true"] == res["env flag"]["true"] for r in res.values())  # one truth for every rule
     assert all(0 <= r["precision"] <= 1 and 0 <= r["recall"] <= 1 for r in res.values())
     # the threshold sweep restates the stored per-branch probabilities: recount it from them

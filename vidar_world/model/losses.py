@@ -33,7 +33,7 @@ def sample_gt_rays(points: torch.Tensor, valid: torch.Tensor, grid: ForecastGrid
     lo = torch.tensor(grid.lower, dtype=points.dtype)
     hi = torch.tensor(grid.upper, dtype=points.dtype)
     in_vol = ((points >= lo) & (points < hi)).all(-1)
-    usable = valid & (points.norm(dim=-1) > 1e-3) & (in_vol | outside)
+    usable = valid & (points.norm(dim=-1) > 1e-3) & (in_vol | outside) & torch.isfinite(points).all(-1)
     picks = []
     for b in range(B):
         idx = torch.nonzero(usable[b], as_tuple=False)[:, 0]
@@ -67,9 +67,12 @@ def cube_ids(key: torch.Tensor) -> torch.Tensor:
     int64 each (offsets from the minimum, row-major), since `unique(dim=0)` on the CPU compares rows one pair at a
     time (a sixth of a training step of the voxel recipe, by torch.profiler)."""
     if key.numel() == 0:
-        return torch.zeros(0, dtype=torch.long)
-    rel = key - key.min(0).values
-    size = rel.max(0).values + 1  # [3]
+        return torch.zeros(0, dtype=torch.long, device=key.device)
+    lo, hi = key.min(0).values, key.max(0).values
+    size = [int(h) - int(l) + 1 for l, h in zip(lo.tolist(), hi.tolist())]  # Python ints: no overflow here
+    if size[0] * size[1] * size[2] >= 2**62:  # would not fit one int64 (cubes far smaller than the sweep's span)
+        return torch.unique(key, dim=0, return_inverse=True)[1]
+    rel = key - lo
     packed = (rel[:, 0] * size[1] + rel[:, 1]) * size[2] + rel[:, 2]
     return torch.unique(packed, return_inverse=True)[1]
 
