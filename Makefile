@@ -4,17 +4,17 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean checkpoint checkpoint-v4 checkpoint-v6 checkpoint-v7 checkpoint-fast
+.PHONY: demo test bench clean checkpoint checkpoint-v4 checkpoint-v6 checkpoint-v7 checkpoint-v8 checkpoint-fast
 
 # A resumable run must be newer than the weights it started from: $(call refuse_stale,<run folder>,<start file>,<folders to remove>)
 refuse_stale = @[ ! -f $(1)/last.pt ] || [ $(1)/last.pt -nt $(2) ] || \
 	(echo "$(1) was trained from an older $(2): remove $(3)" >&2; false)
 
 # Each export sets the env's collision threshold chosen for that checkpoint on 48 validation starts (the highest
-# min(precision, recall): examples/collision_agreement.py --checkpoint <asset> --episodes 48 --seed 1000); v8's
-# also the thresholds of the flags with the ego's sweeps, observed_collisions="still" ("env flag or returns") and
-# observed_collisions=True ("env flag or returns, moving"), chosen on 144 validation starts (those 48 and 96 of
-# towns 1000004-1000011, pooled with --pool; docs/envs.md).
+# min(precision, recall): examples/collision_agreement.py --checkpoint <asset> --episodes 48 --seed 1000); v8's and
+# v9's on 144 validation starts (those 48 and 96 of towns 1000004-1000011, pooled with --pool), with those of the
+# flags with the ego's sweeps, observed_collisions="still" ("env flag or returns") and observed_collisions=True
+# ("env flag or returns, moving"; docs/envs.md).
 
 # The occupancy calibration shipped beside a checkpoint: $(call calibrate,<asset name>,<report folder>)
 calibrate = OMP_NUM_THREADS=1 $(BIN)/python examples/calibrate_occupancy.py --checkpoint vidar_world/assets/$(1).pt \
@@ -61,7 +61,7 @@ checkpoint-v6: $(STAMP)
 		--readout collision_threshold=0.6
 	$(call calibrate,vidar_v6,out/calibration-v6)
 
-# v7 (vidar_world/assets/vidar_v7.pt, the start of the shipped v8) from vidar_world/assets/vidar_v6.pt: v6 fine-tuned
+# v7 (vidar_world/assets/vidar_v7.pt, the start of v8) from vidar_world/assets/vidar_v6.pt: v6 fine-tuned
 # 400 steps with half of the training clips driven along counterfactual futures SynthTown renders (the cpu-v7
 # preset), exported and its occupancy calibration refitted. About 16 min on one thread here; the run resumes, so a
 # run older than v6's file stops the target (remove runs/cpu-v7 to retrain).
@@ -72,14 +72,26 @@ checkpoint-v7: $(STAMP)
 		--readout collision_threshold=0.75
 	$(call calibrate,vidar_v7,out/calibration-v7)
 
-# The shipped checkpoint (v8) from vidar_world/assets/vidar_v7.pt: v7 fine-tuned 400 more steps of the same recipe
-# with the column BCE (the cpu-v8 preset), exported as the default and its occupancy calibration refitted. About
-# 12 min on one thread here; the run resumes, so a run older than v7's file stops the target (remove runs/cpu-v8).
-checkpoint: $(STAMP)
+# v8 (vidar_world/assets/vidar_v8.pt, the start of the shipped v9) from vidar_world/assets/vidar_v7.pt: v7 fine-tuned
+# 400 more steps of the same recipe with the column BCE (the cpu-v8 preset), exported and its occupancy calibration
+# refitted. About 12 min on one thread here; the run resumes, so a run older than v7's file stops the target
+# (remove runs/cpu-v8).
+checkpoint-v8: $(STAMP)
 	$(call refuse_stale,runs/cpu-v8,vidar_world/assets/vidar_v7.pt,runs/cpu-v8)
 	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v8 --out runs/cpu-v8 --resume --threads 1
-	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v8/last.pt vidar_world/assets/vidar_default.pt \
+	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v8/last.pt vidar_world/assets/vidar_v8.pt \
 		--readout collision_threshold=0.25 observed_collision_threshold=0.35 observed_moving_collision_threshold=0.7
+	$(call calibrate,vidar_v8,out/calibration-v8)
+
+# The shipped checkpoint (v9) from vidar_world/assets/vidar_v8.pt: v8 fine-tuned 400 more steps of its recipe, the
+# supervised future drawn from all 6 (3 s; the cpu-v9 preset), exported as the default and its occupancy
+# calibration refitted. About 12 min on one thread here; the run resumes, so a run older than v8's file stops the
+# target (remove runs/cpu-v9).
+checkpoint: $(STAMP)
+	$(call refuse_stale,runs/cpu-v9,vidar_world/assets/vidar_v8.pt,runs/cpu-v9)
+	OMP_NUM_THREADS=1 $(BIN)/vidar-world train --config cpu-v9 --out runs/cpu-v9 --resume --threads 1
+	$(BIN)/python -m vidar_world.checkpoints export runs/cpu-v9/last.pt vidar_world/assets/vidar_default.pt \
+		--readout collision_threshold=0.15 observed_collision_threshold=0.3 observed_moving_collision_threshold=0.75
 	$(call calibrate,vidar_default,out/calibration)
 
 # The fast simulator (vidar_world/assets/vidar_fast.pt, v5) from v4: its Future Decoder cut

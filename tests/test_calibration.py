@@ -316,7 +316,8 @@ def test_checkpoint_id_counts_a_later_config_key_only_where_it_is_set(tmp_path):
     assert ids[0] == ids[1] != ids[2] != ids[3]
 
 
-@pytest.mark.parametrize("name", ["DEFAULT_CHECKPOINT", "V7_CHECKPOINT", "V6_CHECKPOINT", "V4_CHECKPOINT", "FAST_CHECKPOINT"])
+@pytest.mark.parametrize("name", ["DEFAULT_CHECKPOINT", "V8_CHECKPOINT", "V7_CHECKPOINT", "V6_CHECKPOINT", "V4_CHECKPOINT",
+                                  "FAST_CHECKPOINT"])
 def test_shipped_calibration_belongs_to_the_shipped_checkpoint(name):
     from vidar_world import checkpoints
 

@@ -187,25 +187,40 @@ def test_v7_is_v6_fine_tuned_on_counterfactual_futures():
     assert not torch.equal(v6.state_dict()[name], v7.state_dict()[name])
 
 
-def test_default_checkpoint_is_v7_fine_tuned_with_the_column_bce():
+def test_v8_is_v7_fine_tuned_with_the_column_bce():
     """v8 is v7's model trained with the column BCE (nothing else in the config differs but the threshold), from
     v7's file, and its weights moved."""
-    v7, v8 = ck.load_model(ck.V7_CHECKPOINT), ck.load_model(ck.DEFAULT_CHECKPOINT)
+    v7, v8 = ck.load_model(ck.V7_CHECKPOINT), ck.load_model(ck.V8_CHECKPOINT)
     assert v7.config.occupancy_weight == 0.0 and v8.config.occupancy_weight == 1.0
     assert dataclasses.replace(v8.config, occupancy_weight=0.0, collision_threshold=v7.config.collision_threshold,
                                observed_collision_threshold=None, observed_moving_collision_threshold=None) == v7.config
-    tc = ck.load_checkpoint(ck.DEFAULT_CHECKPOINT)["train_config"]
+    tc = ck.load_checkpoint(ck.V8_CHECKPOINT)["train_config"]
     assert tc["counterfactual_futures"] == 0.5 and tc["init_from"] == "vidar_world/assets/vidar_v7.pt"
     name = "head.proj.weight"
     assert not torch.equal(v7.state_dict()[name], v8.state_dict()[name])
 
 
+def test_default_checkpoint_is_v8_trained_on_all_six_futures():
+    """v9 is v8's model (the same config but the read-out thresholds) trained from v8's file with the supervised
+    future drawn from all 6 of a clip, and its weights moved."""
+    v8, v9 = ck.load_model(ck.V8_CHECKPOINT), ck.load_model(ck.DEFAULT_CHECKPOINT)
+    keep = {k: getattr(v8.config, k) for k in ("collision_threshold", "observed_collision_threshold",
+                                               "observed_moving_collision_threshold")}
+    assert dataclasses.replace(v9.config, **keep) == v8.config
+    tc8, tc9 = (ck.load_checkpoint(p)["train_config"] for p in (ck.V8_CHECKPOINT, ck.DEFAULT_CHECKPOINT))
+    assert tc8["num_train_futures"] == 3 and tc9["num_train_futures"] == 6
+    assert tc9["init_from"] == "vidar_world/assets/vidar_v8.pt" and tc9["seed"] == 1
+    name = "decoder.layers.0.ffn.net.0.weight"
+    assert not torch.equal(v8.state_dict()[name], v9.state_dict()[name])
+
+
 @pytest.mark.parametrize("checkpoint, preset_name, free", [("FAST_CHECKPOINT", "cpu-fast", {"name", "init_from"}),
                                                           ("V6_CHECKPOINT", "cpu-v6", {"name"}),
                                                           ("V7_CHECKPOINT", "cpu-v7", {"name"}),
-                                                          ("DEFAULT_CHECKPOINT", "cpu-v8", {"name"})])
+                                                          ("V8_CHECKPOINT", "cpu-v8", {"name"}),
+                                                          ("DEFAULT_CHECKPOINT", "cpu-v9", {"name"})])
 def test_make_targets_train_the_recipe_the_shipped_checkpoints_record(checkpoint, preset_name, free):
-    """`make checkpoint` trains `cpu-v8`, `make checkpoint-v7` `cpu-v7`, `make checkpoint-v6` `cpu-v6` and `make
+    """`make checkpoint` trains `cpu-v9`, `make checkpoint-v8` `cpu-v8`, `make checkpoint-v7` `cpu-v7`, `make checkpoint-v6` `cpu-v6` and `make
     checkpoint-fast` `cpu-fast`: each must be the run that made the shipped file (its recorded train config, all but
     the preset's label and, for the fast one, where the cut weights lay: the Makefile passes them) and build its model, and the Makefile's export must set the file's
     collision threshold (tuned on validation starts after training)."""

@@ -89,13 +89,13 @@ def test_readme_results_table_is_generated_from_the_evaluation_files():
     """The front page's fidelity table is `benchmarks/results_table.py` over docs/results/eval_paired_v*.json
     (both histories on the same scenes)."""
     rt = load_script("benchmarks/results_table.py")
-    versions = ("v1", "v7", "v8", "v5_fast")
+    versions = ("v1", "v7", "v8", "v9", "v5_fast")
     files = [ROOT / "docs" / "results" / f"eval_paired_{v}.json" for v in versions]
-    lines = rt.table(files, ["v1", "v7", "v8", "fast (v5)"])
+    lines = rt.table(files, ["v1", "v7", "v8", "v9", "fast (v5)"])
     readme = README.read_text(encoding="utf-8").splitlines()
     missing = [ln for ln in lines if ln not in readme]
     assert not missing, f"README results table differs from the evaluation files (regenerate it): {missing}"
-    assert len(lines) == 10  # header, rule, 4 models x 2 histories
+    assert len(lines) == 12  # header, rule, 5 models x 2 histories
     for f in files:  # paired: the LiDAR copy reads only "now" and the future, so it scores the same for both
         sim = json.loads(f.read_text())["simulator"]
         assert sim["1 s"]["LiDAR copy, logged"]["cd"] == sim["3 s"]["LiDAR copy, logged"]["cd"], f.name
@@ -134,6 +134,8 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v7", "planning_safety_v7_testtowns"), ("default towns", "test towns")),
     (("planning_safety_v7", "planning_safety_v8"), ("v7", "v8")),
     (("planning_safety_v8", "planning_safety_v8_testtowns"), ("default towns", "test towns")),
+    (("planning_safety_v8_testtowns", "planning_safety_v9_testtowns"), ("v8", "v9")),
+    (("planning_safety_v8", "planning_safety_v9"), ("v8", "v9")),
     (("planning_val_v8_alpha025", "planning_val_v8_alpha03"), ("CVaR 0.25", "CVaR 0.3")),
     (("planning_observed_v8_testtowns", "planning_observed_v8_default", "planning_observed_v8_val"),
      ("test towns", "default towns", "validation")),
@@ -223,8 +225,10 @@ def test_readme_summary_rows_restate_their_result_files():
     from vidar_world.policies.scoring import episode_summary
 
     res = ROOT / "docs" / "results"
-    runs = json.loads((res / "planning_safety_v8.json").read_text())["results"]  # the shipped checkpoint
+    runs = json.loads((res / "planning_safety_v9.json").read_text())["results"]  # the shipped checkpoint
     s = {k: episode_summary(v) for k, v in runs.items()}
+    # the points planner was last run with v8
+    s["cem_imagined"] = episode_summary(json.loads((res / "planning_safety_v8.json").read_text())["results"]["cem_imagined"])
     row = _readme_row("| Planning in")
     lo, hi = sorted(round(100 * s[k]["progress"] / s["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
     for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM"), ("cem_imagined", "CEM on the imagined points")):
@@ -233,8 +237,9 @@ def test_readme_summary_rows_restate_their_result_files():
         if k != "cem_imagined":  # the risk planners' own collisions follow their success
             assert f"({s[k]['own']} own" in row.split(head)[1][:40], k
     assert f"at {lo}-{hi}% of the true-world planner's progress" in row
-    held_run = json.loads((res / "planning_safety_v8_testtowns.json").read_text())
-    assert held_run["args"]["town_seeds"] == "2000000,2000001,2000002,2000003"  # the test split's towns, as the row says
+    held_run = json.loads((res / "planning_safety_v9_testtowns.json").read_text())
+    assert all(src["args"]["town_seeds"] == "2000000,2000001,2000002,2000003"  # the test split's towns, as the row says
+               for src in held_run["sources"].values())
     held = {k: episode_summary(v) for k, v in held_run["results"].items()}
     lo, hi = sorted(round(100 * held[k]["progress"] / held["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
     assert (f"on the test split's towns, which nothing was tuned on, CEM {held['cem_risk']['success']}/16 "
@@ -267,9 +272,9 @@ def test_readme_summary_rows_restate_their_result_files():
 
 
 def test_readme_counterfactual_and_world_rows_restate_their_result_files():
-    """The README's counterfactual row quotes the demo's cd.json (docs/results/counterfactual_v8.json), its clip
+    """The README's counterfactual row quotes the demo's cd.json (docs/results/counterfactual_v9.json), its clip
     generation row and docs/world.md's speed table quote docs/results/bench_world.json."""
-    cf = json.loads((ROOT / "docs" / "results" / "counterfactual_v8.json").read_text())
+    cf = json.loads((ROOT / "docs" / "results" / "counterfactual_v9.json").read_text())
     row = _readme_row("| Counterfactuals")
     off = [c for k, r in enumerate(cf["cross_mean_cd"]) for j, c in enumerate(r) if j != k]
     assert f"test town {cf['clip']['town_seed']}, clip {cf['clip']['index']}" in row
@@ -308,7 +313,7 @@ def test_docs_state_each_shipped_checkpoints_collision_threshold():
 
     envs = (ROOT / "docs" / "envs.md").read_text(encoding="utf-8")
     readme = README.read_text(encoding="utf-8")
-    for name, label in (("DEFAULT_CHECKPOINT", "v8 (shipped)"), ("V7_CHECKPOINT", "v7"), ("V6_CHECKPOINT", "v6"), ("V4_CHECKPOINT", "v4"),
+    for name, label in (("DEFAULT_CHECKPOINT", "v9 (shipped)"), ("V8_CHECKPOINT", "v8"), ("V7_CHECKPOINT", "v7"), ("V6_CHECKPOINT", "v6"), ("V4_CHECKPOINT", "v4"),
                         ("FAST_CHECKPOINT", "fast")):
         th = ck.load_checkpoint(getattr(ck, name))["model_config"].collision_threshold
         assert f"{label} {th:g}" in envs, (name, th)

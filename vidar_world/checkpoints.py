@@ -39,9 +39,11 @@ DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "assets" / "vidar_default
 V4_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vidar_v4.pt")
 # v6, the default until v7: v4 fine-tuned on 128 x 224 cameras.
 V6_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vidar_v6.pt")
-# v7, the default until v8: v6 fine-tuned on counterfactual futures (docs/fidelity.md, "v7"); v8 (the default) is
-# v7 fine-tuned with the column BCE (docs/fidelity.md, "v8").
+# v7, the default until v8: v6 fine-tuned on counterfactual futures (docs/fidelity.md, "v7").
 V7_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vidar_v7.pt")
+# v8, the default until v9: v7 fine-tuned with the column BCE (docs/fidelity.md, "v8"); v9 (the default) is v8
+# fine-tuned on futures drawn from all 3 s (docs/fidelity.md, "v9").
+V8_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vidar_v8.pt")
 # The fast simulator (v5): v4's weights with a 1-layer Future Decoder, fine-tuned; an imagined step costs about
 # half of v4's, its clouds are up to 11 % further from the truth than v4's (docs/fidelity.md, "v5").
 FAST_CHECKPOINT = DEFAULT_CHECKPOINT.with_name("vidar_fast.pt")

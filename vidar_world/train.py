@@ -168,13 +168,20 @@ PRESETS["cpu-v7"] = dataclasses.replace(
     PRESETS["cpu-v6"], name="cpu-v7", steps=400, init_from="vidar_world/assets/vidar_v6.pt", counterfactual_futures=0.5,
     world_overrides=dict(PRESETS["cpu-v6"].world_overrides), model_overrides=dict(PRESETS["cpu-v6"].model_overrides))
 
-# v8, the shipped default (vidar_world/assets/vidar_default.pt; docs/fidelity.md, "v8"): v7 fine-tuned 400 more steps
-# of its own recipe with the column BCE added (ModelConfig.occupancy_weight), which trains what the planners' map
-# and the env's collision flag read (`make checkpoint`).
+# v8 (vidar_world/assets/vidar_v8.pt, shipped until v9; docs/fidelity.md, "v8"): v7 fine-tuned 400 more steps of its
+# own recipe with the column BCE added (ModelConfig.occupancy_weight), which trains what the planners' map and the
+# env's collision flag read (`make checkpoint-v8`).
 PRESETS["cpu-v8"] = dataclasses.replace(
     PRESETS["cpu-v7"], name="cpu-v8", init_from="vidar_world/assets/vidar_v7.pt",
     world_overrides=dict(PRESETS["cpu-v7"].world_overrides),
     model_overrides={**PRESETS["cpu-v7"].model_overrides, "occupancy_weight": 1.0})
+
+# v9, the shipped default (vidar_world/assets/vidar_default.pt; docs/fidelity.md, "v9"): v8 fine-tuned 400 more
+# steps of its recipe (new draws: seed 1), the supervised future drawn from all 6 of a clip (3 s, the horizon the
+# env rolls out) instead of the first 3 (`make checkpoint`).
+PRESETS["cpu-v9"] = dataclasses.replace(
+    PRESETS["cpu-v8"], name="cpu-v9", init_from="vidar_world/assets/vidar_v8.pt", seed=1, num_train_futures=6,
+    world_overrides=dict(PRESETS["cpu-v8"].world_overrides), model_overrides=dict(PRESETS["cpu-v8"].model_overrides))
 
 # Fields that may change between a run and its resume without changing what is computed.
 # precision: a resume on another machine may resolve "auto" differently; each log record names the one used.
