@@ -109,7 +109,8 @@ def test_readme_results_table_is_generated_from_the_evaluation_files():
                                           (("v4", "ft_cam128", "v6"), ["v4", "+400 at 128 x 224", "v6"]),
                                           (("paired_v4", "paired_v6", "paired_v5_fast"), ["v4", "v6", "fast"]),
                                           (("val_cf_v6", "val_cf_logged", "val_cf_cf50"), ["v6", "+400 logged", "+400 cf50"]),
-                                          (("paired_v6", "test_cf_logged", "paired_v7_th065"), ["v6", "+400 logged", "v7"])])
+                                          (("paired_v6", "test_cf_logged", "paired_v7_th065"), ["v6", "+400 logged", "v7"]),
+                                          (("paired_v9_th025", "paired_v8_more", "paired_v8"), ["v9", "v8 + 400", "v8"])])
 def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labels):
     rt = load_script("benchmarks/results_table.py")
     files = [ROOT / "docs" / "results" / f"eval_{v}.json" for v in runs]
