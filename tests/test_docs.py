@@ -137,6 +137,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v8", "planning_safety_v8_testtowns"), ("default towns", "test towns")),
     (("planning_safety_v8_testtowns", "planning_safety_v9_testtowns"), ("v8", "v9")),
     (("planning_safety_v8", "planning_safety_v9"), ("v8", "v9")),
+    (("planning_val_v8_alpha025", "planning_val_v9"), ("v8", "v9")),
     (("planning_val_v8_alpha025", "planning_val_v8_alpha03"), ("CVaR 0.25", "CVaR 0.3")),
     (("planning_observed_v8_testtowns", "planning_observed_v8_default", "planning_observed_v8_val"),
      ("test towns", "default towns", "validation")),
