@@ -32,18 +32,6 @@ import mbrl_rollouts as mbrl  # noqa: E402
 PLANNERS = ("cem_risk", "mppi_risk", "cem_risk_obs", "mppi_risk_obs")
 
 
-def planner_map(objective, env, plan: torch.Tensor) -> torch.Tensor:
-    """`[1, T, H, W]`: the map `objective` (an `ImaginationObjective` on the calibrated occupancy) plans `plan` on."""
-    from vidar_world.policies.imagination import _with_observed
-    from vidar_world.policies.rollouts import imagination_rollout
-
-    rollout = imagination_rollout(objective.model, objective.history.encode(env), objective.source,
-                                  calibration=objective.calibration)
-    if objective.observed is not None:
-        rollout = _with_observed(rollout, objective.observed, objective.observed_free)
-    return rollout(plan)["occupancy"].float()
-
-
 @torch.no_grad()
 def replay(env, policy, seed: int, steps: int) -> dict:
     """Drive episode `seed`; per plan: the plan, its map's and the truth's per-step collision terms."""
@@ -59,7 +47,7 @@ def replay(env, policy, seed: int, steps: int) -> dict:
     for n in range(1, steps + 1):
         action = policy.act(obs, env)
         plan = torch.as_tensor(policy.last.actions[None], dtype=torch.float32)  # [1, T, 3]
-        occ = planner_map(objective, env, plan)
+        occ = objective.rollout(env)(plan)["occupancy"].float()  # the map the planner read (calibrated: "occupancy")
         pose, t = _env_now(env)
         truth = synthtown_rollout(env.unwrapped.world, pose, t, grid, env.unwrapped.lidar_to_ego)(plan)
         true_occ = torch.as_tensor(truth["occupancy"]).float()

@@ -114,13 +114,15 @@ class ImaginationObjective:
         if self.observed is not None:
             self.observed.add_env_frame(env)
 
+    def rollout(self, env):
+        """The rollout function the planner scores its sequences with, from the current history: the imagined map,
+        with the sweeps' where `observed_frames` is set."""
+        rollout = imagination_rollout(self.model, self.history.encode(env), self.source, calibration=self.calibration)
+        return rollout if self.observed is None else _with_observed(rollout, self.observed, self.observed_free)
+
     def __call__(self, obs, env):
         self.observe(env)
-        state = self.history.encode(env)
-        rollout = imagination_rollout(self.model, state, self.source, calibration=self.calibration)
-        if self.observed is not None:
-            rollout = _with_observed(rollout, self.observed, self.observed_free)
-        return make_objective(rollout, self.cost)
+        return make_objective(self.rollout(env), self.cost)
 
 
 def _with_observed(rollout, observed: OwnSweeps, free: bool = False):

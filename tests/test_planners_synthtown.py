@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 import torch
 
+from script_loader import load_script
 from vidar_world.envs.rewards import bev_from_points
 from vidar_world.geometry import ForecastGrid
 from vidar_world.policies import CEMPlanner, PlannerConfig, RecedingHorizon
@@ -198,6 +199,19 @@ def test_calibrate_then_plan_with_risk_scripts(tmp_path):
     assert all((r["cause"] is None) == (not r["collision"]) for rs in rows.values() for r in rs)
     assert all((r["obstacle"] is not None) == (r["cause"] == "static") for rs in rows.values() for r in rs)
     assert all(r["town"] == 3 for rs in rows.values() for r in rs)  # the episode's town, from --town-seeds 3
+    # benchmarks/plan_replay.py drives the same episode again (deterministic) and reads each plan in its own map
+    replay_json = tmp_path / "replay.json"
+    assert load_script("benchmarks/plan_replay.py").main(
+        ["--policy", "cem_risk", "--seed", "1", "--checkpoint", "random-tiny", "--steps", "2", "--samples", "8", "--horizon", "2",
+         "--elites", "2", "--anchor-speeds", "2", "4", "--small-town", "--town-seeds", "3", "--threads", "1",
+         "--calibration", str(cal_path), "--json", str(replay_json)]) == 0
+    replay, episode = json.loads(replay_json.read_text()), rows["cem_risk"][1]
+    assert len(replay["plans"]) == episode["steps"] and (replay["collision"] is not None) == episode["collision"]
+    for plan in replay["plans"]:  # the map at the truly occupied cells is a part of the footprint's maximum
+        assert len(plan["map"]) == len(plan["true"]) == len(plan["at_true_cells"]) == 2
+        assert all(0 <= a <= m + 1e-6 for a, m in zip(plan["at_true_cells"], plan["map"]))
+        assert all(t in (0.0, 1.0) for t in plan["true"])
+        assert all(a == 0 for a, t in zip(plan["at_true_cells"], plan["true"]) if t == 0)
     rc = _example("collision_agreement").main(["--checkpoint", "random-tiny", "--calibration", str(cal_path), "--episodes", "1",
                                                "--town-seeds", "3", "--threads", "1", "--out", str(tmp_path / "agree")])
     assert rc == 0
