@@ -388,3 +388,20 @@ def test_planning_merge_names_rows_and_refuses_other_episodes(tmp_path):
     assert list(merge([f"cem_truth={old}:cem_truth", f"moving={b}:cem_risk_obs"])["results"]) == ["cem_truth", "moving"]
     with pytest.raises(ValueError, match="NAME=RESULTS.json:POLICY"):
         merge([f"{b}"])
+
+
+def test_crash_thresholds_reads_each_rollouts_peak_against_its_truth():
+    # two histories x two actions; a rollout ends on a crash at a threshold below its peak
+    table = load_script("benchmarks/crash_thresholds.py").crash_table
+    row = lambda peaks, truth: {"collision_peaks": peaks, "true_collisions": truth}
+    results = {"collision_threshold": 0.3, "simulator": {
+        "1 s": {"ViDAR, logged": row([0.1, 0.35, 0.6], [False, False, False]), "LiDAR copy, logged": {"cd": [1.0]},
+                "ViDAR, left": row([0.2, 0.9], [True, True])},
+        "3 s": {"ViDAR, logged": row([0.05, 0.05, 0.05], [False, False, False])}}}
+    lines = table(results, [0.05, 0.3, 0.5]).splitlines()
+    assert lines[0] == ("| threshold | 1 s, logged (truth 0 of 3) | 1 s, left (truth 2 of 2) | 3 s, logged (truth 0 of 3) |")
+    assert lines[2] == "| 0.05 | 3 (3 / 0) | 2 (0 / 0) | 0 (0 / 0) |"  # 0.05 is not above 0.05
+    assert lines[3] == "| 0.3 (run's) | 2 (2 / 0) | 1 (0 / 1) | 0 (0 / 0) |"
+    assert lines[4] == "| 0.5 | 1 (1 / 0) | 1 (0 / 1) | 0 (0 / 0) |"
+    with pytest.raises(ValueError, match="no simulator rows"):
+        table({"simulator": {"1 s": {"LiDAR copy, logged": {"cd": [1.0]}}}}, [0.5])

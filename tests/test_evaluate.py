@@ -215,13 +215,13 @@ def test_simulator_perfect_stand_in_scores_zero(tiny_setup, synthtown_clips, mon
     wcfg, ds, clips = synthtown_clips
     towns = {}
 
-    def oracle(model, rig, cl, actions, return_collisions=False):
+    def oracle(model, rig, cl, actions, return_collisions=False, observed_collisions=False):
         out = [towns.setdefault(c.meta["town_seed"], SynthTown(c.meta["town_seed"], wcfg)).true_future(c, a)
                for c, a in zip(cl, actions)]
         pts, val = np.stack([p for p, _ in out]), np.stack([v for _, v in out])
         col = np.zeros(pts.shape[:2], bool)
         col[0, -1] = True  # the first rollout "collides" at its last step
-        return (pts, val, col) if return_collisions else (pts, val)
+        return (pts, val, col, col * 0.9) if return_collisions else (pts, val)
 
     monkeypatch.setattr(E, "imagine_on_rig", oracle)
     rows = E.evaluate_simulator(model, clips, wcfg, mcfg.grid, town_fn=ds.town, batch_size=2)
@@ -251,11 +251,13 @@ def test_simulator_counts_false_and_missed_collisions(tiny_setup, synthtown_clip
     wcfg, ds, clips = synthtown_clips
     logged = [q for c in clips for q in np.asarray(c.ego_poses[c.num_history:])]
 
-    def stand_in(model, rig, cl, actions, return_collisions=False):
+    def stand_in(model, rig, cl, actions, return_collisions=False, observed_collisions=False):
         pts = np.zeros((len(cl), actions.shape[1], rig.num_rays, 3), np.float32)
         col = np.zeros(pts.shape[:2], bool)
         col[0, -1] = True
-        return pts, np.zeros(pts.shape[:3], bool), col
+        prob = np.where(col, 0.9, 0.05)
+        prob[-1, 1] = 0.3  # the last rollout (the last clip's right turn) peaks below the flag at 0.3
+        return pts, np.zeros(pts.shape[:3], bool), col, prob
 
     monkeypatch.setattr(E, "imagine_on_rig", stand_in)
     monkeypatch.setattr(SynthTown, "collides", lambda self, pose, time: not any(np.allclose(pose, q, atol=1e-6) for q in logged))
@@ -268,6 +270,21 @@ def test_simulator_counts_false_and_missed_collisions(tiny_setup, synthtown_clip
                r["missed_collision_episodes"])
         assert got == (pred, true, false, missed) and r["episodes"] == n, (mode, got)
     assert "true_collision_episodes" not in rows["LiDAR copy, logged"]  # only the model's rows predict collisions
+    assert "collision_peaks" not in rows["LiDAR copy, logged"]
+    # each rollout's peak and truth give the counts at any other threshold, by a loop over the rollouts
+    for mode in want:
+        r = rows[f"ViDAR, {mode}"]
+        peaks = {"logged": [0.9] + [0.05] * (n - 1), "left": [0.05] * n, "right": [0.05] * (n - 1) + [0.3]}[mode]
+        assert r["collision_peaks"] == peaks and len(r["true_collisions"]) == n
+        assert E.crash_counts(r["collision_peaks"], r["true_collisions"], 0.5) == dict(
+            zip(("predicted", "true", "false", "missed"), want[mode]))
+        for th in (0.01, 0.2, 0.5, 0.95):
+            pairs = list(zip(r["collision_peaks"], r["true_collisions"]))
+            slow = {"predicted": sum(p > th for p, _ in pairs), "true": sum(t for _, t in pairs),
+                    "false": sum(p > th and not t for p, t in pairs), "missed": sum(t and not p > th for p, t in pairs)}
+            assert E.crash_counts(r["collision_peaks"], r["true_collisions"], th) == slow, (mode, th)
+    with pytest.raises(ValueError, match="peaks against"):
+        E.crash_counts([0.1, 0.2], [True], 0.5)
     table = E.markdown_table({"num_future": clips[0].num_future, "num_clips": n, "tables": {},
                               "simulator": {"1 s": rows}})
     assert f"| 1 / {n} (1 false; truth 0, 0 missed) |" in table and f"| 0 / {n} (0 false; truth {n}, {n} missed) |" in table
@@ -285,6 +302,13 @@ def test_simulator_table_with_the_model(tiny_setup, synthtown_clips):
     assert set(rows) == {f"{who}, {m}" for m in ("logged", "left", "right") for who in ("ViDAR", "LiDAR copy", "Ground-plane prior")}
     for r in rows.values():
         assert r["frames"] == 1 and len(r["cd"]) == clips[0].num_future and r["truth_resampled_frames"] == 0
+    from envs.imagine import resolve_collision_threshold
+
+    th = resolve_collision_threshold(model, None)
+    for m in ("logged", "left", "right"):  # the recorded peak is what the env's flag thresholds
+        r = rows[f"ViDAR, {m}"]
+        assert len(r["collision_peaks"]) == 1 and 0.0 <= r["collision_peaks"][0] <= 1.0
+        assert r["predicted_collision_episodes"] == int(r["collision_peaks"][0] > th)
         assert all(0 <= h <= min(p, g) for h, p, g in zip(r["hits"], r["predicted_returns"], r["true_returns"]))
     # the static town moved by the known ego-motion beats a flat ground at 0.5 s, on the rig's rays too
     assert rows["LiDAR copy, logged"]["cd"][0] < 0.5 * rows["Ground-plane prior, logged"]["cd"][0]
@@ -335,3 +359,39 @@ def test_unwritable_out_fails_before_any_work(tmp_path, monkeypatch):
     monkeypatch.setattr("vidar_world.checkpoints.load_model", lambda *a, **k: pytest.fail("evaluation started"))
     with pytest.raises(ValueError, match="cannot write there"):
         E.run(args)
+
+
+def test_simulator_observed_flag_is_the_envs(tiny_setup, synthtown_clips):
+    # With observed_collisions, evaluate's imagined rollout flags what the env flags: a return of the newest history
+    # sweep placed in the ego's path fires both at probability 1, step for step; evaluate_simulator records it.
+    import dataclasses
+
+    import gymnasium as gym
+
+    _, mcfg, model, _ = tiny_setup
+    wcfg, ds, clips = synthtown_clips
+    rig = E.lidar_rig(wcfg)
+    c = clips[0]
+    ahead = c.ego_poses[-1] @ np.array([5.0, 0.0, 1.0, 1.0])  # 5 m ahead of the ego at now, 1 m up, in the world
+    local = np.linalg.inv(c.ego_poses[-1] @ c.lidar_to_ego) @ ahead
+    pts, val = c.history_points.copy(), c.history_valid.copy()
+    pts[-1, :3], val[-1, :3] = local[:3] + np.array([[0, 0, 0], [0.05, 0, 0], [0, 0.05, 0]]), True
+    acts = np.tile(np.array([[3.0, 0.0, 0.0]], np.float32), (c.num_future, 1))[None]
+    c = dataclasses.replace(c, history_points=pts, history_valid=val).with_future(acts[0], c.future_points, c.future_valid)
+    _, _, col, prob = E.imagine_on_rig(model, rig, [c], acts, return_collisions=True, observed_collisions=True)
+    _, _, _, prob_model = E.imagine_on_rig(model, rig, [c], acts, return_collisions=True)
+    env = gym.make("ViDAR-Imagine-v0", model=model, world_config=wcfg, action_mode="ego_motion",
+                   observed_collisions=True, horizon=c.num_future)
+    env.reset(options={"history": c})
+    infos = []
+    for t in range(c.num_future):
+        *_, term, _, info = env.step(acts[0, t])
+        infos.append(info)
+        if term:
+            break
+    steps = len(infos)
+    assert prob[0, 0] == 1.0 and prob_model[0, 0] < 1.0  # the box front, 3.55 m ahead, passes 5 m in the first step
+    assert [i["collision_prob"] for i in infos] == pytest.approx(list(prob[0, :steps]), abs=1e-6)
+    assert [i["predicted_collision"] for i in infos] == list(col[0, :steps])
+    rows = E.evaluate_simulator(model, [c], wcfg, mcfg.grid, actions=("logged",), observed_collisions="moving")
+    assert rows["ViDAR, logged"]["collision_peaks"] == [1.0]

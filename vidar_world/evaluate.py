@@ -221,31 +221,38 @@ def truth_on_rig(points, valid, rig) -> tuple[np.ndarray, np.ndarray, bool]:
 
 
 @torch.no_grad()
-def imagine_on_rig(model, rig, clips: list, actions, return_collisions: bool = False):
+def imagine_on_rig(model, rig, clips: list, actions, return_collisions: bool = False, observed_collisions=False):
     """What `ViDAR-Imagine-v0` returns for `clips` driven by `actions [B, F, 3]` (physical ego-motions).
 
     Runs the env's own `ImagineSimulator` with B rows (its reset encodes the histories, each step is one
     decoder step, the occupancy head and the env's rig read-out with the model's return decision), so
     evaluation and env cannot drift apart. Returns `(points [B, F, N, 3], valid [B, F, N])` numpy, and
-    the env's predicted collisions `[B, F]` bool as a third item with `return_collisions`.
+    with `return_collisions` also the env's predicted collisions `[B, F]` bool and the probability they
+    threshold, `collision_prob [B, F]` (the footprint's peak occupancy, as the env's `info`).
+    `observed_collisions`: the env's option of that name (the flag also fires on the newest history sweep's
+    returns in the ego box, at the threshold the checkpoint has for it).
     """
     from vidar_world.envs.imagine import ImagineSimulator
+    from vidar_world.geometry import apply_action
 
     a = np.asarray(actions, dtype=np.float32)
     B, F = a.shape[:2]
     if B != len(clips):
         raise ValueError(f"imagine_on_rig: {len(clips)} clips but actions for {B}")
-    sim = ImagineSimulator(model, rig, B, rig.lidar_to_ego)
+    sim = ImagineSimulator(model, rig, B, rig.lidar_to_ego, observed_collisions=observed_collisions)
     rows = np.arange(B)
     sim.start(rows, [sim.prepare_history(c) for c in clips], [None] * B)
-    pts, val, col = [], [], []
+    poses = [np.asarray(c.ego_poses[c.num_history - 1], np.float64) for c in clips]  # world-from-ego, as the env's
+    pts, val, col, prob = [], [], [], []
     for t in range(F):
-        frame = sim.advance(rows, a[:, t], steps=np.full(B, t + 1))
+        poses = [apply_action(q, m) for q, m in zip(poses, a[:, t])]
+        frame = sim.advance(rows, a[:, t], np.stack(poses), steps=np.full(B, t + 1))
         pts.append(frame.points)
         val.append(frame.valid)
         col.append(np.asarray(frame.collision, bool))
+        prob.append(np.asarray(frame.collision_prob, np.float64))
     out = (np.stack(pts, 1), np.stack(val, 1))
-    return out + (np.stack(col, 1),) if return_collisions else out
+    return out + (np.stack(col, 1), np.stack(prob, 1)) if return_collisions else out
 
 
 def ray_return_counts(pred_points, pred_valid, true_points, true_valid, grid) -> tuple[int, int, int]:
@@ -277,6 +284,9 @@ class _SimScores:
         # where the world's truth is known (SynthTown): rollouts whose true drive collides, predicted ones it does not
         # have (the env would end an episode the world drives on) and true ones not predicted; None without a world
         self.true_collided = self.false_collided = self.missed = None
+        # per rollout: the footprint's peak probability over the horizon (the episode ends at any threshold below it)
+        # and, with a world, whether the true drive collides: the counts at any other threshold (`crash_counts`)
+        self.peaks, self.truths = [], []
 
     def add(self, t: int, pred_points, pred_valid, true_points, true_valid, grid, resampled: bool = False):
         pv, tv = _returns(pred_points, pred_valid, grid), _returns(true_points, true_valid, grid)
@@ -302,13 +312,15 @@ class _SimScores:
                "predicted_collision_episodes": self.collided, "episodes": self.episodes}
         if self.true_collided is not None:
             out.update(true_collision_episodes=self.true_collided, false_collision_episodes=self.false_collided,
-                       missed_collision_episodes=self.missed)
+                       missed_collision_episodes=self.missed, true_collisions=list(self.truths))
+        if self.episodes:
+            out["collision_peaks"] = list(self.peaks)
         out["cd_mean"] = mean(out["cd"])
         return out
 
 
 def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_ACTIONS, progress=None, town_fn=None,
-                       batch_size: int = 4) -> dict:
+                       batch_size: int = 4, observed_collisions=False) -> dict:
     """The simulator table: what `ViDAR-Imagine-v0` returns, scored against the true sweep on the rig's rays.
 
     For each clip and each action mode ("logged": the clip's future actions; "left" / "right":
@@ -321,6 +333,7 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
     horizon and over all horizons (pooled over clips: ratios of summed ray counts), counts, and for the model rows
     the rollouts with a predicted collision; on SynthTown clips also how many true drives collide
     (`SynthTown.collides` along `SynthTown.drive`) and how many predicted collisions are false or true ones missed.
+    `observed_collisions` is the env's option for the flag (the clouds do not depend on it).
     """
     actions = tuple(actions)
     bad = [m for m in actions if m not in SIMULATOR_ACTIONS]
@@ -348,18 +361,21 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
                     fp, fv = town_of(c).true_future(c, a)
                 acts.append(a)
                 truth.append([truth_on_rig(fp[t], fv[t], rig) for t in range(F)])
-        pred_pts, pred_val, pred_col = imagine_on_rig(model, rig, list(chunk) * len(actions), np.stack(acts),
-                                                      return_collisions=True)
+        pred_pts, pred_val, pred_col, pred_prob = imagine_on_rig(model, rig, list(chunk) * len(actions), np.stack(acts),
+                                                                 return_collisions=True,
+                                                                 observed_collisions=observed_collisions)
         for k, (a, tr) in enumerate(zip(acts, truth)):
             mode, c = actions[k // len(chunk)], chunk[k % len(chunk)]
             row, predicted = rows[f"ViDAR, {mode}"], bool(pred_col[k].any())  # the env would end this episode
             row.episodes += 1
             row.collided += int(predicted)
+            row.peaks.append(float(pred_prob[k].max()))
             if synthtown:  # the true drive's own collision at the keyframes: SynthTown's cars never react to the ego
                 hit = bool(town_of(c).drive_collisions(c, a).any())
                 if row.true_collided is None:
                     row.true_collided = row.false_collided = row.missed = 0
                 row.true_collided += int(hit)
+                row.truths.append(hit)
                 row.false_collided += int(predicted and not hit)
                 row.missed += int(hit and not predicted)
             copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], a, c.lidar_to_ego)
@@ -374,6 +390,20 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
         if progress:
             progress.update(len(chunk))
     return {name: r.summary() for name, r in rows.items()}
+
+
+def crash_counts(peaks, truths, threshold: float) -> dict:
+    """Imagined episodes at another flag threshold, from a simulator row's `collision_peaks` and `true_collisions`.
+
+    An episode ends on a predicted collision where its peak footprint probability exceeds `threshold` (the env's
+    `collision_prob > collision_threshold`). Returns `{"predicted", "true", "false", "missed"}` episode counts.
+    """
+    p, t = np.asarray(peaks, np.float64), np.asarray(truths, bool)
+    if p.shape != t.shape or p.ndim != 1:
+        raise ValueError(f"crash_counts: {p.shape} peaks against {t.shape} truths")
+    pred = p > threshold
+    return {"predicted": int(pred.sum()), "true": int(t.sum()), "false": int((pred & ~t).sum()),
+            "missed": int((t & ~pred).sum())}
 
 
 # ---------------------------------------------------------------------------- report
@@ -404,7 +434,10 @@ def markdown_table(results: dict) -> str:
             "left / right: turns that were never driven, against the world's ray-cast truth for them. Predicted "
             "collisions: rollouts in which the env's collision check (occupancy in the ego footprint) fires, which "
             "would end an imagined episode; on SynthTown also those the true drive does not have (false), the true "
-            "drives that collide and those of them not predicted (missed).",
+            "drives that collide and those of them not predicted (missed). "
+            + (f"The flag is the env's with observed_collisions={results['observed_collisions']!r} (the newest history "
+               "sweep's returns in the ego box also fire it)" if results.get("observed_collisions") else "The flag is the model's")
+            + (f", at threshold {results['collision_threshold']:g}." if "collision_threshold" in results else "."),
             "",
             "| History | Method | Actions | " + " | ".join(hz) + " | Precision | Recall | Predicted collisions |",
             "|---|---|---|" + "---|" * F + "---|---|---|",
@@ -536,6 +569,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--simulator-clips", type=int, default=None,
                         help="clips per history for the simulator table, the first of the test clips (default and at most: --num-clips; 0: skip)")
     parser.add_argument("--cache-dir", default=None, help="clip cache for the test split (default: render on the fly)")
+    parser.add_argument("--observed-collisions", choices=("still", "moving"), default=None,
+                        help="score the env flag of ViDAR-Imagine-v0(observed_collisions=...) in the simulator table "
+                             "(default: the model's own flag, the env's default)")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--out", default="out/eval")
@@ -595,8 +631,12 @@ def run(args) -> int:
     model = load_model(ckpt)
     dvr = load_model(args.dvr_checkpoint) if args.dvr_checkpoint else None
     grid = model.config.grid
+    from vidar_world.envs.imagine import resolve_collision_threshold
+
+    observed = getattr(args, "observed_collisions", None) or False
     results = {"checkpoint": str(ckpt), "dvr_checkpoint": args.dvr_checkpoint, "num_clips": args.num_clips, "data": args.data,
-               "collision_threshold": model.config.collision_threshold,  # the env flag's, as imagine_on_rig uses it
+               "observed_collisions": observed,  # the env flag's option and threshold, as imagine_on_rig uses them
+               "collision_threshold": resolve_collision_threshold(model, None, observed),
                "split": split, "tables": {}}
     n_cf = args.num_clips if args.counterfactual_clips is None else args.counterfactual_clips
     n_sim = args.num_clips if getattr(args, "simulator_clips", None) is None else args.simulator_clips
@@ -622,7 +662,8 @@ def run(args) -> int:
         results["tables"][label] = rows
         if n_sim > 0:
             results["simulator"][label] = evaluate_simulator(model, clips[:n_sim], wcfg, grid, sim_actions, bar,
-                                                             town_fn=getattr(ds, "town", None), batch_size=args.batch_size)
+                                                             town_fn=getattr(ds, "town", None), batch_size=args.batch_size,
+                                                             observed_collisions=observed)
         if H == args.histories[0] and args.data == "synthtown" and n_cf > 0:
             cf_clips = clips[:n_cf]
             logged = rows["ViDAR (ours)"] if n_cf == len(clips) else evaluate_models({"ViDAR (ours)": model}, cf_clips, grid, args.batch_size)["ViDAR (ours)"]
