@@ -405,3 +405,21 @@ def test_crash_thresholds_reads_each_rollouts_peak_against_its_truth():
     assert lines[4] == "| 0.5 | 1 (1 / 0) | 1 (0 / 1) | 0 (0 / 0) |"
     with pytest.raises(ValueError, match="no simulator rows"):
         table({"simulator": {"1 s": {"LiDAR copy, logged": {"cd": [1.0]}}}}, [0.5])
+
+
+def test_crash_causes_counts_the_crashes_each_flag_found_by_what_they_hit():
+    table = load_script("benchmarks/crash_causes.py").found_table
+    row = lambda peaks, truth: {"collision_peaks": peaks, "true_collisions": truth}
+    truth = [True, True, False, True]
+    model = {"collision_threshold": 0.15, "simulator": {"1 s": {
+        "ViDAR, logged": row([0.0] * 4, [False] * 4), "ViDAR, left": row([0.1, 0.2, 0.9, 0.3], truth),
+        "ViDAR, right": row([0.0] * 4, [False] * 4)}}}
+    observed = {"collision_threshold": 0.75, "simulator": {"1 s": {
+        "ViDAR, logged": row([0.0] * 4, [False] * 4), "ViDAR, left": row([1.0, 0.2, 1.0, 1.0], truth),
+        "ViDAR, right": row([0.0] * 4, [False] * 4)}}}
+    crashes = {"logged": [], "left": [(0, "car_side"), (1, "static"), (3, "static")], "right": []}
+    lines = table(crashes, {"model": model, "observed": observed}).splitlines()
+    assert lines[0] == "| actions | hit | true crashes | found: model, 1 s history | found: observed, 1 s history |"
+    assert lines[2:] == ["| left | car_side | 1 | 0 | 1 |", "| left | static | 2 | 2 | 1 |"]
+    with pytest.raises(ValueError, match="truth differs"):
+        table({"logged": [], "left": [(2, "car")], "right": []}, {"model": model})

@@ -320,3 +320,29 @@ def test_docs_state_each_shipped_checkpoints_collision_threshold():
         th = ck.load_checkpoint(getattr(ck, name))["model_config"].collision_threshold
         assert f"{label} {th:g}" in envs, (name, th)
         assert f"{label.split()[0]} {th:g}" in readme, (name, th)
+
+
+def test_envs_page_crash_table_restates_the_evaluate_files():
+    # each cell of the flags' crash table is crash_counts over the recorded peaks, at the run's own threshold
+    from vidar_world.evaluate import crash_counts
+
+    res = ROOT / "docs" / "results"
+    text = (ROOT / "docs" / "envs.md").read_text()
+    runs = {("48 validation", "model"): "eval_val48_v9", ("48 validation", "observed"): "eval_val48_v9_observed",
+            ("16 test", "model"): "eval_test16_v9", ("16 test", "observed"): "eval_test16_v9_observed"}
+    checked = 0
+    for (where, flag), name in runs.items():
+        r = json.loads((res / f"{name}.json").read_text())
+        assert (r.get("observed_collisions") == "moving") == (flag == "observed")  # older runs: the model's flag
+        for mode, label in (("logged", "logged drives"), ("left", "left turns"), ("right", "right turns")):
+            row = next(line for line in text.splitlines() if line.startswith(f"| {where} {label}"))
+            cells = [c.strip() for c in row.strip("|").split("|")]
+            false_cell, found_cell = cells[1:3] if flag == "model" else cells[3:5]
+            counts = [crash_counts(r["simulator"][h][f"ViDAR, {mode}"]["collision_peaks"],
+                                   r["simulator"][h][f"ViDAR, {mode}"]["true_collisions"], r["collision_threshold"])
+                      for h in ("1 s", "3 s")]
+            assert false_cell == " / ".join(str(c["false"]) for c in counts), (name, mode)
+            if mode != "logged":
+                assert found_cell == " / ".join(str(c["true"] - c["missed"]) for c in counts), (name, mode)
+            checked += 1
+    assert checked == 12
