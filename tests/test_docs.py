@@ -128,6 +128,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_ppo16k_v4", "planning_ppo_residual16k_v4"), ("PPO", "residual PPO")),
     (("planning_ppo_residual16k_v4", "planning_ppo_residual16k_v7"), ("v4", "v7")),
     (("planning_ppo_residual16k_v7", "planning_ppo_residual16k_v8"), ("v7", "v8")),
+    (("planning_ppo_residual16k_v8", "planning_ppo_residual16k_v9"), ("v8", "v9")),
     (("planning_val_v4_mppi_alpha02", "planning_val_v4_mppi_alpha025"), ("MPPI, CVaR 0.2", "MPPI, CVaR 0.25")),
     (("planning_safety_v4_alpha025", "planning_safety_v5_fast"), ("v4", "fast (v5)")),
     (("planning_safety_v4_alpha025", "planning_safety_v6"), ("v4", "v6")),
@@ -247,7 +248,7 @@ def test_readme_summary_rows_restate_their_result_files():
     assert (f"on the test split's towns, which nothing was tuned on, CEM {held['cem_risk']['success']}/16 "
             f"({held['cem_risk']['own']} own) and MPPI {held['mppi_risk']['success']}/16 ({held['mppi_risk']['own']} own) "
             f"at {lo}-{hi}% of the true-world planner's progress") in row
-    ppo = {k: episode_summary(v) for k, v in json.loads((res / "planning_ppo_residual16k_v8.json").read_text())["results"].items()}
+    ppo = {k: episode_summary(v) for k, v in json.loads((res / "planning_ppo_residual16k_v9.json").read_text())["results"].items()}
     r, lk = ppo["ppo_residual"], ppo["lane_keeping"]
     assert (f"residual on lane keeping {r['success']}/16 ({r['own']} own, {r['unavoidable']} unavoidable) at "
             f"{r['progress']:.1f} m against lane keeping's {lk['progress']:.1f} m") in row
