@@ -4,12 +4,14 @@ For the clips one `evaluate` run scored (same split, clips and history; SynthTow
 right) that truly collides is classed by what the ego box first meets (`policies.scoring.collision_cause`: a moving
 car from the side, `car_side`; from behind a slow ego, `car_rear`; any other moving car, `car`; a building, pole,
 tree or parked car, `static`); then, for each results file given, how many of them its flag found (the rollout's
-peak probability above that run's threshold):
+peak probability above that run's threshold; "found" matches neither the step nor the obstacle: a flag that fired
+on something else in the same drive counts too):
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/crash_causes.py model=out/eval-val/results.json \\
-        observed=out/eval-val-observed/results.json
+        observed=out/eval-val-observed/results.json --json out/crash_causes.json
 
-The runs must have scored the same checkpoint's clips (split and clip count are read from the first).
+The runs must have scored the same checkpoint's clips (split and clip count are read from the first); each run's
+true crashes must be the re-driven ones.
 """
 
 from __future__ import annotations
@@ -25,12 +27,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-MODES = ("logged", "left", "right")
+from vidar_world.evaluate import SIMULATOR_ACTIONS as MODES  # noqa: E402
 
 
 def true_crashes(split: str, num_clips: int, world_cfg) -> dict:
     """`{mode: [(clip index, cause)]}` for the true drives of `evaluate`'s first `num_clips` clips that collide."""
-    from policies.scoring import collision_cause
+    from vidar_world.policies.scoring import collision_cause
     from vidar_world.data.dataset import split_seed
     from vidar_world.evaluate import counterfactual_actions
     from vidar_world.world.synthtown import SynthTown
@@ -52,6 +54,13 @@ def true_crashes(split: str, num_clips: int, world_cfg) -> dict:
 
 def found_table(crashes: dict, runs: dict) -> str:
     """Markdown: per (action, cause) the true crashes, and per run and history how many its flag found."""
+    for label, res in runs.items():
+        for hist, rows in res["simulator"].items():
+            for mode in MODES:
+                truth = {i for i, t in enumerate(rows[f"ViDAR, {mode}"]["true_collisions"]) if t}
+                if truth != {i for i, _ in crashes[mode]}:
+                    raise ValueError(f"{label}, {hist}, {mode}: its true crashes {sorted(truth)} are not the re-driven "
+                                     f"clips' {sorted(i for i, _ in crashes[mode])} (another split or clips?)")
     cols = [(label, hist) for label, res in runs.items() for hist in res["simulator"]]
     lines = ["| actions | hit | true crashes | " + " | ".join(f"found: {l}, {h} history" for l, h in cols) + " |",
              "|---|---|---:|" + "---:|" * len(cols)]
@@ -64,8 +73,6 @@ def found_table(crashes: dict, runs: dict) -> str:
             for label, hist in cols:
                 res = runs[label]
                 r = res["simulator"][hist][f"ViDAR, {mode}"]
-                if not all(r["true_collisions"][i] for i in idx):
-                    raise ValueError(f"{label}: its truth differs from the re-driven clips (another split or clips?)")
                 cells.append(str(sum(r["collision_peaks"][i] > res["collision_threshold"] for i in idx)))
             lines.append(f"| {mode} | {cause} | {len(idx)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -74,6 +81,8 @@ def found_table(crashes: dict, runs: dict) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("runs", nargs="+", metavar="LABEL=RESULTS", help="label=results.json of `vidar-world evaluate`")
+    ap.add_argument("--checkpoint", default=None, help="the runs' checkpoint, where its recorded path is not on this machine")
+    ap.add_argument("--json", default=None, help="also write the true crashes {mode: [[clip, cause], ...]} here")
     args = ap.parse_args(argv)
     runs = {}
     for spec in args.runs:
@@ -82,18 +91,25 @@ def main(argv=None) -> int:
             raise SystemExit(f"{spec!r}: expected LABEL=path/to/results.json")
         runs[label] = json.loads(Path(path).read_text())
     first = next(iter(runs.values()))
-    if len({r["checkpoint"] for r in runs.values()}) != 1 or len({r["split"] for r in runs.values()}) != 1:
-        raise SystemExit("the runs scored different checkpoints or splits")
+    for key in ("checkpoint", "split", "simulator_clips", "data"):
+        if len({str(r.get(key)) for r in runs.values()}) != 1:
+            raise SystemExit(f"the runs differ in {key}: {[r.get(key) for r in runs.values()]}")
+    if first.get("data", "synthtown") != "synthtown":
+        raise SystemExit(f"true crashes need SynthTown clips, the runs scored {first['data']}")
     from vidar_world.checkpoints import load_model
     from vidar_world.evaluate import _world_of_checkpoint
 
-    ckpt = first["checkpoint"]
+    ckpt = args.checkpoint or first["checkpoint"]
+    if not Path(ckpt).is_file():
+        raise SystemExit(f"checkpoint {ckpt} (recorded by the runs) is not here: pass --checkpoint")
     longest = max(int(round(2 * float(h.split()[0]))) for h in first["simulator"])  # "1 s" -> 2 frames, as evaluate
     wcfg = dataclasses.replace(_world_of_checkpoint(Path(ckpt), load_model(ckpt)), num_history=longest)
     crashes = true_crashes(first["split"], int(first["simulator_clips"]), wcfg)
     print(f"{ckpt}, {first['split']} split, {first['simulator_clips']} clips: true crashes by what they hit, and how many "
           "each flag found (at its run's threshold)")
     print(found_table(crashes, runs))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"runs": args.runs, "crashes": crashes}, indent=1))
     return 0
 
 

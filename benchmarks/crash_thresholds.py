@@ -7,8 +7,8 @@ any threshold without re-running the model:
     OMP_NUM_THREADS=1 .venv/bin/vidar-world evaluate --split val --num-clips 48 --counterfactual-clips 0 --out out/eval-val
     .venv/bin/python benchmarks/crash_thresholds.py out/eval-val/results.json --thresholds 0.1 0.15 0.2 0.25 0.3
 
-Prints one markdown row per threshold: per history and action, "predicted (false / missed)" of the rollouts,
-the truth's crash count in the header.
+Prints one markdown row per threshold (the run's own added, marked): per history and action, "predicted (false /
+missed)" of the rollouts, the truth's crash count in the header.
 """
 
 from __future__ import annotations
@@ -36,6 +36,8 @@ def crash_table(results: dict, thresholds) -> str:
     head = [f"{label} (truth {sum(r['true_collisions'])} of {len(r['true_collisions'])})" for label, r in cols]
     lines = ["| threshold | " + " | ".join(head) + " |", "|---" * (len(cols) + 1) + "|"]
     shipped = results.get("collision_threshold")
+    if shipped is not None and not any(abs(t - shipped) < 1e-9 for t in thresholds):
+        thresholds = sorted([*thresholds, shipped])
     for th in thresholds:
         cells = []
         for _, r in cols:

@@ -403,6 +403,7 @@ def test_crash_thresholds_reads_each_rollouts_peak_against_its_truth():
     assert lines[2] == "| 0.05 | 3 (3 / 0) | 2 (0 / 0) | 0 (0 / 0) |"  # 0.05 is not above 0.05
     assert lines[3] == "| 0.3 (run's) | 2 (2 / 0) | 1 (0 / 1) | 0 (0 / 0) |"
     assert lines[4] == "| 0.5 | 1 (1 / 0) | 1 (0 / 1) | 0 (0 / 0) |"
+    assert [l.split(" |")[0] for l in table(results, [0.5, 0.05]).splitlines()[2:]] == ["| 0.05", "| 0.3 (run's)", "| 0.5"]
     with pytest.raises(ValueError, match="no simulator rows"):
         table({"simulator": {"1 s": {"LiDAR copy, logged": {"cd": [1.0]}}}}, [0.5])
 
@@ -421,5 +422,6 @@ def test_crash_causes_counts_the_crashes_each_flag_found_by_what_they_hit():
     lines = table(crashes, {"model": model, "observed": observed}).splitlines()
     assert lines[0] == "| actions | hit | true crashes | found: model, 1 s history | found: observed, 1 s history |"
     assert lines[2:] == ["| left | car_side | 1 | 0 | 1 |", "| left | static | 2 | 2 | 1 |"]
-    with pytest.raises(ValueError, match="truth differs"):
-        table({"logged": [], "left": [(2, "car")], "right": []}, {"model": model})
+    for wrong in ([(2, "car")], [(0, "car_side"), (1, "static")]):  # a crash the run lacks; one the re-drive lacks
+        with pytest.raises(ValueError, match="are not the re-driven"):
+            table({"logged": [], "left": wrong, "right": []}, {"model": model})

@@ -230,8 +230,6 @@ def test_readme_summary_rows_restate_their_result_files():
     res = ROOT / "docs" / "results"
     runs = json.loads((res / "planning_safety_v9.json").read_text())["results"]  # the shipped checkpoint
     s = {k: episode_summary(v) for k, v in runs.items()}
-    # the points planner was last run with v8
-    s["cem_imagined"] = episode_summary(json.loads((res / "planning_safety_v8.json").read_text())["results"]["cem_imagined"])
     row = _readme_row("| Planning in")
     lo, hi = sorted(round(100 * s[k]["progress"] / s["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
     for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM"), ("cem_imagined", "CEM on the imagined points")):

@@ -302,14 +302,14 @@ def test_simulator_table_with_the_model(tiny_setup, synthtown_clips):
     assert set(rows) == {f"{who}, {m}" for m in ("logged", "left", "right") for who in ("ViDAR", "LiDAR copy", "Ground-plane prior")}
     for r in rows.values():
         assert r["frames"] == 1 and len(r["cd"]) == clips[0].num_future and r["truth_resampled_frames"] == 0
-    from envs.imagine import resolve_collision_threshold
+        assert all(0 <= h <= min(p, g) for h, p, g in zip(r["hits"], r["predicted_returns"], r["true_returns"]))
+    from vidar_world.envs.imagine import resolve_collision_threshold
 
     th = resolve_collision_threshold(model, None)
     for m in ("logged", "left", "right"):  # the recorded peak is what the env's flag thresholds
         r = rows[f"ViDAR, {m}"]
         assert len(r["collision_peaks"]) == 1 and 0.0 <= r["collision_peaks"][0] <= 1.0
         assert r["predicted_collision_episodes"] == int(r["collision_peaks"][0] > th)
-        assert all(0 <= h <= min(p, g) for h, p, g in zip(r["hits"], r["predicted_returns"], r["true_returns"]))
     # the static town moved by the known ego-motion beats a flat ground at 0.5 s, on the rig's rays too
     assert rows["LiDAR copy, logged"]["cd"][0] < 0.5 * rows["Ground-plane prior, logged"]["cd"][0]
     assert rows["Ground-plane prior, logged"]["precision_all"] > 0.5  # SynthTown's ground is flat at the mount height
@@ -363,16 +363,19 @@ def test_unwritable_out_fails_before_any_work(tmp_path, monkeypatch):
 
 def test_simulator_observed_flag_is_the_envs(tiny_setup, synthtown_clips):
     # With observed_collisions, evaluate's imagined rollout flags what the env flags: a return of the newest history
-    # sweep placed in the ego's path fires both at probability 1, step for step; evaluate_simulator records it.
+    # sweep placed in the ego's path fires both at probability 1 from the step that reaches it, and the two agree
+    # step for step over the whole horizon (the env told never to end); evaluate_simulator records it.
     import dataclasses
 
     import gymnasium as gym
+
+    from vidar_world.envs.rewards import never_terminate
 
     _, mcfg, model, _ = tiny_setup
     wcfg, ds, clips = synthtown_clips
     rig = E.lidar_rig(wcfg)
     c = clips[0]
-    ahead = c.ego_poses[-1] @ np.array([5.0, 0.0, 1.0, 1.0])  # 5 m ahead of the ego at now, 1 m up, in the world
+    ahead = c.ego_poses[-1] @ np.array([8.0, 0.0, 1.0, 1.0])  # 8 m ahead of the ego at now, 1 m up, in the world
     local = np.linalg.inv(c.ego_poses[-1] @ c.lidar_to_ego) @ ahead
     pts, val = c.history_points.copy(), c.history_valid.copy()
     pts[-1, :3], val[-1, :3] = local[:3] + np.array([[0, 0, 0], [0.05, 0, 0], [0, 0.05, 0]]), True
@@ -381,17 +384,12 @@ def test_simulator_observed_flag_is_the_envs(tiny_setup, synthtown_clips):
     _, _, col, prob = E.imagine_on_rig(model, rig, [c], acts, return_collisions=True, observed_collisions=True)
     _, _, _, prob_model = E.imagine_on_rig(model, rig, [c], acts, return_collisions=True)
     env = gym.make("ViDAR-Imagine-v0", model=model, world_config=wcfg, action_mode="ego_motion",
-                   observed_collisions=True, horizon=c.num_future)
+                   observed_collisions=True, horizon=c.num_future, termination_fn=never_terminate)
     env.reset(options={"history": c})
-    infos = []
-    for t in range(c.num_future):
-        *_, term, _, info = env.step(acts[0, t])
-        infos.append(info)
-        if term:
-            break
-    steps = len(infos)
-    assert prob[0, 0] == 1.0 and prob_model[0, 0] < 1.0  # the box front, 3.55 m ahead, passes 5 m in the first step
-    assert [i["collision_prob"] for i in infos] == pytest.approx(list(prob[0, :steps]), abs=1e-6)
-    assert [i["predicted_collision"] for i in infos] == list(col[0, :steps])
+    infos = [env.step(acts[0, t])[4] for t in range(c.num_future)]
+    # the box front, 3.55 m ahead of the ego, reaches 6.55 m after one 3 m step and passes 8 m in the second
+    assert prob[0, 0] == prob_model[0, 0] < 1.0 and prob[0, 1] == 1.0 and c.num_future >= 3
+    assert [i["collision_prob"] for i in infos] == pytest.approx(list(prob[0]), abs=1e-6)
+    assert [i["predicted_collision"] for i in infos] == list(col[0])
     rows = E.evaluate_simulator(model, [c], wcfg, mcfg.grid, actions=("logged",), observed_collisions="moving")
     assert rows["ViDAR, logged"]["collision_peaks"] == [1.0]
