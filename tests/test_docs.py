@@ -321,27 +321,34 @@ def test_docs_state_each_shipped_checkpoints_collision_threshold():
         assert f"{label.split()[0]} {th:g}" in readme, (name, th)
 
 
-def test_envs_page_crash_table_restates_the_evaluate_files():
-    # each cell of the flags' crash table is crash_counts over the recorded peaks, at the run's own threshold
+def test_envs_page_crash_tables_restate_the_evaluate_files():
+    # each cell of the flags' crash table is crash_counts over the recorded peaks, at the run's own threshold; the
+    # table by cause sums the runs' found crashes over crash_causes.py's classes of the same clips
     from vidar_world.evaluate import crash_counts
 
     res = ROOT / "docs" / "results"
-    text = (ROOT / "docs" / "envs.md").read_text()
-    runs = {("48 validation", "model"): "eval_val48_v9", ("48 validation", "observed"): "eval_val48_v9_observed",
-            ("16 test", "model"): "eval_test16_v9", ("16 test", "observed"): "eval_test16_v9_observed"}
-    checked = 0
-    for (where, flag), name in runs.items():
-        r = json.loads((res / f"{name}.json").read_text())
-        assert (r.get("observed_collisions") == "moving") == (flag == "observed")  # older runs: the model's flag
+    lines = (ROOT / "docs" / "envs.md").read_text().splitlines()
+    flags = {"model": (None, 1), "still": ("still", 3), "observed": ("moving", 5)}  # option, first cell of the flag
+    runs = {(where, flag): json.loads((res / f"eval_{n}_v9{'' if flag == 'model' else '_' + flag}.json").read_text())
+            for where, n in (("48 validation", "val48"), ("16 test", "test16")) for flag in flags}
+    for (where, flag), r in runs.items():
+        assert r.get("observed_collisions") == flags[flag][0] or (flag == "model" and not r.get("observed_collisions"))
         for mode, label in (("logged", "logged drives"), ("left", "left turns"), ("right", "right turns")):
-            row = next(line for line in text.splitlines() if line.startswith(f"| {where} {label}"))
+            row = next(line for line in lines if line.startswith(f"| {where} {label}"))
             cells = [c.strip() for c in row.strip("|").split("|")]
-            false_cell, found_cell = cells[1:3] if flag == "model" else cells[3:5]
+            false_cell, found_cell = cells[flags[flag][1] : flags[flag][1] + 2]
             counts = [crash_counts(r["simulator"][h][f"ViDAR, {mode}"]["collision_peaks"],
                                    r["simulator"][h][f"ViDAR, {mode}"]["true_collisions"], r["collision_threshold"])
                       for h in ("1 s", "3 s")]
-            assert false_cell == " / ".join(str(c["false"]) for c in counts), (name, mode)
-            if mode != "logged":
-                assert found_cell == " / ".join(str(c["true"] - c["missed"]) for c in counts), (name, mode)
-            checked += 1
-    assert checked == 12
+            assert false_cell == " / ".join(str(c["false"]) for c in counts), (where, flag, mode)
+            assert found_cell == ("-" if mode == "logged" else " / ".join(str(c["true"] - c["missed"]) for c in counts))
+    crashes = json.loads((res / "crash_causes_v9_val48.json").read_text())["crashes"]
+    for kind, causes, start in (("static", {"static"}, "| 10 static"), ("moving", {"car", "car_side", "car_rear"}, "| 8 moving")):
+        row = next(line for line in lines if line.startswith(start))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        for k, flag in enumerate(("model", "still", "observed")):
+            r = runs[("48 validation", flag)]
+            found = [sum(r["simulator"][h][f"ViDAR, {m}"]["collision_peaks"][i] > r["collision_threshold"]
+                         for m, hits in crashes.items() for i, cause in hits if cause in causes) for h in ("1 s", "3 s")]
+            assert cells[1 + k].strip("*") == " / ".join(map(str, found)), (kind, flag)
+        assert start == f"| {sum(cause in causes for hits in crashes.values() for _, cause in hits)} {kind}"
