@@ -5,7 +5,8 @@ right) that truly collides is classed by what the ego box first meets (`policies
 car from the side, `car_side`; from behind a slow ego, `car_rear`; any other moving car, `car`; a building, pole,
 tree or parked car, `static`); then, for each results file given, how many of them its flag found (the rollout's
 peak probability above that run's threshold; "found" matches neither the step nor the obstacle: a flag that fired
-on something else in the same drive counts too):
+on something else in the same drive counts too); and for each logged drive a flag ends falsely, where the ego box was
+at the step that ended it (`false_crash_cause`):
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/crash_causes.py model=out/eval-val/results.json \\
         observed=out/eval-val-observed/results.json --json out/crash_causes.json
@@ -50,6 +51,58 @@ def true_crashes(split: str, num_clips: int, world_cfg) -> dict:
                 pose, time = town.drive(clip, a)[k]
                 out[mode].append((i, collision_cause(town, pose, time, a[k])))
     return out
+
+
+MARGINS = (0.25, 0.5, 1.0)  # m: how close the ego box came to a static obstacle (box grown by this much)
+
+
+def false_crash_cause(town, clip, actions, step: int) -> str:
+    """Why a drive the true world drives on may read as a crash at future `step` (1-based) of `actions`:
+    "where a car was" if a moving car overlapped the ego box of that step at one of the history's times (the model
+    keeps a car where it saw it), else "static within M m" for the smallest margin M at which the box, grown by M,
+    overlaps a building, pole, tree or parked car, else "nothing near"."""
+    from vidar_world.world.ego import boxes_overlap, footprint
+
+    pose, _ = town.drive(clip, actions)[step - 1]
+    c0, h0, yaw0 = footprint(pose)
+    for k in range(clip.num_history):
+        cc, ch, cy = town.cars.footprints(clip.now - 0.5 * k)
+        if boxes_overlap(c0, h0, yaw0, cc, ch, cy).any():
+            return "where a car was"
+    ob = town.town.obstacles
+    for m in MARGINS:
+        if boxes_overlap(c0, h0 + m, yaw0, ob.center, ob.half, ob.yaw).any():
+            return f"static within {m:g} m"
+    return "nothing near"
+
+
+def false_logged_crashes(runs: dict, split: str, world_cfg, model) -> list[str]:
+    """Markdown lines: for each run's logged drives that end on a false crash, the clip, the step of the peak (the
+    drive re-imagined with the run's flag) and `false_crash_cause`."""
+    from vidar_world.data.dataset import split_seed
+    from vidar_world.evaluate import imagine_on_rig, lidar_rig
+    from vidar_world.world.synthtown import SynthTown
+
+    rig, towns, lines = lidar_rig(world_cfg), {}, []
+    for label, res in runs.items():
+        for hist, rows in res["simulator"].items():
+            r, th = rows["ViDAR, logged"], res["collision_threshold"]
+            for i, (peak, truth) in enumerate(zip(r["collision_peaks"], r["true_collisions"])):
+                if truth or peak <= th:
+                    continue
+                seed, idx = split_seed(split, i, world_cfg.clips_per_town)
+                town = towns.setdefault(seed, SynthTown(seed, world_cfg))
+                clip = town.clip(idx).last_history(int(round(2 * float(hist.split()[0]))))
+                a = np.asarray(clip.future_actions, np.float32)
+                prob = imagine_on_rig(model, rig, [clip], a[None], return_collisions=True,
+                                      observed_collisions=res.get("observed_collisions") or False)[3][0]
+                if abs(float(prob.max()) - peak) > 1e-4:
+                    raise ValueError(f"{label}, {hist}, clip {i}: re-imagined peak {prob.max():.4f}, the run recorded {peak:.4f}")
+                step = int(np.argmax(prob > th)) + 1  # the step that ends the episode
+                lines.append(f"| {label} | {hist} | {i} (town {seed}) | {step} | {prob[step - 1]:.2f} | "
+                             f"{false_crash_cause(town, clip, a, step)} |")
+    head = ["| flag | history | clip | step ending it | probability | the ego box there |", "|---|---|---|---:|---:|---|"]
+    return head + lines
 
 
 def found_table(crashes: dict, runs: dict) -> str:
@@ -103,13 +156,17 @@ def main(argv=None) -> int:
     if not Path(ckpt).is_file():
         raise SystemExit(f"checkpoint {ckpt} (recorded by the runs) is not here: pass --checkpoint")
     longest = max(int(round(2 * float(h.split()[0]))) for h in first["simulator"])  # "1 s" -> 2 frames, as evaluate
-    wcfg = dataclasses.replace(_world_of_checkpoint(Path(ckpt), load_model(ckpt)), num_history=longest)
+    model = load_model(ckpt)
+    wcfg = dataclasses.replace(_world_of_checkpoint(Path(ckpt), model), num_history=longest)
     crashes = true_crashes(first["split"], int(first["simulator_clips"]), wcfg)
     print(f"{ckpt}, {first['split']} split, {first['simulator_clips']} clips: true crashes by what they hit, and how many "
           "each flag found (at its run's threshold)")
     print(found_table(crashes, runs))
+    print("\nLogged drives ending on a false crash: where the ego box was at the step that ended it")
+    false = false_logged_crashes(runs, first["split"], wcfg, model)
+    print("\n".join(false))
     if args.json:
-        Path(args.json).write_text(json.dumps({"runs": args.runs, "crashes": crashes}, indent=1))
+        Path(args.json).write_text(json.dumps({"runs": args.runs, "crashes": crashes, "false_logged": false[2:]}, indent=1))
     return 0
 
 

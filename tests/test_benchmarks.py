@@ -425,3 +425,31 @@ def test_crash_causes_counts_the_crashes_each_flag_found_by_what_they_hit():
     for wrong in ([(2, "car")], [(0, "car_side"), (1, "static")]):  # a crash the run lacks; one the re-drive lacks
         with pytest.raises(ValueError, match="are not the re-driven"):
             table({"logged": [], "left": wrong, "right": []}, {"model": model})
+
+
+def test_false_crash_cause_tells_a_cars_old_place_from_a_near_static_box():
+    # the ego box 10 m along x at the step; a car stood there at a history time, or a static box lies 0.4 m beside it
+    import types
+
+    import numpy as np
+
+    cause = load_script("benchmarks/crash_causes.py").false_crash_cause
+    pose = np.eye(4)
+    pose[0, 3] = 10.0
+    far = (np.array([[90.0, 90.0]]), np.array([[2.25, 0.95]]), np.array([0.0]))
+
+    def town(car_at_history: bool, static_gap: float | None):
+        at = lambda t: (np.array([[10.0 + 1.3, 0.0]]), np.array([[2.25, 0.95]]), np.array([0.0])) if (
+            car_at_history and t < 5.0) else far
+        half = 0.95  # the ego box's half width (FOOTPRINT_HALF), static box of half width 0.5 beside it
+        centre = [[10.0, (half + 0.5 + static_gap) if static_gap is not None else 80.0]]
+        ob = types.SimpleNamespace(center=np.array(centre), half=np.array([[0.5, 0.5]]), yaw=np.array([0.0]))
+        return types.SimpleNamespace(drive=lambda clip, a: [(pose, 6.0)], cars=types.SimpleNamespace(footprints=at),
+                                     town=types.SimpleNamespace(obstacles=ob))
+
+    clip = types.SimpleNamespace(num_history=2, now=5.0)
+    assert cause(town(False, None), clip, None, 1) == "nothing near"
+    assert cause(town(False, 0.4), clip, None, 1) == "static within 0.5 m"
+    assert cause(town(False, 0.1), clip, None, 1) == "static within 0.25 m"
+    assert cause(town(True, 0.1), clip, None, 1) == "where a car was"  # the car stood there at 4.5 s (the older history frame)
+    assert cause(town(False, 2.0), clip, None, 1) == "nothing near"

@@ -352,3 +352,16 @@ def test_envs_page_crash_tables_restate_the_evaluate_files():
                          for m, hits in crashes.items() for i, cause in hits if cause in causes) for h in ("1 s", "3 s")]
             assert cells[1 + k].strip("*") == " / ".join(map(str, found)), (kind, flag)
         assert start == f"| {sum(cause in causes for hits in crashes.values() for _, cause in hits)} {kind}"
+    # where the ego box was when a logged drive ended falsely: the rows crash_causes.py wrote for both sets
+    false = [line.strip("| ").split(" | ") for n in ("val48", "test16")
+             for line in json.loads((res / f"crash_causes_v9_{n}.json").read_text())["false_logged"]]
+    for flag, name in (("model", "model's (0.15)"), ("still", '`"still"` (0.3)'), ("observed", "`True` (0.75)")):
+        row = next(line.strip() for line in lines if line.strip().startswith(f"| {name} |"))  # a table inside a list item
+        cells = [c.strip().split(" ")[0] for c in row.strip("|").split("|")]
+        causes = [f[-1] for f in false if f[0] == flag]
+        want = [len(causes), causes.count("where a car was"), causes.count("static within 1 m"), causes.count("nothing near")]
+        assert cells[1:5] == [str(n) for n in want], (flag, cells, want)
+        assert len(causes) == sum(crash_counts(r["simulator"][h]["ViDAR, logged"]["collision_peaks"],
+                                               r["simulator"][h]["ViDAR, logged"]["true_collisions"],
+                                               r["collision_threshold"])["false"]
+                                  for (where, f), r in runs.items() if f == flag for h in ("1 s", "3 s"))
