@@ -41,7 +41,9 @@ def true_crashes(split: str, num_clips: int, world_cfg) -> dict:
     towns, out = {}, {m: [] for m in MODES}
     for i in range(num_clips):
         seed, idx = split_seed(split, i, world_cfg.clips_per_town)
-        town = towns.setdefault(seed, SynthTown(seed, world_cfg))
+        if seed not in towns:
+            towns[seed] = SynthTown(seed, world_cfg)
+        town = towns[seed]
         clip = town.clip(idx)
         for mode in MODES:
             a = np.asarray(clip.future_actions, np.float32) if mode == "logged" else counterfactual_actions(clip, mode)
@@ -57,10 +59,11 @@ MARGINS = (0.25, 0.5, 1.0)  # m: how close the ego box came to a static obstacle
 
 
 def false_crash_cause(town, clip, actions, step: int) -> str:
-    """Why a drive the true world drives on may read as a crash at future `step` (1-based) of `actions`:
-    "where a car was" if a moving car overlapped the ego box of that step at one of the history's times (the model
-    keeps a car where it saw it), else "static within M m" for the smallest margin M at which the box, grown by M,
-    overlaps a building, pole, tree or parked car, else "nothing near"."""
+    """What lay at the ego box of future `step` (1-based) of `actions`, for a drive the true world drives on:
+    "a car's box at now - X s" for the latest history frame at which a moving car's box overlapped it (the model
+    may keep a car where it saw it), else "static in the box grown by M m" for the smallest margin M at which the box,
+    its half extents grown by M, overlaps a building, pole, tree or parked car (so within M m, up to M * sqrt 2 at the
+    corners), else "nothing near". Only the keyframe pose is looked at, and moving cars only at the history's times."""
     from vidar_world.world.ego import boxes_overlap, footprint
 
     pose, _ = town.drive(clip, actions)[step - 1]
@@ -68,17 +71,21 @@ def false_crash_cause(town, clip, actions, step: int) -> str:
     for k in range(clip.num_history):
         cc, ch, cy = town.cars.footprints(clip.now - 0.5 * k)
         if boxes_overlap(c0, h0, yaw0, cc, ch, cy).any():
-            return "where a car was"
+            return f"a car's box at now - {0.5 * k:g} s"
     ob = town.town.obstacles
     for m in MARGINS:
         if boxes_overlap(c0, h0 + m, yaw0, ob.center, ob.half, ob.yaw).any():
-            return f"static within {m:g} m"
+            return f"static in the box grown by {m:g} m"
     return "nothing near"
 
 
-def false_logged_crashes(runs: dict, split: str, world_cfg, model) -> list[str]:
-    """Markdown lines: for each run's logged drives that end on a false crash, the clip, the step of the peak (the
-    drive re-imagined with the run's flag) and `false_crash_cause`."""
+FALSE_HEAD = ["| flag | history | clip | town | step ending it | probability | the ego box there |",
+              "|---|---|---:|---|---:|---:|---|"]
+
+
+def false_logged_crashes(runs: dict, split: str, world_cfg, model) -> list[dict]:
+    """For each run's logged drives that end on a false crash: the clip, the step that ended it (the drive
+    re-imagined with the run's flag), its probability and `false_crash_cause`."""
     from vidar_world.data.dataset import split_seed
     from vidar_world.evaluate import imagine_on_rig, lidar_rig
     from vidar_world.world.synthtown import SynthTown
@@ -91,7 +98,9 @@ def false_logged_crashes(runs: dict, split: str, world_cfg, model) -> list[str]:
                 if truth or peak <= th:
                     continue
                 seed, idx = split_seed(split, i, world_cfg.clips_per_town)
-                town = towns.setdefault(seed, SynthTown(seed, world_cfg))
+                if seed not in towns:
+                    towns[seed] = SynthTown(seed, world_cfg)
+                town = towns[seed]
                 clip = town.clip(idx).last_history(int(round(2 * float(hist.split()[0]))))
                 a = np.asarray(clip.future_actions, np.float32)
                 prob = imagine_on_rig(model, rig, [clip], a[None], return_collisions=True,
@@ -99,10 +108,10 @@ def false_logged_crashes(runs: dict, split: str, world_cfg, model) -> list[str]:
                 if abs(float(prob.max()) - peak) > 1e-4:
                     raise ValueError(f"{label}, {hist}, clip {i}: re-imagined peak {prob.max():.4f}, the run recorded {peak:.4f}")
                 step = int(np.argmax(prob > th)) + 1  # the step that ends the episode
-                lines.append(f"| {label} | {hist} | {i} (town {seed}) | {step} | {prob[step - 1]:.2f} | "
-                             f"{false_crash_cause(town, clip, a, step)} |")
-    head = ["| flag | history | clip | step ending it | probability | the ego box there |", "|---|---|---|---:|---:|---|"]
-    return head + lines
+                lines.append({"flag": label, "history": hist, "clip": i, "town": seed, "step": step,
+                              "probability": round(float(prob[step - 1]), 4),
+                              "cause": false_crash_cause(town, clip, a, step)})
+    return lines
 
 
 def found_table(crashes: dict, runs: dict) -> str:
@@ -164,9 +173,10 @@ def main(argv=None) -> int:
     print(found_table(crashes, runs))
     print("\nLogged drives ending on a false crash: where the ego box was at the step that ended it")
     false = false_logged_crashes(runs, first["split"], wcfg, model)
-    print("\n".join(false))
+    print("\n".join(FALSE_HEAD + [f"| {r['flag']} | {r['history']} | {r['clip']} | {r['town']} | {r['step']} | "
+                                   f"{r['probability']:.2f} | {r['cause']} |" for r in false]))
     if args.json:
-        Path(args.json).write_text(json.dumps({"runs": args.runs, "crashes": crashes, "false_logged": false[2:]}, indent=1))
+        Path(args.json).write_text(json.dumps({"runs": args.runs, "crashes": crashes, "false_logged": false}, indent=1))
     return 0
 
 

@@ -428,28 +428,32 @@ def test_crash_causes_counts_the_crashes_each_flag_found_by_what_they_hit():
 
 
 def test_false_crash_cause_tells_a_cars_old_place_from_a_near_static_box():
-    # the ego box 10 m along x at the step; a car stood there at a history time, or a static box lies 0.4 m beside it
+    # the ego box at step 2 of the drive lies 10 m along x; a car stood there at a history frame, or a static box
+    # lies beside it with a gap; poses of other steps elsewhere, so the step is the one looked at
     import types
 
     import numpy as np
 
     cause = load_script("benchmarks/crash_causes.py").false_crash_cause
-    pose = np.eye(4)
-    pose[0, 3] = 10.0
+    pose = lambda x: np.array([[1, 0, 0, x], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
     far = (np.array([[90.0, 90.0]]), np.array([[2.25, 0.95]]), np.array([0.0]))
 
-    def town(car_at_history: bool, static_gap: float | None):
+    def town(car_time: float | None, static_gap: float | None):
         at = lambda t: (np.array([[10.0 + 1.3, 0.0]]), np.array([[2.25, 0.95]]), np.array([0.0])) if (
-            car_at_history and t < 5.0) else far
-        half = 0.95  # the ego box's half width (FOOTPRINT_HALF), static box of half width 0.5 beside it
-        centre = [[10.0, (half + 0.5 + static_gap) if static_gap is not None else 80.0]]
+            car_time is not None and abs(t - car_time) < 1e-9) else far
+        centre = [[10.0 + 1.3, (0.95 + 0.5 + static_gap) if static_gap is not None else 80.0]]  # static half 0.5
         ob = types.SimpleNamespace(center=np.array(centre), half=np.array([[0.5, 0.5]]), yaw=np.array([0.0]))
-        return types.SimpleNamespace(drive=lambda clip, a: [(pose, 6.0)], cars=types.SimpleNamespace(footprints=at),
-                                     town=types.SimpleNamespace(obstacles=ob))
+        return types.SimpleNamespace(drive=lambda clip, a: [(pose(-30.0), 5.5), (pose(10.0), 6.0), (pose(50.0), 6.5)],
+                                     cars=types.SimpleNamespace(footprints=at), town=types.SimpleNamespace(obstacles=ob))
 
-    clip = types.SimpleNamespace(num_history=2, now=5.0)
-    assert cause(town(False, None), clip, None, 1) == "nothing near"
-    assert cause(town(False, 0.4), clip, None, 1) == "static within 0.5 m"
-    assert cause(town(False, 0.1), clip, None, 1) == "static within 0.25 m"
-    assert cause(town(True, 0.1), clip, None, 1) == "where a car was"  # the car stood there at 4.5 s (the older history frame)
-    assert cause(town(False, 2.0), clip, None, 1) == "nothing near"
+    clip = types.SimpleNamespace(num_history=2, now=5.0)  # history frames at 5.0 and 4.5 s
+    assert cause(town(None, None), clip, None, 2) == "nothing near"
+    assert cause(town(None, 0.1), clip, None, 2) == "static in the box grown by 0.25 m"
+    assert cause(town(None, 0.4), clip, None, 2) == "static in the box grown by 0.5 m"
+    assert cause(town(None, 0.75), clip, None, 2) == "static in the box grown by 1 m"
+    assert cause(town(None, 2.0), clip, None, 2) == "nothing near"
+    assert cause(town(None, 0.1), clip, None, 1) == cause(town(None, 0.1), clip, None, 3) == "nothing near"
+    assert cause(town(5.0, 0.1), clip, None, 2) == "a car's box at now - 0 s"
+    assert cause(town(4.5, None), clip, None, 2) == "a car's box at now - 0.5 s"
+    assert cause(town(4.0, None), clip, None, 2) == "nothing near"  # before the history
+    assert cause(town(6.0, None), clip, None, 2) == "nothing near"  # the step's own time is not looked at

@@ -343,6 +343,9 @@ def test_envs_page_crash_tables_restate_the_evaluate_files():
             assert false_cell == " / ".join(str(c["false"]) for c in counts), (where, flag, mode)
             assert found_cell == ("-" if mode == "logged" else " / ".join(str(c["true"] - c["missed"]) for c in counts))
     crashes = json.loads((res / "crash_causes_v9_val48.json").read_text())["crashes"]
+    for mode, hits in crashes.items():  # the classified crashes are the evaluate files' true ones
+        truth = runs[("48 validation", "model")]["simulator"]["1 s"][f"ViDAR, {mode}"]["true_collisions"]
+        assert {i for i, _ in hits} == {i for i, t in enumerate(truth) if t}, mode
     for kind, causes, start in (("static", {"static"}, "| 10 static"), ("moving", {"car", "car_side", "car_rear"}, "| 8 moving")):
         row = next(line for line in lines if line.startswith(start))
         cells = [c.strip() for c in row.strip("|").split("|")]
@@ -352,16 +355,24 @@ def test_envs_page_crash_tables_restate_the_evaluate_files():
                          for m, hits in crashes.items() for i, cause in hits if cause in causes) for h in ("1 s", "3 s")]
             assert cells[1 + k].strip("*") == " / ".join(map(str, found)), (kind, flag)
         assert start == f"| {sum(cause in causes for hits in crashes.values() for _, cause in hits)} {kind}"
-    # where the ego box was when a logged drive ended falsely: the rows crash_causes.py wrote for both sets
-    false = [line.strip("| ").split(" | ") for n in ("val48", "test16")
-             for line in json.loads((res / f"crash_causes_v9_{n}.json").read_text())["false_logged"]]
+    # where the ego box was when a logged drive ended falsely: the rows crash_causes.py wrote, one per false run of
+    # each flag, split and history (the same clips as the evaluate files'), in columns that add up
+    false = {n: json.loads((res / f"crash_causes_v9_{n}.json").read_text())["false_logged"] for n in ("val48", "test16")}
+    for (where, flag), r in runs.items():
+        n = "val48" if where.startswith("48") else "test16"
+        for h in ("1 s", "3 s"):
+            row = r["simulator"][h]["ViDAR, logged"]
+            want = {i for i, (p, t) in enumerate(zip(row["collision_peaks"], row["true_collisions"]))
+                    if p > r["collision_threshold"] and not t}
+            assert want == {f["clip"] for f in false[n] if f["flag"] == flag and f["history"] == h}, (where, flag, h)
+    rows = [f for n in false for f in false[n]]
     for flag, name in (("model", "model's (0.15)"), ("still", '`"still"` (0.3)'), ("observed", "`True` (0.75)")):
         row = next(line.strip() for line in lines if line.strip().startswith(f"| {name} |"))  # a table inside a list item
-        cells = [c.strip().split(" ")[0] for c in row.strip("|").split("|")]
-        causes = [f[-1] for f in false if f[0] == flag]
-        want = [len(causes), causes.count("where a car was"), causes.count("static within 1 m"), causes.count("nothing near")]
-        assert cells[1:5] == [str(n) for n in want], (flag, cells, want)
-        assert len(causes) == sum(crash_counts(r["simulator"][h]["ViDAR, logged"]["collision_peaks"],
-                                               r["simulator"][h]["ViDAR, logged"]["true_collisions"],
-                                               r["collision_threshold"])["false"]
-                                  for (where, f), r in runs.items() if f == flag for h in ("1 s", "3 s"))
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        mine = [f for f in rows if f["flag"] == flag]
+        causes = [f["cause"] for f in mine]
+        want = [len(mine), len({(f["town"], f["clip"]) for f in mine}), causes.count("a car's box at now - 0 s"),
+                causes.count("static in the box grown by 1 m"), causes.count("nothing near")]
+        assert cells[1:6] == [str(n) for n in want] and sum(want[2:]) == want[0], (flag, cells, want)
+        th = float(name.split("(")[1].rstrip(")"))
+        assert all(r["collision_threshold"] == th for (where, f), r in runs.items() if f == flag)
