@@ -31,20 +31,25 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from vidar_world.evaluate import SIMULATOR_ACTIONS as MODES  # noqa: E402
 
 
+def town_and_clip(towns: dict, split: str, item: int, world_cfg):
+    """`evaluate`'s clip `item` of `split` (as `SynthTownDataset`) and its town, built once into `towns`."""
+    from vidar_world.data.dataset import split_seed
+    from vidar_world.world.synthtown import SynthTown
+
+    seed, idx = split_seed(split, item, world_cfg.clips_per_town)
+    if seed not in towns:
+        towns[seed] = SynthTown(seed, world_cfg)
+    return towns[seed], towns[seed].clip(idx)
+
+
 def true_crashes(split: str, num_clips: int, world_cfg) -> dict:
     """`{mode: [(clip index, cause)]}` for the true drives of `evaluate`'s first `num_clips` clips that collide."""
-    from vidar_world.policies.scoring import collision_cause
-    from vidar_world.data.dataset import split_seed
     from vidar_world.evaluate import counterfactual_actions
-    from vidar_world.world.synthtown import SynthTown
+    from vidar_world.policies.scoring import collision_cause
 
     towns, out = {}, {m: [] for m in MODES}
     for i in range(num_clips):
-        seed, idx = split_seed(split, i, world_cfg.clips_per_town)
-        if seed not in towns:
-            towns[seed] = SynthTown(seed, world_cfg)
-        town = towns[seed]
-        clip = town.clip(idx)
+        town, clip = town_and_clip(towns, split, i, world_cfg)
         for mode in MODES:
             a = np.asarray(clip.future_actions, np.float32) if mode == "logged" else counterfactual_actions(clip, mode)
             hits = town.drive_collisions(clip, a)
@@ -86,9 +91,7 @@ FALSE_HEAD = ["| flag | history | clip | town | step ending it | probability | t
 def false_logged_crashes(runs: dict, split: str, world_cfg, model) -> list[dict]:
     """For each run's logged drives that end on a false crash: the clip, the step that ended it (the drive
     re-imagined with the run's flag), its probability and `false_crash_cause`."""
-    from vidar_world.data.dataset import split_seed
     from vidar_world.evaluate import imagine_on_rig, lidar_rig
-    from vidar_world.world.synthtown import SynthTown
 
     rig, towns, lines = lidar_rig(world_cfg), {}, []
     for label, res in runs.items():
@@ -97,18 +100,15 @@ def false_logged_crashes(runs: dict, split: str, world_cfg, model) -> list[dict]
             for i, (peak, truth) in enumerate(zip(r["collision_peaks"], r["true_collisions"])):
                 if truth or peak <= th:
                     continue
-                seed, idx = split_seed(split, i, world_cfg.clips_per_town)
-                if seed not in towns:
-                    towns[seed] = SynthTown(seed, world_cfg)
-                town = towns[seed]
-                clip = town.clip(idx).last_history(int(round(2 * float(hist.split()[0]))))
+                town, clip = town_and_clip(towns, split, i, world_cfg)
+                clip = clip.last_history(int(round(2 * float(hist.split()[0]))))
                 a = np.asarray(clip.future_actions, np.float32)
                 prob = imagine_on_rig(model, rig, [clip], a[None], return_collisions=True,
                                       observed_collisions=res.get("observed_collisions") or False)[3][0]
                 if abs(float(prob.max()) - peak) > 1e-4:
                     raise ValueError(f"{label}, {hist}, clip {i}: re-imagined peak {prob.max():.4f}, the run recorded {peak:.4f}")
                 step = int(np.argmax(prob > th)) + 1  # the step that ends the episode
-                lines.append({"flag": label, "history": hist, "clip": i, "town": seed, "step": step,
+                lines.append({"flag": label, "history": hist, "clip": i, "town": town.seed, "step": step,
                               "probability": round(float(prob[step - 1]), 4),
                               "cause": false_crash_cause(town, clip, a, step)})
     return lines

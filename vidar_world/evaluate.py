@@ -280,13 +280,10 @@ class _SimScores:
         self.hits, self.pred, self.true = np.zeros(F, np.int64), np.zeros(F, np.int64), np.zeros(F, np.int64)
         self.empty = 0
         self.resampled = 0
-        self.episodes = self.collided = 0  # rollouts, and those with a predicted collision (model rows only)
-        # where the world's truth is known (SynthTown): rollouts whose true drive collides, predicted ones it does not
-        # have (the env would end an episode the world drives on) and true ones not predicted; None without a world
-        self.true_collided = self.false_collided = self.missed = None
-        # per rollout: the footprint's peak probability over the horizon (the episode ends at any threshold below it)
-        # and, with a world, whether the true drive collides: the counts at any other threshold (`crash_counts`)
-        self.peaks, self.truths = [], []
+        # per rollout (model rows only): did the env's flag end it, and the footprint's peak probability over the
+        # horizon (the episode ends at any threshold below it); where the world's truth is known (SynthTown), does the
+        # true drive collide (None without a world). The counts of `summary` and of `crash_counts` come from these.
+        self.predicted, self.peaks, self.truths = [], [], None
 
     def add(self, t: int, pred_points, pred_valid, true_points, true_valid, grid, resampled: bool = False):
         pv, tv = _returns(pred_points, pred_valid, grid), _returns(true_points, true_valid, grid)
@@ -309,11 +306,12 @@ class _SimScores:
                "recall_all": ratio(self.hits.sum(), self.true.sum()),
                "hits": self.hits.tolist(), "predicted_returns": self.pred.tolist(), "true_returns": self.true.tolist(),
                "truth_resampled_frames": self.resampled,
-               "predicted_collision_episodes": self.collided, "episodes": self.episodes}
-        if self.true_collided is not None:
-            out.update(true_collision_episodes=self.true_collided, false_collision_episodes=self.false_collided,
-                       missed_collision_episodes=self.missed, true_collisions=list(self.truths))
-        if self.episodes:
+               "predicted_collision_episodes": sum(self.predicted), "episodes": len(self.predicted)}
+        if self.truths is not None:  # rollouts whose true drive collides, predicted ones it does not have, true ones missed
+            pred, hit = np.asarray(self.predicted, bool), np.asarray(self.truths, bool)
+            out.update(true_collision_episodes=int(hit.sum()), false_collision_episodes=int((pred & ~hit).sum()),
+                       missed_collision_episodes=int((hit & ~pred).sum()), true_collisions=list(self.truths))
+        if self.predicted:
             out["collision_peaks"] = list(self.peaks)
         out["cd_mean"] = mean(out["cd"])
         return out
@@ -366,18 +364,12 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
                                                                  observed_collisions=observed_collisions)
         for k, (a, tr) in enumerate(zip(acts, truth)):
             mode, c = actions[k // len(chunk)], chunk[k % len(chunk)]
-            row, predicted = rows[f"ViDAR, {mode}"], bool(pred_col[k].any())  # the env would end this episode
-            row.episodes += 1
-            row.collided += int(predicted)
+            row = rows[f"ViDAR, {mode}"]
+            row.predicted.append(bool(pred_col[k].any()))  # the env would end this episode
             row.peaks.append(float(pred_prob[k].max()))
             if synthtown:  # the true drive's own collision at the keyframes: SynthTown's cars never react to the ego
-                hit = bool(town_of(c).drive_collisions(c, a).any())
-                if row.true_collided is None:
-                    row.true_collided = row.false_collided = row.missed = 0
-                row.true_collided += int(hit)
-                row.truths.append(hit)
-                row.false_collided += int(predicted and not hit)
-                row.missed += int(hit and not predicted)
+                row.truths = [] if row.truths is None else row.truths
+                row.truths.append(bool(town_of(c).drive_collisions(c, a).any()))
             copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], a, c.lidar_to_ego)
             gd, ghit = baselines.ground_plane_depth(dirs, float(c.lidar_to_ego[2, 3]))
             ground = dirs * gd[:, None]
