@@ -68,6 +68,9 @@ def parse_args(argv=None):
     p.add_argument("--ppo-envs", type=int, default=8)
     p.add_argument("--ppo-azimuths", type=int, default=128, help="LiDAR azimuths of the imagined training env (read-out cost)")
     p.add_argument("--town-seeds", default=None, help="comma list of SynthTown seeds (default: the envs' default towns)")
+    p.add_argument("--ppo-town-seeds", default=None,
+                   help="towns PPO trains in (default: the envs' default towns, whatever --town-seeds scores on, so an "
+                        "agent scored on the test towns never saw them)")
     p.add_argument("--small-town", action="store_true", help="a 2 x 2 town with 4 moving cars (fast smoke runs)")
     p.add_argument("--calibrate", type=int, default=0, metavar="N",
                    help="first compare the imagined obstacle map with the true one on N clips (logged actions) per logit threshold")
@@ -293,7 +296,7 @@ def train_ppo(model, args, world_config, lidar_height, residual: bool = False):
 
     wc = dataclasses.replace(world_config, lidar=dataclasses.replace(world_config.lidar, azimuths=args.ppo_azimuths))
     venv = make_sb3_vec_env("ViDAR-Imagine-v0", num_envs=args.ppo_envs, model=model, world_config=wc, horizon=args.steps,
-                            **town_kwargs(args))
+                            town_seeds=ppo_town_seeds(args))
     venv.seed(args.seed + 10_000)  # training scenes: other seeds than the scored episodes
     res = LaneKeepingResidual(lidar_height) if residual else None
     venv = make_feature_vec_env(venv, lidar_height, residual=res)
@@ -314,6 +317,13 @@ def parse_town_seeds(text: str) -> tuple[int, ...]:
 
 def town_kwargs(args) -> dict:
     return {"town_seeds": parse_town_seeds(args.town_seeds)} if args.town_seeds else {}
+
+
+def ppo_town_seeds(args) -> tuple[int, ...]:
+    """The towns PPO trains in: `--ppo-town-seeds`, else the envs' default towns (not `--town-seeds`, the scored ones)."""
+    from vidar_world.envs.core import DEFAULT_TOWN_SEEDS
+
+    return parse_town_seeds(args.ppo_town_seeds) if args.ppo_town_seeds else DEFAULT_TOWN_SEEDS
 
 
 def run_episode(env, policy, seed: int, steps: int, bar=None):
@@ -379,7 +389,8 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
                 if any(n.endswith(("_obs", "_observed")) for n in rows_by_policy) else "") + ".")
     for name in PPO_POLICIES:
         if f"{name}_seconds" in extra:
-            notes += f" {name}: {args.ppo_steps} imagined PPO steps ({args.ppo_envs} envs) in {extra[f'{name}_seconds']:.0f} s."
+            notes += (f" {name}: {args.ppo_steps} imagined PPO steps ({args.ppo_envs} envs, towns "
+                      f"{list(ppo_town_seeds(args))}) in {extra[f'{name}_seconds']:.0f} s.")
     hits = {name: Counter("+".join(r["obstacle"]) for r in rows if r.get("obstacle")) for name, rows in rows_by_policy.items()}
     if any(hits.values()):
         notes += " Static collisions by what the ego box overlapped: " + "; ".join(

@@ -118,19 +118,31 @@ def test_mbrl_table_counts_static_collisions_by_what_was_hit():
     assert "Static collisions" not in mod.table({"cem_truth": [row()]}, mod.parse_args([]), {"total_seconds": 1.0})
 
 
-def test_mbrl_script_smoke(tmp_path):
+def test_mbrl_script_smoke(tmp_path, monkeypatch):
     import importlib.util
     from pathlib import Path
+
+    import vidar_world.envs.sb3 as sb3
 
     path = Path(__file__).resolve().parents[1] / "examples" / "mbrl_rollouts.py"
     spec = importlib.util.spec_from_file_location("mbrl_rollouts", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    trained_in, make = [], sb3.make_sb3_vec_env
+
+    def recording_make(*a, **kw):
+        venv = make(*a, **kw)
+        trained_in.append(venv.venv.core.town_seeds)  # the towns its starts are drawn from
+        return venv
+
+    monkeypatch.setattr(sb3, "make_sb3_vec_env", recording_make)
     rc = mod.main(["--checkpoint", "random-tiny", "--episodes", "1", "--steps", "2", "--samples", "8", "--horizon", "2",
                    "--elites", "2", "--ppo-steps", "16", "--ppo-envs", "2", "--ppo-azimuths", "32", "--small-town",
-                   "--town-seeds", "3", "--threads", "1", "--out", str(tmp_path), "--calibrate", "1",
+                   "--town-seeds", "3", "--ppo-town-seeds", "4", "--threads", "1", "--out", str(tmp_path), "--calibrate", "1",
                    "--policies", "straight,lane_keeping,cem_imagined,cem_truth,ppo_imagined,ppo_residual"])
     assert rc == 0
+    # each agent trained in its own town, not in the town it is scored on (--town-seeds 3)
+    assert trained_in == [(4,), (4,)]
     md = (tmp_path / "mbrl_table.md").read_text()
     for name in ("straight", "lane_keeping", "cem_imagined", "cem_truth", "ppo_imagined", "ppo_residual"):
         assert f"| {name} |" in md
