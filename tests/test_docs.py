@@ -129,6 +129,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_ppo_residual16k_v4", "planning_ppo_residual16k_v7"), ("v4", "v7")),
     (("planning_ppo_residual16k_v7", "planning_ppo_residual16k_v8"), ("v7", "v8")),
     (("planning_ppo_residual16k_v8", "planning_ppo_residual16k_v9"), ("v8", "v9")),
+    (("planning_ppo_residual16k_v9", "planning_ppo_residual16k_v9_testtowns"), ("default towns", "test towns")),
     (("planning_val_v4_mppi_alpha02", "planning_val_v4_mppi_alpha025"), ("MPPI, CVaR 0.2", "MPPI, CVaR 0.25")),
     (("planning_safety_v4_alpha025", "planning_safety_v5_fast"), ("v4", "fast (v5)")),
     (("planning_safety_v4_alpha025", "planning_safety_v6"), ("v4", "v6")),
@@ -228,33 +229,39 @@ def test_readme_summary_rows_restate_their_result_files():
     from vidar_world.policies.scoring import episode_summary
 
     res = ROOT / "docs" / "results"
-    runs = json.loads((res / "planning_safety_v9.json").read_text())["results"]  # the shipped checkpoint
-    s = {k: episode_summary(v) for k, v in runs.items()}
     row = _readme_row("| Planning in")
-    lo, hi = sorted(round(100 * s[k]["progress"] / s["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
-    for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM"), ("cem_imagined", "CEM on the imagined points")):
-        head = f"{name} {s[k]['success']}/16"
-        assert head in row, k
-        if k != "cem_imagined":  # the risk planners' own collisions follow their success
-            assert f"({s[k]['own']} own" in row.split(head)[1][:40], k
-    assert f"at {lo}-{hi}% of the true-world planner's progress" in row
+    held_part, default_part = row.split("Default towns:")  # each town set's numbers, from its own files
+
+    def summaries(name):
+        return {k: episode_summary(v) for k, v in json.loads((res / f"{name}.json").read_text())["results"].items()}
+
+    def share(s, k):
+        return round(100 * s[k]["progress"] / s["cem_truth"]["progress"])
+
+    def ppo_text(p):
+        r, lk = p["ppo_residual"], p["lane_keeping"]
+        return (f"{r['success']}/16 ({r['own']} own, {r['unavoidable']} unavoidable) at {r['progress']:.1f} m against "
+                f"lane keeping's {lk['progress']:.1f} m")
+
     held_run = json.loads((res / "planning_safety_v9_testtowns.json").read_text())
     assert all(src["args"]["town_seeds"] == "2000000,2000001,2000002,2000003"  # the test split's towns, as the row says
                for src in held_run["sources"].values())
-    held = {k: episode_summary(v) for k, v in held_run["results"].items()}
-    lo, hi = sorted(round(100 * held[k]["progress"] / held["cem_truth"]["progress"]) for k in ("cem_risk", "mppi_risk"))
-    assert (f"on the test split's towns, which nothing was tuned on, CEM {held['cem_risk']['success']}/16 "
-            f"({held['cem_risk']['own']} own) and MPPI {held['mppi_risk']['success']}/16 ({held['mppi_risk']['own']} own) "
-            f"at {lo}-{hi}% of the true-world planner's progress") in row
-    ppo = {k: episode_summary(v) for k, v in json.loads((res / "planning_ppo_residual16k_v9.json").read_text())["results"].items()}
-    r, lk = ppo["ppo_residual"], ppo["lane_keeping"]
-    assert (f"residual on lane keeping {r['success']}/16 ({r['own']} own, {r['unavoidable']} unavoidable) at "
-            f"{r['progress']:.1f} m against lane keeping's {lk['progress']:.1f} m") in row
-    fast = {k: episode_summary(v) for k, v in json.loads((res / "planning_safety_v5_fast.json").read_text())["results"].items()}
-    for k, name in (("mppi_risk", "MPPI"), ("cem_risk", "CEM")):
-        f = fast[k]
-        share = round(100 * f["progress"] / fast["cem_truth"]["progress"])
-        assert f"fast {name} {f['success']}/16 ({f['own']} own) at {share}%" in row, k
+    held = summaries("planning_safety_v9_testtowns")
+    lo, hi = sorted(share(held, k) for k in ("cem_risk", "mppi_risk"))
+    assert (f"CEM {held['cem_risk']['success']}/16 ({held['cem_risk']['own']} own collision) and MPPI "
+            f"{held['mppi_risk']['success']}/16 ({held['mppi_risk']['own']} own)" in held_part)
+    assert f"at {lo}-{hi}% of the true-world planner's progress (it owns {'none' if held['cem_truth']['own'] == 0 else 'some'})" in held_part
+    ppo_held_run = json.loads((res / "planning_ppo_residual16k_v9_testtowns.json").read_text())
+    assert ppo_held_run["args"]["town_seeds"] == "2000000,2000001,2000002,2000003" and not ppo_held_run["args"]["ppo_town_seeds"]
+    ppo_held = summaries("planning_ppo_residual16k_v9_testtowns")
+    lk = ppo_held["lane_keeping"]
+    assert f"{ppo_text(ppo_held)} ({lk['success']}/16, {lk['own']} own)" in held_part
+    s = summaries("planning_safety_v9")  # the default towns
+    for k, name in (("cem_risk", "CEM"), ("mppi_risk", "MPPI"), ("cem_imagined", "CEM on the imagined points")):
+        assert f"{name} {s[k]['success']}/16 ({s[k]['own']} own" in default_part, k
+    lo, hi = sorted(share(s, k) for k in ("cem_risk", "mppi_risk"))
+    assert f"at {lo}-{hi}%" in default_part
+    assert f"PPO {ppo_text(summaries('planning_ppo_residual16k_v9'))}" in default_part
     depth = {name: r for name, n, r in json.loads((res / "bench_env_decoder_depth_amd.json").read_text())["rows"] if n == 1}
     fast_ratio = (depth["ViDAR-Imagine-v0 (fast, 1 decoder layer)"]["ms_per_vec_step"]
                   / depth["SynthTown-v0 (ray casts)"]["ms_per_vec_step"])
