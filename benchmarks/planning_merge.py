@@ -2,7 +2,8 @@
 
 A run's policy names do not say its flags (`cem_risk_obs` with or without `--observed-moving`), so each row
 is named here: `NAME=RESULTS.json:POLICY`. The runs must have driven the same episodes (env seeds and towns);
-the output keeps each row's source and its run's arguments, for `benchmarks/planning_table.py`.
+the output keeps each row's source and its run's arguments, for `benchmarks/planning_table.py`. A row may come from
+a merged file: it then keeps the source that file recorded for it.
 
     .venv/bin/python benchmarks/planning_merge.py docs/results/planning_observed_v8_testtowns.json \
         cem_truth=docs/results/planning_safety_v8_testtowns.json:cem_truth \
@@ -27,7 +28,9 @@ def merge(rows: list[str]) -> dict:
         if policy not in run["results"]:
             raise ValueError(f"row {spec!r}: {path} has no policy {policy!r} (it has {sorted(run['results'])})")
         rows_ = run["results"][policy]
-        a = run["args"]
+        # a merged file (this script's output) keeps each row's source: take the row's own run, not the file's
+        source = run["sources"][policy] if "sources" in run else {"file": path, "policy": policy, "args": run["args"]}
+        a = source["args"]
         drive = [r["seed"] for r in rows_], a.get("town_seeds"), a.get("steps"), a.get("horizon")
         towns = [r.get("town") for r in rows_]  # older files do not record each episode's town
         if episodes is None:
@@ -37,7 +40,7 @@ def merge(rows: list[str]) -> dict:
                              f"({episodes}, towns {first_towns})")
         first_towns = first_towns if None not in first_towns else towns
         out["results"][name] = rows_
-        out["sources"][name] = {"file": path, "policy": policy, "args": run["args"]}
+        out["sources"][name] = source
     return out
 
 

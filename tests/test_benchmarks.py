@@ -388,6 +388,13 @@ def test_planning_merge_names_rows_and_refuses_other_episodes(tmp_path):
     assert list(merge([f"cem_truth={old}:cem_truth", f"moving={b}:cem_risk_obs"])["results"]) == ["cem_truth", "moving"]
     with pytest.raises(ValueError, match="NAME=RESULTS.json:POLICY"):
         merge([f"{b}"])
+    merged = tmp_path / "merged.json"  # a row of a merged file keeps the run it came from, and is checked against it
+    merged.write_text(json.dumps(out))
+    again = merge([f"truth={merged}:cem_truth", f"moving={merged}:moving", f"more={b}:cem_risk_obs"])
+    assert again["sources"]["moving"] == {"file": str(b), "policy": "cem_risk_obs", "args": {"town_seeds": "7"}}
+    assert again["results"]["truth"] == out["results"]["cem_truth"]
+    with pytest.raises(ValueError, match="other episodes"):
+        merge([f"truth={merged}:cem_truth", f"moving={c}:cem_risk_obs"])
 
 
 def test_crash_thresholds_reads_each_rollouts_peak_against_its_truth():

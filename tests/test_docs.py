@@ -143,6 +143,8 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_val_v8_alpha025", "planning_val_v8_alpha03"), ("CVaR 0.25", "CVaR 0.3")),
     (("planning_observed_v8_testtowns", "planning_observed_v8_default", "planning_observed_v8_val"),
      ("test towns", "default towns", "validation")),
+    (("planning_observed_v9_testtowns", "planning_observed_v9_default", "planning_observed_v9_val"),
+     ("test towns", "default towns", "validation")),
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
@@ -262,6 +264,12 @@ def test_readme_summary_rows_restate_their_result_files():
     lo, hi = sorted(share(s, k) for k in ("cem_risk", "mppi_risk"))
     assert f"at {lo}-{hi}%" in default_part
     assert f"PPO {ppo_text(summaries('planning_ppo_residual16k_v9'))}" in default_part
+    obs = _readme_row("| Planning on imagination and the ego's own LiDAR sweeps")
+    for name, where in (("testtowns", "on the test towns"), ("default", "on the default towns"), ("val", "on the validation episodes")):
+        o = summaries(f"planning_observed_v9_{name}")
+        k = "cem_risk_obs + moving + free"
+        own = "with no collision" if o[k]["own"] + o[k]["unavoidable"] == 0 else f"({o[k]['own']} own)"
+        assert f"{o[k]['success']}/16 {own} at {share(o, k)}% {where}" in obs, name
     depth = {name: r for name, n, r in json.loads((res / "bench_env_decoder_depth_amd.json").read_text())["rows"] if n == 1}
     fast_ratio = (depth["ViDAR-Imagine-v0 (fast, 1 decoder layer)"]["ms_per_vec_step"]
                   / depth["SynthTown-v0 (ray casts)"]["ms_per_vec_step"])
