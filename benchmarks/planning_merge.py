@@ -29,6 +29,8 @@ def merge(rows: list[str]) -> dict:
             raise ValueError(f"row {spec!r}: {path} has no policy {policy!r} (it has {sorted(run['results'])})")
         rows_ = run["results"][policy]
         # a merged file (this script's output) keeps each row's source: take the row's own run, not the file's
+        if "sources" in run and policy not in run["sources"]:
+            raise ValueError(f"row {spec!r}: {path} is a merged file with no source recorded for {policy!r}")
         source = run["sources"][policy] if "sources" in run else {"file": path, "policy": policy, "args": run["args"]}
         a = source["args"]
         drive = [r["seed"] for r in rows_], a.get("town_seeds"), a.get("steps"), a.get("horizon")

@@ -374,7 +374,8 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
         share = f"{m / ref_prog:.0%}" if ref_prog else "-"
         lines.append(f"| {name} | {e['success']}/{e['n']} [{lo:.2f}, {hi:.2f}] | {e['own']} / {e['unavoidable']} | {m:.1f} [{plo:.1f}, {phi:.1f}] "
                      f"| {share} | {per} | {f'{plan:.2f}' if plan else '-'} |")
-    notes = (f"\n{args.episodes} episodes x {args.steps} steps (0.5 s) in SynthTown-v0, env seeds {args.seed}..{args.seed + args.episodes - 1}; "
+    notes = (f"\n{args.episodes} episodes x {args.steps} steps (0.5 s) in SynthTown-v0, env seeds {args.seed}..{args.seed + args.episodes - 1} "
+             f"(towns {args.town_seeds or 'the default ones'}); "
              f"planners K={args.samples} x T={args.horizon}, {args.iterations} iterations, replan every {args.replan_every}"
              + (f", speed anchors {' / '.join(f'{v:g}' for v in args.anchor_speeds)} m per step; " if args.anchor_speeds else "; ")
              + f"checkpoint {args.checkpoint}; imagined map from "
@@ -429,6 +430,7 @@ def main(argv=None) -> int:
     for name in PPO_POLICIES:
         if name in policies:
             print(f"training {name} in imagination: {args.ppo_steps} steps on {args.ppo_envs} envs ...", flush=True)
+            extra["ppo_town_seeds"] = list(ppo_town_seeds(args))  # resolved: the towns it trained in
             policies[name], extra[f"{name}_seconds"] = train_ppo(model, args, world_config, float(world_config.lidar.mount[2]),
                                                                  residual=name == "ppo_residual")
     results = {}

@@ -395,6 +395,10 @@ def test_planning_merge_names_rows_and_refuses_other_episodes(tmp_path):
     assert again["results"]["truth"] == out["results"]["cem_truth"]
     with pytest.raises(ValueError, match="other episodes"):
         merge([f"truth={merged}:cem_truth", f"moving={c}:cem_risk_obs"])
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({**out, "sources": {}}))
+    with pytest.raises(ValueError, match="no source recorded for 'moving'"):
+        merge([f"x={broken}:moving"])
 
 
 def test_crash_thresholds_reads_each_rollouts_peak_against_its_truth():

@@ -213,7 +213,8 @@ def _readme_row(start: str) -> str:
 
 
 def test_readme_summary_rows_restate_their_result_files():
-    """The README's speed and planning rows quote docs/results/bench_*.json and planning_safety_v4_{anchors,alpha025}.json."""
+    """The README's speed and planning rows quote docs/results/bench_*.json and the v9 planning files
+    (planning_safety_v9*, planning_ppo_residual16k_v9*, planning_observed_v9_*)."""
     bt = json.loads((ROOT / "docs" / "results" / "bench_train.json").read_text())["times"]
     mean = {k: sum(v) / len(v) for k, v in bt.items()}
     v1, auto = next(iter(mean.values())), list(mean.values())[-1]
@@ -257,19 +258,28 @@ def test_readme_summary_rows_restate_their_result_files():
     assert ppo_held_run["args"]["town_seeds"] == "2000000,2000001,2000002,2000003" and not ppo_held_run["args"]["ppo_town_seeds"]
     ppo_held = summaries("planning_ppo_residual16k_v9_testtowns")
     lk = ppo_held["lane_keeping"]
-    assert f"{ppo_text(ppo_held)} ({lk['success']}/16, {lk['own']} own)" in held_part
+    assert f"{ppo_text(ppo_held)} ({lk['success']}/16, {lk['own']} own;" in held_part
     s = summaries("planning_safety_v9")  # the default towns
     for k, name in (("cem_risk", "CEM"), ("mppi_risk", "MPPI"), ("cem_imagined", "CEM on the imagined points")):
         assert f"{name} {s[k]['success']}/16 ({s[k]['own']} own" in default_part, k
     lo, hi = sorted(share(s, k) for k in ("cem_risk", "mppi_risk"))
     assert f"at {lo}-{hi}%" in default_part
-    assert f"PPO {ppo_text(summaries('planning_ppo_residual16k_v9'))}" in default_part
+    runs = json.loads((res / "planning_safety_v9.json").read_text())["results"]
+    own_hits = [r.get("obstacle") for r in runs["cem_risk"] if r["collision"] and r["cause"] == "static"]
+    assert "own, all poles)" in default_part and own_hits and all(h == ["pole"] for h in own_hits)
+    ppo_default = summaries("planning_ppo_residual16k_v9")
+    assert f"PPO {ppo_text(ppo_default)} ({ppo_default['lane_keeping']['success']}/16)" in default_part
     obs = _readme_row("| Planning on imagination and the ego's own LiDAR sweeps")
     for name, where in (("testtowns", "on the test towns"), ("default", "on the default towns"), ("val", "on the validation episodes")):
         o = summaries(f"planning_observed_v9_{name}")
         k = "cem_risk_obs + moving + free"
         own = "with no collision" if o[k]["own"] + o[k]["unavoidable"] == 0 else f"({o[k]['own']} own)"
         assert f"{o[k]['success']}/16 {own} at {share(o, k)}% {where}" in obs, name
+    alone = [summaries(f"planning_observed_v8_{n}") for n in ("testtowns", "default", "val")]  # no model: v8's runs
+    k = "cem_observed + moving (no model)"
+    assert all(a[k]["own"] == 0 for a in alone)
+    lo, hi = min(share(a, k) for a in alone), max(share(a, k) for a in alone)
+    assert f"no own collision at {lo}-{hi}% on the three sets" in obs
     depth = {name: r for name, n, r in json.loads((res / "bench_env_decoder_depth_amd.json").read_text())["rows"] if n == 1}
     fast_ratio = (depth["ViDAR-Imagine-v0 (fast, 1 decoder layer)"]["ms_per_vec_step"]
                   / depth["SynthTown-v0 (ray casts)"]["ms_per_vec_step"])

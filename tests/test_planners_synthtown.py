@@ -120,6 +120,7 @@ def test_mbrl_table_counts_static_collisions_by_what_was_hit():
 
 def test_mbrl_script_smoke(tmp_path, monkeypatch):
     import importlib.util
+    import json
     from pathlib import Path
 
     import vidar_world.envs.sb3 as sb3
@@ -141,12 +142,17 @@ def test_mbrl_script_smoke(tmp_path, monkeypatch):
                    "--town-seeds", "3", "--ppo-town-seeds", "4", "--threads", "1", "--out", str(tmp_path), "--calibrate", "1",
                    "--policies", "straight,lane_keeping,cem_imagined,cem_truth,ppo_imagined,ppo_residual"])
     assert rc == 0
-    # each agent trained in its own town, not in the town it is scored on (--town-seeds 3)
+    # each agent trained in its own town, not in the town it is scored on (--town-seeds 3), and the files say so
     assert trained_in == [(4,), (4,)]
+    assert json.loads((tmp_path / "mbrl_results.json").read_text())["ppo_town_seeds"] == [4]
+    # without --ppo-town-seeds PPO trains in the envs' default towns, never in the scored --town-seeds
+    from vidar_world.envs.core import DEFAULT_TOWN_SEEDS
+
+    assert mod.ppo_town_seeds(mod.parse_args(["--town-seeds", "3"])) == DEFAULT_TOWN_SEEDS
     md = (tmp_path / "mbrl_table.md").read_text()
     for name in ("straight", "lane_keeping", "cem_imagined", "cem_truth", "ppo_imagined", "ppo_residual"):
         assert f"| {name} |" in md
-    assert "ppo_residual: 16 imagined PPO steps" in md
+    assert "ppo_residual: 16 imagined PPO steps (2 envs, towns [4])" in md and "(towns 3)" in md
     assert "| read-out (points) |" in md and "| true LiDAR (reference) |" in md
 
 
