@@ -130,6 +130,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_ppo_residual16k_v7", "planning_ppo_residual16k_v8"), ("v7", "v8")),
     (("planning_ppo_residual16k_v8", "planning_ppo_residual16k_v9"), ("v8", "v9")),
     (("planning_ppo_residual16k_v9", "planning_ppo_residual16k_v9_testtowns"), ("default towns", "test towns")),
+    (("planning_ppo_residual16k_v9_testtowns", "planning_ppo_residual16k_v9_testtowns_seed16"), ("episodes 0-15", "episodes 16-31")),
     (("planning_val_v4_mppi_alpha02", "planning_val_v4_mppi_alpha025"), ("MPPI, CVaR 0.2", "MPPI, CVaR 0.25")),
     (("planning_safety_v4_alpha025", "planning_safety_v5_fast"), ("v4", "fast (v5)")),
     (("planning_safety_v4_alpha025", "planning_safety_v6"), ("v4", "v6")),
@@ -138,6 +139,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v7", "planning_safety_v8"), ("v7", "v8")),
     (("planning_safety_v8", "planning_safety_v8_testtowns"), ("default towns", "test towns")),
     (("planning_safety_v8_testtowns", "planning_safety_v9_testtowns"), ("v8", "v9")),
+    (("planning_safety_v9_testtowns", "planning_safety_v9_testtowns_seed16"), ("episodes 0-15", "episodes 16-31")),
     (("planning_safety_v8", "planning_safety_v9"), ("v8", "v9")),
     (("planning_val_v8_alpha025", "planning_val_v9"), ("v8", "v9")),
     (("planning_val_v8_alpha025", "planning_val_v8_alpha03"), ("CVaR 0.25", "CVaR 0.3")),
@@ -259,6 +261,14 @@ def test_readme_summary_rows_restate_their_result_files():
     ppo_held = summaries("planning_ppo_residual16k_v9_testtowns")
     lk = ppo_held["lane_keeping"]
     assert f"{ppo_text(ppo_held)} ({lk['success']}/16, {lk['own']} own;" in held_part
+    for name in ("planning_safety_v9_testtowns_seed16", "planning_ppo_residual16k_v9_testtowns_seed16"):
+        a = json.loads((res / f"{name}.json").read_text())["args"]  # the test towns, the other 16 episodes
+        assert (a["town_seeds"], a["seed"], a["episodes"]) == ("2000000,2000001,2000002,2000003", 16, 16), name
+    more, more_ppo = summaries("planning_safety_v9_testtowns_seed16"), summaries("planning_ppo_residual16k_v9_testtowns_seed16")
+    c = more["cem_risk"]
+    assert f"CEM on 16 more test episodes {c['success']}/16 ({c['own']} own) at {share(more, 'cem_risk')}%" in held_part
+    assert (f"on 16 more test episodes {ppo_text(more_ppo)} ({more_ppo['lane_keeping']['success']}/16)"
+            .replace("against lane keeping's ", "against ") in held_part)
     s = summaries("planning_safety_v9")  # the default towns
     for k, name in (("cem_risk", "CEM"), ("mppi_risk", "MPPI"), ("cem_imagined", "CEM on the imagined points")):
         assert f"{name} {s[k]['success']}/16 ({s[k]['own']} own" in default_part, k
