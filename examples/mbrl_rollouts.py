@@ -374,8 +374,9 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
         share = f"{m / ref_prog:.0%}" if ref_prog else "-"
         lines.append(f"| {name} | {e['success']}/{e['n']} [{lo:.2f}, {hi:.2f}] | {e['own']} / {e['unavoidable']} | {m:.1f} [{plo:.1f}, {phi:.1f}] "
                      f"| {share} | {per} | {f'{plan:.2f}' if plan else '-'} |")
+    towns = f"towns {args.town_seeds}" if args.town_seeds else "the envs' default towns"
     notes = (f"\n{args.episodes} episodes x {args.steps} steps (0.5 s) in SynthTown-v0, env seeds {args.seed}..{args.seed + args.episodes - 1} "
-             f"(towns {args.town_seeds or 'the default ones'}); "
+             f"({towns}); "
              f"planners K={args.samples} x T={args.horizon}, {args.iterations} iterations, replan every {args.replan_every}"
              + (f", speed anchors {' / '.join(f'{v:g}' for v in args.anchor_speeds)} m per step; " if args.anchor_speeds else "; ")
              + f"checkpoint {args.checkpoint}; imagined map from "

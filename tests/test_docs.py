@@ -141,6 +141,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v8_testtowns", "planning_safety_v9_testtowns"), ("v8", "v9")),
     (("planning_safety_v9_testtowns", "planning_safety_v9_testtowns_seed16"), ("episodes 0-15", "episodes 16-31")),
     (("planning_safety_v8", "planning_safety_v9"), ("v8", "v9")),
+    (("planning_safety_v9", "planning_safety_v9_seed16"), ("episodes 0-15", "episodes 16-31")),
     (("planning_val_v8_alpha025", "planning_val_v9"), ("v8", "v9")),
     (("planning_val_v8_alpha025", "planning_val_v8_alpha03"), ("CVaR 0.25", "CVaR 0.3")),
     (("planning_observed_v8_testtowns", "planning_observed_v8_default", "planning_observed_v8_val"),
