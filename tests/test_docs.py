@@ -139,7 +139,8 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v7", "planning_safety_v8"), ("v7", "v8")),
     (("planning_safety_v8", "planning_safety_v8_testtowns"), ("default towns", "test towns")),
     (("planning_safety_v8_testtowns", "planning_safety_v9_testtowns"), ("v8", "v9")),
-    (("planning_safety_v9_testtowns", "planning_safety_v9_testtowns_seed16"), ("episodes 0-15", "episodes 16-31")),
+    (("planning_safety_v9_testtowns", "planning_safety_v9_testtowns_seed16", "planning_safety_v9_testtowns_seed32"),
+     ("episodes 0-15", "episodes 16-31", "episodes 32-47")),
     (("planning_safety_v8", "planning_safety_v9"), ("v8", "v9")),
     (("planning_safety_v9", "planning_safety_v9_seed16"), ("episodes 0-15", "episodes 16-31")),
     (("planning_val_v8_alpha025", "planning_val_v9"), ("v8", "v9")),
@@ -262,12 +263,16 @@ def test_readme_summary_rows_restate_their_result_files():
     ppo_held = summaries("planning_ppo_residual16k_v9_testtowns")
     lk = ppo_held["lane_keeping"]
     assert f"{ppo_text(ppo_held)} ({lk['success']}/16, {lk['own']} own;" in held_part
-    for name in ("planning_safety_v9_testtowns_seed16", "planning_ppo_residual16k_v9_testtowns_seed16"):
+    for name, seed in (("planning_safety_v9_testtowns_seed16", 16), ("planning_safety_v9_testtowns_seed32", 32),
+                       ("planning_ppo_residual16k_v9_testtowns_seed16", 16)):
         a = json.loads((res / f"{name}.json").read_text())["args"]  # the test towns, the other 16 episodes
-        assert (a["town_seeds"], a["seed"], a["episodes"]) == ("2000000,2000001,2000002,2000003", 16, 16), name
+        assert (a["town_seeds"], a["seed"], a["episodes"]) == ("2000000,2000001,2000002,2000003", seed, 16), name
     more, more_ppo = summaries("planning_safety_v9_testtowns_seed16"), summaries("planning_ppo_residual16k_v9_testtowns_seed16")
-    c = more["cem_risk"]
-    assert f"CEM on 16 more test episodes {c['success']}/16 ({c['own']} own) at {share(more, 'cem_risk')}%" in held_part
+    sets = [json.loads((res / f"planning_safety_v9_testtowns{x}.json").read_text())["results"] for x in ("", "_seed16", "_seed32")]
+    all48 = {k: episode_summary(sum((r[k] for r in sets), [])) for k in ("cem_risk", "cem_truth")}
+    c = all48["cem_risk"]
+    assert (f"over 48 test episodes (two more sets of 16) CEM is {c['success']}/48 with {c['own']} own collision at "
+            f"{share(all48, 'cem_risk')}%") in held_part
     assert (f"on 16 more test episodes {ppo_text(more_ppo)} ({more_ppo['lane_keeping']['success']}/16)"
             .replace("against lane keeping's ", "against ") in held_part)
     s = summaries("planning_safety_v9")  # the default towns
