@@ -1,9 +1,10 @@
 """The front page stays short and the links of README.md and docs/*.md resolve.
 
 A relative Markdown link (`[text](path)`, `![alt](path)`, `[ref]: path`) must name a file
-or folder that exists, relative to the page that holds it; http(s) / mailto links and pure
-`#anchor` links are not checked, and `#anchor` is stripped from file links. Links inside
-code (fenced blocks, `inline code`) are not links.
+or folder that exists, relative to the page that holds it, and its `#anchor`, on a Markdown
+page (or a pure `#anchor` on the page itself), a heading of that page, by GitHub's slug rule;
+http(s) / mailto links are not checked. Links inside code (fenced blocks, `inline code`) are
+not links.
 
 docs/performance.md and docs/fidelity.md are written in parallel with the rest of the
 manual: while one of them is absent, a link to it skips the check of its page (with a
@@ -48,6 +49,20 @@ def _local_target(page: Path, link: str):
     return (ROOT / path.lstrip("/")) if path.startswith("/") else (page.parent / path)
 
 
+HEADING = re.compile(r"^ {0,3}(#{1,6})[ \t]+(.+?)[ \t#]*$", re.M)
+
+
+def _anchors(text: str) -> set:
+    """GitHub's heading ids: lower case, punctuation but `-` and `_` dropped, spaces to `-`, `-1`, `-2`, ... on repeats."""
+    seen, out = {}, set()
+    for m in HEADING.finditer(FENCE.sub("", text)):
+        slug = re.sub(r"[^\w\- ]", "", INLINE_CODE.sub(lambda c: c.group(0).strip("`"), m.group(2)).lower()).replace(" ", "-")
+        n = seen.get(slug, 0)
+        seen[slug] = n + 1
+        out.add(slug if n == 0 else f"{slug}-{n}")
+    return out
+
+
 def test_readme_is_short():
     n = len(README.read_text(encoding="utf-8").splitlines())
     assert n <= MAX_README_LINES, f"README.md has {n} lines; keep it at most {MAX_README_LINES} and move detail into docs/"
@@ -62,6 +77,14 @@ def test_relative_links_resolve(page):
             continue
         (pending if target.resolve() in PENDING else broken).append(link)
     assert not broken, f"{page.relative_to(ROOT)}: links to files that do not exist: {broken}"
+    bad_anchor = []
+    for link in _links(page.read_text(encoding="utf-8")):
+        if "#" not in link or EXTERNAL.match(link):
+            continue
+        target = _local_target(page, link) or page
+        if target.suffix == ".md" and target.exists() and unquote(link.split("#", 1)[1]) not in _anchors(target.read_text(encoding="utf-8")):
+            bad_anchor.append(link)
+    assert not bad_anchor, f"{page.relative_to(ROOT)}: links to headings that do not exist: {bad_anchor}"
     if pending:
         pytest.skip(f"{page.relative_to(ROOT)}: links to pages not written yet: {sorted(set(pending))}")
 
@@ -83,6 +106,8 @@ def test_link_checker_itself(tmp_path):
     assert _local_target(page, "#top") is None
     assert _local_target(page, "https://example.org") is None
     assert _local_target(page, "docs/x.md#sec") == tmp_path / "docs" / "x.md"
+    heads = "# Top\n## The flag (`observed_collisions=True`)\n```\n# not a heading\n```\n## Top\n### v9's targets, 2 / 3 s\n"
+    assert _anchors(heads) == {"top", "the-flag-observed_collisionstrue", "top-1", "v9s-targets-2--3-s"}
 
 
 def test_readme_results_table_is_generated_from_the_evaluation_files():
