@@ -155,7 +155,8 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_ppo_residual16k_v7", "planning_ppo_residual16k_v8"), ("v7", "v8")),
     (("planning_ppo_residual16k_v8", "planning_ppo_residual16k_v9"), ("v8", "v9")),
     (("planning_ppo_residual16k_v9", "planning_ppo_residual16k_v9_testtowns"), ("default towns", "test towns")),
-    (("planning_ppo_residual16k_v9_testtowns", "planning_ppo_residual16k_v9_testtowns_seed16"), ("episodes 0-15", "episodes 16-31")),
+    (("planning_ppo_residual16k_v9_testtowns", "planning_ppo_residual16k_v9_testtowns_seed16",
+      "planning_ppo_residual16k_v9_testtowns_seed32"), ("episodes 0-15", "episodes 16-31", "episodes 32-47")),
     (("planning_val_v4_mppi_alpha02", "planning_val_v4_mppi_alpha025"), ("MPPI, CVaR 0.2", "MPPI, CVaR 0.25")),
     (("planning_safety_v4_alpha025", "planning_safety_v5_fast"), ("v4", "fast (v5)")),
     (("planning_safety_v4_alpha025", "planning_safety_v6"), ("v4", "v6")),
@@ -283,23 +284,22 @@ def test_readme_summary_rows_restate_their_result_files():
     assert (f"CEM {held['cem_risk']['success']}/16 ({held['cem_risk']['own']} own collision) and MPPI "
             f"{held['mppi_risk']['success']}/16 ({held['mppi_risk']['own']} own)" in held_part)
     assert f"at {lo}-{hi}% of the true-world planner's progress (it owns {'none' if held['cem_truth']['own'] == 0 else 'some'})" in held_part
-    ppo_held_run = json.loads((res / "planning_ppo_residual16k_v9_testtowns.json").read_text())
-    assert ppo_held_run["args"]["town_seeds"] == "2000000,2000001,2000002,2000003" and not ppo_held_run["args"]["ppo_town_seeds"]
-    ppo_held = summaries("planning_ppo_residual16k_v9_testtowns")
-    lk = ppo_held["lane_keeping"]
-    assert f"{ppo_text(ppo_held)} ({lk['success']}/16, {lk['own']} own;" in held_part
-    for name, seed in (("planning_safety_v9_testtowns_seed16", 16), ("planning_safety_v9_testtowns_seed32", 32),
-                       ("planning_ppo_residual16k_v9_testtowns_seed16", 16)):
-        a = json.loads((res / f"{name}.json").read_text())["args"]  # the test towns, the other 16 episodes
-        assert (a["town_seeds"], a["seed"], a["episodes"]) == ("2000000,2000001,2000002,2000003", seed, 16), name
-    more, more_ppo = summaries("planning_safety_v9_testtowns_seed16"), summaries("planning_ppo_residual16k_v9_testtowns_seed16")
+    ppo_sets = {x: json.loads((res / f"planning_ppo_residual16k_v9_testtowns{x}.json").read_text()) for x in ("", "_seed16", "_seed32")}
+    for x, run in ppo_sets.items():  # scored on the test towns, trained in the default ones (no --ppo-town-seeds)
+        assert run["args"]["town_seeds"] == "2000000,2000001,2000002,2000003" and not run["args"]["ppo_town_seeds"], x
+    ppo48 = {k: episode_summary(sum((run["results"][k] for run in ppo_sets.values()), [])) for k in ("ppo_residual", "lane_keeping")}
+    r, lk = ppo48["ppo_residual"], ppo48["lane_keeping"]
+    assert (f"(three agents, 48 test episodes) {r['success']}/48 ({r['own']} own, {r['unavoidable']} unavoidable) at "
+            f"{r['progress']:.1f} m against lane keeping's {lk['progress']:.1f} m ({lk['success']}/48, {lk['own']} own") in held_part
     sets = [json.loads((res / f"planning_safety_v9_testtowns{x}.json").read_text())["results"] for x in ("", "_seed16", "_seed32")]
     all48 = {k: episode_summary(sum((r[k] for r in sets), [])) for k in ("cem_risk", "cem_truth")}
     c = all48["cem_risk"]
     assert (f"over 48 test episodes (two more sets of 16) CEM is {c['success']}/48 with {c['own']} own collision at "
             f"{share(all48, 'cem_risk')}%") in held_part
-    assert (f"on 16 more test episodes {ppo_text(more_ppo)} ({more_ppo['lane_keeping']['success']}/16)"
-            .replace("against lane keeping's ", "against ") in held_part)
+    for name, seed in (("planning_safety_v9_testtowns_seed16", 16), ("planning_safety_v9_testtowns_seed32", 32),
+                       ("planning_ppo_residual16k_v9_testtowns_seed16", 16), ("planning_ppo_residual16k_v9_testtowns_seed32", 32)):
+        a = json.loads((res / f"{name}.json").read_text())["args"]  # the test towns, the other 16 episodes
+        assert (a["town_seeds"], a["seed"], a["episodes"]) == ("2000000,2000001,2000002,2000003", seed, 16), name
     s = summaries("planning_safety_v9")  # the default towns
     for k, name in (("cem_risk", "CEM"), ("mppi_risk", "MPPI"), ("cem_imagined", "CEM on the imagined points")):
         assert f"{name} {s[k]['success']}/16 ({s[k]['own']} own" in default_part, k
