@@ -12,6 +12,7 @@ message) instead of failing it; every other missing target fails.
 """
 import json
 import re
+import unicodedata
 from pathlib import Path
 from urllib.parse import unquote
 
@@ -53,10 +54,14 @@ HEADING = re.compile(r"^ {0,3}(#{1,6})[ \t]+(.+?)[ \t#]*$", re.M)
 
 
 def _anchors(text: str) -> set:
-    """GitHub's heading ids: lower case, punctuation but `-` and `_` dropped, spaces to `-`, `-1`, `-2`, ... on repeats."""
+    """GitHub's heading ids: the heading as rendered (code spans and links by their text), lower case, only letters,
+    marks, decimal digits, `_`, `-` and spaces kept (so `m²` -> `m`), spaces to `-`, `-1`, `-2`, ... on repeats."""
     seen, out = {}, set()
     for m in HEADING.finditer(FENCE.sub("", text)):
-        slug = re.sub(r"[^\w\- ]", "", INLINE_CODE.sub(lambda c: c.group(0).strip("`"), m.group(2)).lower()).replace(" ", "-")
+        shown = re.sub(r"!?\[([^\]]*)\]\([^)]*\)", r"\1", INLINE_CODE.sub(lambda c: c.group(0).strip("`"), m.group(2)))
+        kept = "".join(ch for ch in shown.lower()
+                       if ch in "_- " or unicodedata.category(ch)[0] in "LM" or unicodedata.category(ch) == "Nd")
+        slug = kept.replace(" ", "-")
         n = seen.get(slug, 0)
         seen[slug] = n + 1
         out.add(slug if n == 0 else f"{slug}-{n}")
@@ -107,7 +112,8 @@ def test_link_checker_itself(tmp_path):
     assert _local_target(page, "https://example.org") is None
     assert _local_target(page, "docs/x.md#sec") == tmp_path / "docs" / "x.md"
     heads = "# Top\n## The flag (`observed_collisions=True`)\n```\n# not a heading\n```\n## Top\n### v9's targets, 2 / 3 s\n"
-    assert _anchors(heads) == {"top", "the-flag-observed_collisionstrue", "top-1", "v9s-targets-2--3-s"}
+    heads += "## A [b](#c) link\n## CD (m²)\n"
+    assert _anchors(heads) == {"top", "the-flag-observed_collisionstrue", "top-1", "v9s-targets-2--3-s", "a-b-link", "cd-m"}
 
 
 def test_readme_results_table_is_generated_from_the_evaluation_files():
@@ -168,7 +174,7 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
     (("planning_safety_v9_testtowns", "planning_safety_v9_testtowns_seed16", "planning_safety_v9_testtowns_seed32"),
      ("episodes 0-15", "episodes 16-31", "episodes 32-47")),
     (("planning_safety_v8", "planning_safety_v9"), ("v8", "v9")),
-    (("planning_safety_v9", "planning_safety_v9_seed16"), ("episodes 0-15", "episodes 16-31")),
+    (("planning_safety_v9", "planning_safety_v9_seed16", "planning_safety_v9_seed32"), ("episodes 0-15", "episodes 16-31", "episodes 32-47")),
     (("planning_val_v8_alpha025", "planning_val_v9"), ("v8", "v9")),
     (("planning_val_v8_alpha025", "planning_val_v8_alpha03"), ("CVaR 0.25", "CVaR 0.3")),
     (("planning_observed_v8_testtowns", "planning_observed_v8_default", "planning_observed_v8_val"),
@@ -285,8 +291,10 @@ def test_readme_summary_rows_restate_their_result_files():
             f"{held['mppi_risk']['success']}/16 ({held['mppi_risk']['own']} own)" in held_part)
     assert f"at {lo}-{hi}% of the true-world planner's progress (it owns {'none' if held['cem_truth']['own'] == 0 else 'some'})" in held_part
     ppo_sets = {x: json.loads((res / f"planning_ppo_residual16k_v9_testtowns{x}.json").read_text()) for x in ("", "_seed16", "_seed32")}
-    for x, run in ppo_sets.items():  # scored on the test towns, trained in the default ones (no --ppo-town-seeds)
-        assert run["args"]["town_seeds"] == "2000000,2000001,2000002,2000003" and not run["args"]["ppo_town_seeds"], x
+    for (x, run), seed in zip(ppo_sets.items(), (0, 16, 32)):  # scored on the test towns, trained in the default ones
+        a = run["args"]
+        assert (a["town_seeds"], a["ppo_town_seeds"], a["seed"], a["episodes"], a["ppo_steps"]) == (
+            "2000000,2000001,2000002,2000003", None, seed, 16, 16384), x
     ppo48 = {k: episode_summary(sum((run["results"][k] for run in ppo_sets.values()), [])) for k in ("ppo_residual", "lane_keeping")}
     r, lk = ppo48["ppo_residual"], ppo48["lane_keeping"]
     assert (f"(three agents, 48 test episodes) {r['success']}/48 ({r['own']} own, {r['unavoidable']} unavoidable) at "
@@ -305,9 +313,17 @@ def test_readme_summary_rows_restate_their_result_files():
         assert f"{name} {s[k]['success']}/16 ({s[k]['own']} own" in default_part, k
     lo, hi = sorted(share(s, k) for k in ("cem_risk", "mppi_risk"))
     assert f"at {lo}-{hi}%" in default_part
+    from vidar_world.policies.scoring import UNAVOIDABLE
+
     runs = json.loads((res / "planning_safety_v9.json").read_text())["results"]
-    own_hits = [r.get("obstacle") for r in runs["cem_risk"] if r["collision"] and r["cause"] == "static"]
-    assert "own, all poles)" in default_part and own_hits and all(h == ["pole"] for h in own_hits)
+    own_hits = [r.get("obstacle") for r in runs["cem_risk"] if r["collision"] and r["cause"] not in UNAVOIDABLE]
+    assert "own, all poles)" in default_part and len(own_hits) == s["cem_risk"]["own"] and all(h == ["pole"] for h in own_hits)
+    dsets = [json.loads((res / f"planning_safety_v9{x}.json").read_text())["results"] for x in ("", "_seed16", "_seed32")]
+    d48 = {k: episode_summary(sum((r[k] for r in dsets), [])) for k in ("cem_risk", "cem_truth")}
+    own48 = [r for d in dsets for r in d["cem_risk"] if r["collision"] and r["cause"] not in UNAVOIDABLE]
+    kinds = (sum(r.get("obstacle") == ["pole"] for r in own48), sum(r["cause"] == "car" for r in own48))
+    assert (f"over 48 default episodes CEM is {d48['cem_risk']['success']}/48 with {d48['cem_risk']['own']} own collisions "
+            f"({kinds[0]} poles, {kinds[1]} moving cars) at {share(d48, 'cem_risk')}%") in default_part
     ppo_default = summaries("planning_ppo_residual16k_v9")
     assert f"PPO {ppo_text(ppo_default)} ({ppo_default['lane_keeping']['success']}/16)" in default_part
     obs = _readme_row("| Planning on imagination and the ego's own LiDAR sweeps")
