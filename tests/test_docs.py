@@ -277,6 +277,10 @@ def test_readme_summary_rows_restate_their_result_files():
     def share(s, k):
         return round(100 * s[k]["progress"] / s["cem_truth"]["progress"])
 
+    def pooled(names, keys):  # one summary over several files' episodes
+        runs = [json.loads((res / f"{n}.json").read_text())["results"] for n in names]
+        return {k: episode_summary(sum((r[k] for r in runs), [])) for k in keys}
+
     def ppo_text(p):
         r, lk = p["ppo_residual"], p["lane_keeping"]
         return (f"{r['success']}/16 ({r['own']} own, {r['unavoidable']} unavoidable) at {r['progress']:.1f} m against "
@@ -290,24 +294,21 @@ def test_readme_summary_rows_restate_their_result_files():
     assert (f"CEM {held['cem_risk']['success']}/16 ({held['cem_risk']['own']} own collision) and MPPI "
             f"{held['mppi_risk']['success']}/16 ({held['mppi_risk']['own']} own)" in held_part)
     assert f"at {lo}-{hi}% of the true-world planner's progress (it owns {'none' if held['cem_truth']['own'] == 0 else 'some'})" in held_part
-    ppo_sets = {x: json.loads((res / f"planning_ppo_residual16k_v9_testtowns{x}.json").read_text()) for x in ("", "_seed16", "_seed32")}
-    for (x, run), seed in zip(ppo_sets.items(), (0, 16, 32)):  # scored on the test towns, trained in the default ones
-        a = run["args"]
-        assert (a["town_seeds"], a["ppo_town_seeds"], a["seed"], a["episodes"], a["ppo_steps"]) == (
-            "2000000,2000001,2000002,2000003", None, seed, 16, 16384), x
-    ppo48 = {k: episode_summary(sum((run["results"][k] for run in ppo_sets.values()), [])) for k in ("ppo_residual", "lane_keeping")}
+    sets = ("", "_seed16", "_seed32")  # env seeds 0-15, 16-31, 32-47
+    ppo_runs = [f"planning_ppo_residual16k_v9_testtowns{x}" for x in sets]
+    for name, seed in zip(ppo_runs + [f"planning_safety_v9_testtowns{x}" for x in sets[1:]], (0, 16, 32, 16, 32)):
+        a = json.loads((res / f"{name}.json").read_text())["args"]  # the test towns; PPO trained in the default ones
+        assert (a["town_seeds"], a.get("ppo_town_seeds"), a["seed"], a["episodes"]) == (
+            "2000000,2000001,2000002,2000003", None, seed, 16), name
+        assert a["ppo_steps"] == 16384 or "ppo" not in a["policies"], name
+    ppo48 = pooled(ppo_runs, ("ppo_residual", "lane_keeping"))
     r, lk = ppo48["ppo_residual"], ppo48["lane_keeping"]
     assert (f"(three agents, 48 test episodes) {r['success']}/48 ({r['own']} own, {r['unavoidable']} unavoidable) at "
             f"{r['progress']:.1f} m against lane keeping's {lk['progress']:.1f} m ({lk['success']}/48, {lk['own']} own") in held_part
-    sets = [json.loads((res / f"planning_safety_v9_testtowns{x}.json").read_text())["results"] for x in ("", "_seed16", "_seed32")]
-    all48 = {k: episode_summary(sum((r[k] for r in sets), [])) for k in ("cem_risk", "cem_truth")}
+    all48 = pooled([f"planning_safety_v9_testtowns{x}" for x in sets], ("cem_risk", "cem_truth"))
     c = all48["cem_risk"]
     assert (f"over 48 test episodes (two more sets of 16) CEM is {c['success']}/48 with {c['own']} own collision at "
             f"{share(all48, 'cem_risk')}%") in held_part
-    for name, seed in (("planning_safety_v9_testtowns_seed16", 16), ("planning_safety_v9_testtowns_seed32", 32),
-                       ("planning_ppo_residual16k_v9_testtowns_seed16", 16), ("planning_ppo_residual16k_v9_testtowns_seed32", 32)):
-        a = json.loads((res / f"{name}.json").read_text())["args"]  # the test towns, the other 16 episodes
-        assert (a["town_seeds"], a["seed"], a["episodes"]) == ("2000000,2000001,2000002,2000003", seed, 16), name
     s = summaries("planning_safety_v9")  # the default towns
     for k, name in (("cem_risk", "CEM"), ("mppi_risk", "MPPI"), ("cem_imagined", "CEM on the imagined points")):
         assert f"{name} {s[k]['success']}/16 ({s[k]['own']} own" in default_part, k
@@ -318,9 +319,9 @@ def test_readme_summary_rows_restate_their_result_files():
     runs = json.loads((res / "planning_safety_v9.json").read_text())["results"]
     own_hits = [r.get("obstacle") for r in runs["cem_risk"] if r["collision"] and r["cause"] not in UNAVOIDABLE]
     assert "own, all poles)" in default_part and len(own_hits) == s["cem_risk"]["own"] and all(h == ["pole"] for h in own_hits)
-    dsets = [json.loads((res / f"planning_safety_v9{x}.json").read_text())["results"] for x in ("", "_seed16", "_seed32")]
-    d48 = {k: episode_summary(sum((r[k] for r in dsets), [])) for k in ("cem_risk", "cem_truth")}
-    own48 = [r for d in dsets for r in d["cem_risk"] if r["collision"] and r["cause"] not in UNAVOIDABLE]
+    d48 = pooled([f"planning_safety_v9{x}" for x in sets], ("cem_risk", "cem_truth"))
+    own48 = [r for x in sets for r in json.loads((res / f"planning_safety_v9{x}.json").read_text())["results"]["cem_risk"]
+             if r["collision"] and r["cause"] not in UNAVOIDABLE]
     kinds = (sum(r.get("obstacle") == ["pole"] for r in own48), sum(r["cause"] == "car" for r in own48))
     assert (f"over 48 default episodes CEM is {d48['cem_risk']['success']}/48 with {d48['cem_risk']['own']} own collisions "
             f"({kinds[0]} poles, {kinds[1]} moving cars) at {share(d48, 'cem_risk')}%") in default_part
