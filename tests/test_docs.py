@@ -181,6 +181,9 @@ def test_fidelity_page_tables_are_generated_from_the_evaluation_files(runs, labe
      ("test towns", "default towns", "validation")),
     (("planning_observed_v9_testtowns", "planning_observed_v9_default", "planning_observed_v9_val"),
      ("test towns", "default towns", "validation")),
+    (("planning_observed_v9_testtowns_seed16", "planning_observed_v9_default_seed16"),
+     ("test towns, episodes 16-31", "default towns, episodes 16-31")),
+    (("planning_ppo_residual16k_v9", "planning_ppo_residual16k_v9_seed16"), ("episodes 0-15", "episodes 16-31")),
 ])
 def test_planners_page_tables_are_generated_from_the_planning_files(runs, labels):
     """docs/planners.md's planning tables are `benchmarks/planning_table.py` over docs/results/planning_*.json."""
@@ -281,11 +284,6 @@ def test_readme_summary_rows_restate_their_result_files():
         runs = [json.loads((res / f"{n}.json").read_text())["results"] for n in names]
         return {k: episode_summary(sum((r[k] for r in runs), [])) for k in keys}
 
-    def ppo_text(p):
-        r, lk = p["ppo_residual"], p["lane_keeping"]
-        return (f"{r['success']}/16 ({r['own']} own, {r['unavoidable']} unavoidable) at {r['progress']:.1f} m against "
-                f"lane keeping's {lk['progress']:.1f} m")
-
     held_run = json.loads((res / "planning_safety_v9_testtowns.json").read_text())
     assert all(src["args"]["town_seeds"] == "2000000,2000001,2000002,2000003"  # the test split's towns, as the row says
                for src in held_run["sources"].values())
@@ -325,8 +323,13 @@ def test_readme_summary_rows_restate_their_result_files():
     kinds = (sum(r.get("obstacle") == ["pole"] for r in own48), sum(r["cause"] == "car" for r in own48))
     assert (f"over 48 default episodes CEM is {d48['cem_risk']['success']}/48 with {d48['cem_risk']['own']} own collisions "
             f"({kinds[0]} poles, {kinds[1]} moving cars) at {share(d48, 'cem_risk')}%") in default_part
-    ppo_default = summaries("planning_ppo_residual16k_v9")
-    assert f"PPO {ppo_text(ppo_default)} ({ppo_default['lane_keeping']['success']}/16)" in default_part
+    for name, seed in (("planning_ppo_residual16k_v9", 0), ("planning_ppo_residual16k_v9_seed16", 16)):  # default towns
+        a = json.loads((res / f"{name}.json").read_text())["args"]
+        assert (a["town_seeds"], a.get("ppo_town_seeds"), a["seed"], a["episodes"], a["ppo_steps"]) == (None, None, seed, 16, 16384)
+    p32 = pooled(["planning_ppo_residual16k_v9", "planning_ppo_residual16k_v9_seed16"], ("ppo_residual", "lane_keeping"))
+    r, lk = p32["ppo_residual"], p32["lane_keeping"]
+    assert (f"PPO (two agents, 32 episodes) {r['success']}/32 ({r['own']} own, {r['unavoidable']} unavoidable) at "
+            f"{r['progress']:.1f} m against lane keeping's {lk['progress']:.1f} m ({lk['success']}/32, {lk['own']} own)") in default_part
     obs = _readme_row("| Planning on imagination and the ego's own LiDAR sweeps")
     for name, where in (("testtowns", "on the test towns"), ("default", "on the default towns"), ("val", "on the validation episodes")):
         o = summaries(f"planning_observed_v9_{name}")
