@@ -392,7 +392,7 @@ def table(rows_by_policy: dict, args, extra: dict) -> str:
     for name in PPO_POLICIES:
         if f"{name}_seconds" in extra:
             notes += (f" {name}: {args.ppo_steps} imagined PPO steps ({args.ppo_envs} envs, towns "
-                      f"{list(ppo_town_seeds(args))}) in {extra[f'{name}_seconds']:.0f} s.")
+                      f"{extra['ppo_town_seeds']}) in {extra[f'{name}_seconds']:.0f} s.")
     hits = {name: Counter("+".join(r["obstacle"]) for r in rows if r.get("obstacle")) for name, rows in rows_by_policy.items()}
     if any(hits.values()):
         notes += " Static collisions by what the ego box overlapped: " + "; ".join(
@@ -428,10 +428,11 @@ def main(argv=None) -> int:
     elif args.logit_threshold == "auto":
         raise ValueError("--logit-threshold auto needs --calibrate N")
     policies = make_policies(names, model, args, world_config)
+    if any(name in policies for name in PPO_POLICIES):
+        extra["ppo_town_seeds"] = list(ppo_town_seeds(args))  # resolved: the towns it trains in, for the records
     for name in PPO_POLICIES:
         if name in policies:
             print(f"training {name} in imagination: {args.ppo_steps} steps on {args.ppo_envs} envs ...", flush=True)
-            extra["ppo_town_seeds"] = list(ppo_town_seeds(args))  # resolved: the towns it trained in
             policies[name], extra[f"{name}_seconds"] = train_ppo(model, args, world_config, float(world_config.lidar.mount[2]),
                                                                  residual=name == "ppo_residual")
     results = {}

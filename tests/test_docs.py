@@ -75,20 +75,19 @@ def test_readme_is_short():
 
 @pytest.mark.parametrize("page", PAGES, ids=[str(p.relative_to(ROOT)) for p in PAGES])
 def test_relative_links_resolve(page):
-    broken, pending = [], []
+    broken, pending, bad_anchor, anchors = [], [], [], {}
     for link in _links(page.read_text(encoding="utf-8")):
         target = _local_target(page, link)
-        if target is None or target.exists():
+        if target is not None and not target.exists():
+            (pending if target.resolve() in PENDING else broken).append(link)
             continue
-        (pending if target.resolve() in PENDING else broken).append(link)
+        target = target or page  # a pure `#anchor` names a heading of this page
+        if "#" in link and not EXTERNAL.match(link) and target.suffix == ".md":
+            if target not in anchors:
+                anchors[target] = _anchors(target.read_text(encoding="utf-8"))
+            if unquote(link.split("#", 1)[1]) not in anchors[target]:
+                bad_anchor.append(link)
     assert not broken, f"{page.relative_to(ROOT)}: links to files that do not exist: {broken}"
-    bad_anchor = []
-    for link in _links(page.read_text(encoding="utf-8")):
-        if "#" not in link or EXTERNAL.match(link):
-            continue
-        target = _local_target(page, link) or page
-        if target.suffix == ".md" and target.exists() and unquote(link.split("#", 1)[1]) not in _anchors(target.read_text(encoding="utf-8")):
-            bad_anchor.append(link)
     assert not bad_anchor, f"{page.relative_to(ROOT)}: links to headings that do not exist: {bad_anchor}"
     if pending:
         pytest.skip(f"{page.relative_to(ROOT)}: links to pages not written yet: {sorted(set(pending))}")

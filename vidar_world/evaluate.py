@@ -49,7 +49,7 @@ from vidar_world.metrics import chamfer_distance, depth_errors, ray_depths_from_
 class _Scores:
     """Accumulates per-horizon CD and ray errors for one table row."""
 
-    def __init__(self, F: int):
+    def __init__(self, F: int, with_truth: bool = False):
         self.cd = [[] for _ in range(F)]
         self.l1 = [[] for _ in range(F)]
         self.absrel = [[] for _ in range(F)]
@@ -275,7 +275,7 @@ def _returns(points, valid, grid) -> np.ndarray:
 class _SimScores:
     """Accumulates per-horizon CD (mean over clips, as `_Scores`) and pooled return counts for one row."""
 
-    def __init__(self, F: int):
+    def __init__(self, F: int, with_truth: bool = False):
         self.cd = [[] for _ in range(F)]
         self.hits, self.pred, self.true = np.zeros(F, np.int64), np.zeros(F, np.int64), np.zeros(F, np.int64)
         self.empty = 0
@@ -283,7 +283,7 @@ class _SimScores:
         # per rollout (model rows only): did the env's flag end it, and the footprint's peak probability over the
         # horizon (the episode ends at any threshold below it); where the world's truth is known (SynthTown), does the
         # true drive collide (None without a world). The counts of `summary` and of `crash_counts` come from these.
-        self.predicted, self.peaks, self.truths = [], [], None
+        self.predicted, self.peaks, self.truths = [], [], [] if with_truth else None
 
     def add(self, t: int, pred_points, pred_valid, true_points, true_valid, grid, resampled: bool = False):
         pv, tv = _returns(pred_points, pred_valid, grid), _returns(true_points, true_valid, grid)
@@ -308,9 +308,9 @@ class _SimScores:
                "truth_resampled_frames": self.resampled,
                "predicted_collision_episodes": sum(self.predicted), "episodes": len(self.predicted)}
         if self.truths is not None:  # rollouts whose true drive collides, predicted ones it does not have, true ones missed
-            pred, hit = np.asarray(self.predicted, bool), np.asarray(self.truths, bool)
-            out.update(true_collision_episodes=int(hit.sum()), false_collision_episodes=int((pred & ~hit).sum()),
-                       missed_collision_episodes=int((hit & ~pred).sum()), true_collisions=list(self.truths))
+            n = _episode_counts(self.predicted, self.truths)
+            out.update(true_collision_episodes=n["true"], false_collision_episodes=n["false"],
+                       missed_collision_episodes=n["missed"], true_collisions=list(self.truths))
         if self.predicted:
             out["collision_peaks"] = list(self.peaks)
         out["cd_mean"] = mean(out["cd"])
@@ -341,8 +341,8 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
     rig = lidar_rig(world_cfg)
     dirs = rig.directions()
     methods = ("ViDAR", "LiDAR copy", "Ground-plane prior")
-    rows = {f"{who}, {mode}": _SimScores(F) for mode in actions for who in methods}
     synthtown = all(isinstance(c.meta, dict) and "town_seed" in c.meta and "start_time" in c.meta for c in clips)
+    rows = {f"{who}, {mode}": _SimScores(F, with_truth=synthtown and who == "ViDAR") for mode in actions for who in methods}
     town_of = _town_getter(world_cfg, town_fn) if synthtown or any(m != "logged" for m in actions) else None
     from vidar_world.envs.imagine import resample_to_rig
 
@@ -368,7 +368,6 @@ def evaluate_simulator(model, clips: list, world_cfg, grid, actions=SIMULATOR_AC
             row.predicted.append(bool(pred_col[k].any()))  # the env would end this episode
             row.peaks.append(float(pred_prob[k].max()))
             if synthtown:  # the true drive's own collision at the keyframes: SynthTown's cars never react to the ego
-                row.truths = [] if row.truths is None else row.truths
                 row.truths.append(bool(town_of(c).drive_collisions(c, a).any()))
             copies = baselines.lidar_copy(c.history_points[-1], c.history_valid[-1], a, c.lidar_to_ego)
             gd, ghit = baselines.ground_plane_depth(dirs, float(c.lidar_to_ego[2, 3]))
@@ -393,7 +392,12 @@ def crash_counts(peaks, truths, threshold: float) -> dict:
     p, t = np.asarray(peaks, np.float64), np.asarray(truths, bool)
     if p.shape != t.shape or p.ndim != 1:
         raise ValueError(f"crash_counts: {p.shape} peaks against {t.shape} truths")
-    pred = p > threshold
+    return _episode_counts(p > threshold, t)
+
+
+def _episode_counts(predicted, truths) -> dict:
+    """Per-rollout flags and truths `[N]` bool -> `{"predicted", "true", "false", "missed"}` episode counts."""
+    pred, t = np.asarray(predicted, bool), np.asarray(truths, bool)
     return {"predicted": int(pred.sum()), "true": int(t.sum()), "false": int((pred & ~t).sum()),
             "missed": int((t & ~pred).sum())}
 
